@@ -66,10 +66,14 @@ STUBBED_NAMES: dict[str, dict[str, Any]] = {
     "habitat.sims.habitat_simulator.object_state_machine": {
         "ObjectStateMachine": _unavailable_class("ObjectStateMachine")
     },
-    "habitat.core.batch_rendering.env_batch_renderer": {"EnvBatchRenderer": _unavailable_class("EnvBatchRenderer")},
+    "habitat.core.batch_rendering.env_batch_renderer": {
+        "EnvBatchRenderer": _unavailable_class("EnvBatchRenderer")
+    },
     # The DD-PPO policy reads this uuid to skip the sensor when absent.
     "habitat.tasks.nav.instance_image_nav_task": {
-        "InstanceImageGoalSensor": _unavailable_class("InstanceImageGoalSensor", cls_uuid="instance_imagegoal"),
+        "InstanceImageGoalSensor": _unavailable_class(
+            "InstanceImageGoalSensor", cls_uuid="instance_imagegoal"
+        ),
         "InstanceImageGoalHFOVSensor": _unavailable_class(
             "InstanceImageGoalHFOVSensor", cls_uuid="instance_imagegoal_hfov"
         ),
@@ -112,7 +116,9 @@ class _StubLoader(importlib.abc.Loader):
 class HabitatSimAbsentFinder(importlib.abc.MetaPathFinder):
     """Serves the stubbed module roots; finds nothing else."""
 
-    def find_spec(self, fullname: str, path: Any = None, target: Any = None) -> importlib.machinery.ModuleSpec | None:
+    def find_spec(
+        self, fullname: str, path: Any = None, target: Any = None
+    ) -> importlib.machinery.ModuleSpec | None:
         if _stub_root(fullname) is None:
             return None
         return importlib.machinery.ModuleSpec(fullname, _StubLoader(), is_package=True)

@@ -40,7 +40,9 @@ def resolve_text_model_path(name_or_path: str) -> str:
         from huggingface_hub import try_to_load_from_cache
     except ImportError:  # pragma: no cover - transformers always brings huggingface_hub
         try_to_load_from_cache = None
-    if try_to_load_from_cache is not None and isinstance(try_to_load_from_cache(name_or_path, "config.json"), str):
+    if try_to_load_from_cache is not None and isinstance(
+        try_to_load_from_cache(name_or_path, "config.json"), str
+    ):
         return name_or_path
     raise TextModelNotFoundError(
         f"text model {name_or_path!r} is not available locally: tried it as a directory ({path.resolve()}) and "
