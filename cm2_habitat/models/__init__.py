@@ -1,0 +1,35 @@
+"""CM2 networks (tensor level), losses, training targets and metrics."""
+
+from .attention import CrossModalAttention, CrossModalLayer, MapPositionalEmbedding
+from .cm2 import CM2, CM2ModelConfig
+from .losses import CM2Loss, CM2LossConfig
+from .map_encoder import MAP_ENCODER_STRIDE, MapEncoder
+from .map_predictor import MapPredictor
+from .metrics import ConfusionMatrix, DecodedWaypoints, PCWMeter, decode_waypoints, waypoints_correct
+from .segmentation import RGBSegmentationUNet
+from .text_encoder import InstructionEncoder
+from .unet import ConvBlock, UNet
+from .waypoint_predictor import WaypointPredictor
+
+__all__ = [
+    "CM2",
+    "MAP_ENCODER_STRIDE",
+    "CM2Loss",
+    "CM2LossConfig",
+    "CM2ModelConfig",
+    "ConfusionMatrix",
+    "ConvBlock",
+    "CrossModalAttention",
+    "CrossModalLayer",
+    "DecodedWaypoints",
+    "InstructionEncoder",
+    "MapEncoder",
+    "MapPositionalEmbedding",
+    "MapPredictor",
+    "PCWMeter",
+    "RGBSegmentationUNet",
+    "UNet",
+    "WaypointPredictor",
+    "decode_waypoints",
+    "waypoints_correct",
+]

@@ -1,0 +1,98 @@
+"""CM2 training losses (paper Sec. 3.3-3.4): L = lambda_wp L_wp + lambda_m L_m."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass
+class CM2LossConfig:
+    """Loss weights (all 1 in the paper) and cross-entropy options.
+
+    lambda_traversed is the paper's lambda_xi (0 is the appendix's "no auxiliary loss" ablation).
+    Class weights, if given, have one entry per class (3 occupancy, 27 semantic).
+    """
+
+    lambda_waypoint: float = 1.0
+    lambda_map: float = 1.0
+    lambda_traversed: float = 1.0
+    occupancy_class_weights: tuple[float, ...] | None = None
+    semantic_class_weights: tuple[float, ...] | None = None
+    ignore_index: int = -100
+
+
+class CM2Loss(nn.Module):
+    """Computes the CM2 losses from model outputs and targets.
+
+    targets: "occupancy_target" (B, H, W) int64, "semantic_target" (B, H, W) int64 (cm2 only),
+    "waypoint_heatmaps" (B, k, u, v), "waypoint_visible" (B, k) float b_i,
+    "waypoint_traversed" (B, k) float xi_i.
+    Returns scalar tensors "loss", "loss_occupancy", "loss_semantic", "loss_waypoint", "loss_traversed";
+    a term whose logits are absent from the outputs (occupancy / semantics for cm2_gt) is 0.
+
+    - L_m: pixel-wise cross-entropy, averaged over (non-ignored) pixels and the batch (the paper's sum over
+      pixels only rescales it), occupancy + semantic.
+    - loss_waypoint: sum over waypoints i and cells of b_i (P_hat_i - P_i)^2, averaged over the batch (the
+      paper's sum; a per-cell mean would make it ~500x smaller than L_m with all lambdas 1).
+    - loss_traversed: the paper writes the one-sided -xi_i log xi_hat_i, whose minimum is xi_hat = 1 for every
+      waypoint; we use the full binary cross-entropy (adds -(1 - xi_i) log(1 - xi_hat_i)) so not-yet-traversed
+      waypoints are also supervised. Summed over waypoints like L_wp, averaged over the batch.
+    - loss = lambda_wp (loss_waypoint + lambda_xi loss_traversed) + lambda_m (loss_occupancy + loss_semantic).
+    """
+
+    def __init__(self, config: CM2LossConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or CM2LossConfig()
+        for name, weights in (
+            ("occupancy_class_weights", config.occupancy_class_weights),
+            ("semantic_class_weights", config.semantic_class_weights),
+        ):
+            # Buffers so the weights follow the module's device.
+            self.register_buffer(
+                name,
+                None if weights is None else torch.tensor(weights, dtype=torch.float32),
+                persistent=False,
+            )
+
+    def _cross_entropy(
+        self, logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None
+    ) -> torch.Tensor:
+        return F.cross_entropy(logits, target, weight=weight, ignore_index=self.config.ignore_index)
+
+    def forward(
+        self, outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]
+    ) -> dict[str, torch.Tensor]:
+        config = self.config
+        heatmaps = outputs["waypoint_heatmaps"]
+        zero = heatmaps.new_zeros(())
+        loss_occupancy = loss_semantic = zero
+        if "occupancy_logits" in outputs:
+            loss_occupancy = self._cross_entropy(
+                outputs["occupancy_logits"], targets["occupancy_target"], self.occupancy_class_weights
+            )
+        if "semantic_logits" in outputs:
+            loss_semantic = self._cross_entropy(
+                outputs["semantic_logits"], targets["semantic_target"], self.semantic_class_weights
+            )
+        squared_error = (heatmaps - targets["waypoint_heatmaps"]).pow(2).sum(dim=(2, 3))  # (B, k)
+        loss_waypoint = (targets["waypoint_visible"] * squared_error).sum(dim=1).mean()
+        loss_traversed = (
+            F.binary_cross_entropy_with_logits(
+                outputs["traversed_logits"], targets["waypoint_traversed"], reduction="none"
+            )
+            .sum(dim=1)
+            .mean()
+        )
+        loss = config.lambda_waypoint * (loss_waypoint + config.lambda_traversed * loss_traversed)
+        loss = loss + config.lambda_map * (loss_occupancy + loss_semantic)
+        return {
+            "loss": loss,
+            "loss_occupancy": loss_occupancy,
+            "loss_semantic": loss_semantic,
+            "loss_waypoint": loss_waypoint,
+            "loss_traversed": loss_traversed,
+        }

@@ -1,0 +1,146 @@
+"""Evaluation metrics: map IoU / F1, PCW, and decoding waypoint heatmaps to positions (for the controller)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from habitat_extensions.conventions import DEFAULT_MAP, PCW_THRESHOLD_M, MapGeometry
+
+
+class ConfusionMatrix:
+    """Accumulates a (C, C) confusion matrix (rows = ground truth, cols = prediction) over batches.
+
+    ``update(prediction, target)``: prediction (B, C, H, W) logits or (B, H, W) class ids, target (B, H, W).
+    ``compute()``: per-class IoU = TP / (TP + FP + FN) and F1 = 2 TP / (2 TP + FP + FN), and their means over
+    the classes present in the ground truth or the prediction (absent from both: NaN, excluded from the mean).
+    """
+
+    def __init__(self, num_classes: int, ignore_index: int | None = None) -> None:
+        self.num_classes = num_classes
+        self.ignore_index = ignore_index
+        self.matrix = torch.zeros(num_classes, num_classes, dtype=torch.int64)
+
+    def reset(self) -> None:
+        self.matrix.zero_()
+
+    @torch.no_grad()
+    def update(self, prediction: torch.Tensor, target: torch.Tensor) -> None:
+        if prediction.dim() == target.dim() + 1:
+            prediction = prediction.argmax(dim=1)
+        prediction, target = prediction.reshape(-1).cpu().long(), target.reshape(-1).cpu().long()
+        keep = (target >= 0) & (target < self.num_classes)
+        if self.ignore_index is not None:
+            keep &= target != self.ignore_index
+        index = target[keep] * self.num_classes + prediction[keep]
+        self.matrix += torch.bincount(index, minlength=self.num_classes**2).reshape(self.num_classes, -1)
+
+    def compute(self) -> dict[str, torch.Tensor]:
+        matrix = self.matrix.double()
+        true_positive = matrix.diag()
+        false_positive = matrix.sum(dim=0) - true_positive
+        false_negative = matrix.sum(dim=1) - true_positive
+        present = (true_positive + false_positive + false_negative) > 0
+        nan = torch.full_like(true_positive, float("nan"))
+        iou = torch.where(present, true_positive / (true_positive + false_positive + false_negative), nan)
+        f1 = torch.where(
+            present, 2 * true_positive / (2 * true_positive + false_positive + false_negative), nan
+        )
+        return {"iou": iou, "f1": f1, "mean_iou": iou[present].mean(), "mean_f1": f1[present].mean()}
+
+
+@dataclass
+class DecodedWaypoints:
+    """Waypoint positions decoded from heatmaps (B, k, u, v).
+
+    heatmap_rc: (B, k, 2) continuous heatmap (row, col); map_rc: (B, k, 2) continuous egocentric-map
+    (row, col) (e.g. 192 x 192); local_xz: (B, k, 2) agent-local metres (x right, z backward); confidence:
+    (B, k) heatmap value at the mode (the raw heatmap; ~1 for a confident waypoint).
+    """
+
+    heatmap_rc: torch.Tensor
+    map_rc: torch.Tensor
+    local_xz: torch.Tensor
+    confidence: torch.Tensor
+
+
+def _parabola_offset(left: torch.Tensor, centre: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    # Vertex of the parabola through the log-values: exact for a Gaussian peak; clamped to the argmax cell.
+    left, centre, right = (torch.log(v.clamp_min(1e-6)) for v in (left, centre, right))
+    curvature = left - 2 * centre + right
+    offset = torch.where(
+        curvature < 0, (left - right) / (2 * curvature.clamp_max(-1e-12)), torch.zeros_like(left)
+    )
+    return offset.clamp(-0.5, 0.5)
+
+
+@torch.no_grad()
+def decode_waypoints(
+    heatmaps: torch.Tensor, geometry: MapGeometry = DEFAULT_MAP, refine: bool = True
+) -> DecodedWaypoints:
+    """The mode (argmax, optionally refined to sub-cell precision) and confidence of each heatmap.
+
+    Refinement fits a parabola to the log heatmap through the argmax and its two neighbours along each axis
+    (skipped at the border). Shapes: heatmaps (B, k, u, v) -> :class:`DecodedWaypoints`.
+    """
+    batch, k, height, width = heatmaps.shape
+    flat = heatmaps.reshape(batch, k, -1)
+    confidence, index = flat.max(dim=-1)
+    row, col = index // width, index % width
+    position = torch.stack([row, col], dim=-1).to(heatmaps.dtype) + 0.5
+    if refine:
+        padded = torch.nn.functional.pad(heatmaps, (1, 1, 1, 1), value=0.0).reshape(batch, k, -1)
+
+        def value(d_row: int, d_col: int) -> torch.Tensor:
+            padded_index = (row + 1 + d_row) * (width + 2) + (col + 1 + d_col)
+            return padded.gather(-1, padded_index[..., None])[..., 0]
+
+        row_offset = _parabola_offset(value(-1, 0), confidence, value(1, 0))
+        col_offset = _parabola_offset(value(0, -1), confidence, value(0, 1))
+        interior_row = (row > 0) & (row < height - 1)
+        interior_col = (col > 0) & (col < width - 1)
+        position[..., 0] += torch.where(interior_row, row_offset, torch.zeros_like(row_offset))
+        position[..., 1] += torch.where(interior_col, col_offset, torch.zeros_like(col_offset))
+    map_rc = position * geometry.heatmap_downsample
+    map_rc_np = map_rc.detach().cpu().double().numpy()
+    x, z = geometry.cell_to_local(map_rc_np[..., 0], map_rc_np[..., 1])
+    local_xz = torch.as_tensor(np.stack([x, z], axis=-1), dtype=heatmaps.dtype, device=heatmaps.device)
+    return DecodedWaypoints(heatmap_rc=position, map_rc=map_rc, local_xz=local_xz, confidence=confidence)
+
+
+def waypoints_correct(
+    predicted_rc: torch.Tensor, target_rc: torch.Tensor, geometry: MapGeometry = DEFAULT_MAP
+) -> torch.Tensor:
+    """(B, k) bool: predicted heatmap (row, col) within PCW_THRESHOLD_M (1.92 m = 4.8 cells at 0.4 m) of the
+    target. Shapes: (B, k, 2) heatmap coordinates each."""
+    distance_m = (predicted_rc - target_rc).norm(dim=-1) * geometry.heatmap_cell_size
+    return distance_m <= PCW_THRESHOLD_M
+
+
+class PCWMeter:
+    """Percentage of Correct Waypoints, accumulated over batches, overall and per waypoint index.
+
+    ``update(predicted_rc, target_rc, mask)``: (B, k, 2) heatmap coordinates and an optional (B, k) mask of
+    the waypoints to count (e.g. the visible ones). ``compute()``: {"pcw": scalar, "pcw_per_waypoint": (k,)}.
+    """
+
+    def __init__(self, num_waypoints: int, geometry: MapGeometry = DEFAULT_MAP) -> None:
+        self.geometry = geometry
+        self.correct = torch.zeros(num_waypoints, dtype=torch.float64)
+        self.total = torch.zeros(num_waypoints, dtype=torch.float64)
+
+    def update(
+        self, predicted_rc: torch.Tensor, target_rc: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> None:
+        correct = waypoints_correct(predicted_rc, target_rc, self.geometry).double().cpu()
+        weight = torch.ones_like(correct) if mask is None else mask.double().cpu()
+        self.correct += (correct * weight).sum(dim=0)
+        self.total += weight.sum(dim=0)
+
+    def compute(self) -> dict[str, torch.Tensor]:
+        return {
+            "pcw": self.correct.sum() / self.total.sum().clamp_min(1),
+            "pcw_per_waypoint": self.correct / self.total.clamp_min(1),
+        }
