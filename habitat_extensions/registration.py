@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 
 # Every module whose import registers something with habitat's registry or hydra's ConfigStore.
-REGISTERING_MODULES: tuple[str, ...] = ()
+REGISTERING_MODULES: tuple[str, ...] = ("habitat_extensions.simulator",)
 
 
 def register_all() -> None:

@@ -1,0 +1,106 @@
+"""Shared fixtures: small generated houses on disk, a handmade corridor house, simulator configs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import pytest
+
+from habitat_extensions.semantics import MPCAT40_ID
+from habitat_extensions.worlds.house import (
+    FLOOR_THICKNESS,
+    WALL_THICKNESS,
+    House,
+    Room,
+    SceneObject,
+    generate_house,
+    write_scene,
+)
+
+CORRIDOR_HALF_WIDTH = 1.0  # wall centre lines at x = +-1
+CORRIDOR_HALF_LENGTH = 5.0  # wall centre lines at z = +-5
+CORRIDOR_WALL_HEIGHT = 2.5
+
+
+def corridor_house(obstacle: bool = False, scene_id: Optional[str] = None) -> House:
+    """A 2 m x 10 m single room along z with known geometry (optionally a box blocking most of its width).
+
+    Object ids: 1 floor, 2 wall -z (end wall), 3 wall +z, 4 wall -x, 5 wall +x, 6 ceiling, 7 obstacle.
+    """
+    w, ln, h, t = CORRIDOR_HALF_WIDTH, CORRIDOR_HALF_LENGTH, CORRIDOR_WALL_HEIGHT, WALL_THICKNESS
+    specs = [
+        ("floor", ((-w, -FLOOR_THICKNESS, -ln), (w, 0.0, ln))),
+        ("wall", ((-w - t / 2, 0.0, -ln - t / 2), (w + t / 2, h, -ln + t / 2))),
+        ("wall", ((-w - t / 2, 0.0, ln - t / 2), (w + t / 2, h, ln + t / 2))),
+        ("wall", ((-w - t / 2, 0.0, -ln + t / 2), (-w + t / 2, h, ln - t / 2))),
+        ("wall", ((w - t / 2, 0.0, -ln + t / 2), (w + t / 2, h, ln - t / 2))),
+        ("ceiling", ((-w, h, -ln), (w, h + FLOOR_THICKNESS, ln))),
+    ]
+    if obstacle:
+        # Leaves a 0.5 m gap along the +x wall.
+        specs.append(("cabinet", ((-w + t / 2, 0.0, -0.3), (w - t / 2 - 0.5, 1.0, 0.3))))
+    objects = [
+        SceneObject(i + 1, f"{cat}_{i}", cat, MPCAT40_ID[cat], "hallway_0", lo, hi)
+        for i, (cat, (lo, hi)) in enumerate(specs)
+    ]
+    sid = scene_id or ("corridor_obstacle" if obstacle else "corridor")
+    return House(sid, 0, [Room("hallway_0", "hallway", (-w, -ln), (w, ln))], objects, [], h, 0.0)
+
+
+@pytest.fixture(scope="session")
+def scenes_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A scenes dir with two generated houses (seeds 1, 2) and the two corridor houses."""
+    d = tmp_path_factory.mktemp("scenes")
+    for seed in (1, 2):
+        write_scene(generate_house(seed, min_rooms=4, max_rooms=7), d)
+    write_scene(corridor_house(False), d)
+    write_scene(corridor_house(True), d)
+    return d
+
+
+@pytest.fixture(scope="session")
+def house_glbs(scenes_dir: Path) -> dict[str, Path]:
+    return {p.stem: p for p in sorted(scenes_dir.glob("*/*.glb"))}
+
+
+def make_habitat_config(
+    scene: str, size: int = 64, semantic: bool = True, extra: tuple[str, ...] = ()
+) -> object:
+    """The stock VLN-CE benchmark config on CM2Embedded-v0 with RGB + depth (+ semantic) of ``size``."""
+    from habitat.config.default import get_config
+
+    s = "habitat.simulator.agents.main_agent.sim_sensors"
+    overrides = [
+        "habitat.simulator.type=CM2Embedded-v0",
+        f"habitat.simulator.scene={scene}",
+        f"{s}.rgb_sensor.width={size}",
+        f"{s}.rgb_sensor.height={size}",
+        f"{s}.depth_sensor.width={size}",
+        f"{s}.depth_sensor.height={size}",
+    ]
+    if semantic:
+        overrides += [
+            f"+habitat/simulator/sim_sensors@{s}.semantic_sensor=semantic_sensor",
+            f"{s}.semantic_sensor.width={size}",
+            f"{s}.semantic_sensor.height={size}",
+        ]
+    return get_config("benchmark/nav/vln_r2r.yaml", overrides=[*overrides, *extra])
+
+
+@pytest.fixture()
+def make_sim():
+    """Factory: ``make_sim(scene_path, size=64, ...) -> EmbeddedSimulator``; closes them after the test."""
+    import habitat_extensions.simulator as simmod
+
+    sims = []
+
+    def _make(scene: Path | str, size: int = 64, semantic: bool = True, extra: tuple[str, ...] = ()):
+        cfg = make_habitat_config(str(scene), size=size, semantic=semantic, extra=extra)
+        sim = simmod.EmbeddedSimulator(config=cfg.habitat.simulator)
+        sims.append(sim)
+        return sim
+
+    yield _make
+    for sim in sims:
+        sim.close()

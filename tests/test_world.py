@@ -1,0 +1,172 @@
+"""Procedural houses, scene files and the navigation grid of the embedded world."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import deque
+
+import numpy as np
+import pytest
+from conftest import CORRIDOR_HALF_LENGTH, corridor_house
+
+from habitat_extensions.semantics import MPCAT40_ID
+from habitat_extensions.worlds.house import (
+    MIN_DOOR_WIDTH,
+    WALL_THICKNESS,
+    House,
+    generate_house,
+    house_mesh,
+    load_house,
+    write_scene,
+)
+from habitat_extensions.worlds.navigation import GridPathfinder, NavGrid, semantic_topdown
+
+
+def test_house_is_deterministic_per_seed() -> None:
+    a, b, c = generate_house(7), generate_house(7), generate_house(8)
+    assert json.dumps(a.to_json()) == json.dumps(b.to_json())
+    assert json.dumps(a.to_json()) != json.dumps(c.to_json())
+    assert House.from_json(a.to_json()).to_json() == a.to_json()
+
+
+@pytest.mark.parametrize("seed", [0, 3, 11])
+def test_room_graph_and_navigable_grid_are_connected(seed: int) -> None:
+    house = generate_house(seed)
+    assert 4 <= len(house.rooms) <= 10
+    names = [r.name for r in house.rooms]
+    adj: dict[str, set[str]] = {n: set() for n in names}
+    for d in house.doorways:
+        assert d.width >= MIN_DOOR_WIDTH - 1e-9
+        adj[d.rooms[0]].add(d.rooms[1])
+        adj[d.rooms[1]].add(d.rooms[0])
+    seen, todo = {names[0]}, deque([names[0]])
+    while todo:
+        for m in adj[todo.popleft()] - seen:
+            seen.add(m)
+            todo.append(m)
+    assert seen == set(names)
+    grid = NavGrid.from_house(house)
+    for d in house.doorways:
+        assert grid.is_navigable_xz(*d.center_xz), f"doorway {d} not in the main navigable component"
+    for room in house.rooms:
+        free, main = grid.room_coverage(*room.min_xz, *room.max_xz)
+        assert main >= 0.5 * free > 0, room
+
+
+def test_objects_follow_room_types_and_mpcat40() -> None:
+    rooms_of: dict[str, set[str]] = {}
+    for seed in range(6):
+        house = generate_house(seed)
+        types = {r.name: r.room_type for r in house.rooms}
+        ids = [o.object_id for o in house.objects]
+        assert ids == list(range(1, len(ids) + 1))
+        for o in house.objects:
+            assert o.mpcat40_id == MPCAT40_ID[o.category]
+            rooms_of.setdefault(o.category, set()).add(types[o.room])
+            assert all(lo <= hi for lo, hi in zip(o.bbox_min, o.bbox_max))
+    assert rooms_of["toilet"] == {"bathroom"}
+    assert rooms_of["bed"] == {"bedroom"}
+    assert {"wall", "floor", "ceiling", "door", "window", "chair", "table", "sink"} <= set(rooms_of)
+
+
+def test_glb_round_trip(tmp_path) -> None:
+    import trimesh
+
+    house = generate_house(5, min_rooms=4, max_rooms=5)
+    glb = write_scene(house, tmp_path)
+    assert glb == tmp_path / house.scene_id / f"{house.scene_id}.glb"
+    assert not list(tmp_path.glob("**/*.tmp"))
+    mesh = next(iter(trimesh.load(glb).geometry.values()))
+    n_tris = len(house_mesh(house)["positions"]) // 3
+    assert len(mesh.faces) == n_tris < 20000
+    inst = np.asarray(mesh.vertex_attributes["_INSTANCE_ID"]).reshape(-1)[mesh.faces[:, 0]].astype(int)
+    assert set(np.unique(inst)) == {o.object_id for o in house.objects}
+    cats = np.asarray(mesh.vertex_attributes["_MPCAT40_ID"]).reshape(-1)[mesh.faces[:, 0]].astype(int)
+    by_id = {o.object_id: o.mpcat40_id for o in house.objects}
+    assert all(by_id[i] == c for i, c in zip(inst[:200], cats[:200]))
+    assert load_house(glb).to_json() == house.to_json()
+    assert load_house(glb.with_suffix(".json")).to_json() == house.to_json()
+
+
+def test_load_house_errors_name_the_file(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError, match=r"nowhere\.json"):
+        load_house(tmp_path / "nowhere.glb")
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"scene_id": "x"')
+    with pytest.raises(ValueError, match=r"bad\.json"):
+        load_house(bad)
+    bad.write_text('{"scene_id": "x"}')
+    with pytest.raises(ValueError, match=r"bad\.json"):
+        load_house(bad)
+
+
+def test_geodesic_is_euclidean_in_a_straight_corridor() -> None:
+    pf = GridPathfinder.from_house(corridor_house(False))
+    a, b = np.array([0.0, 0.0, -4.0]), np.array([0.0, 0.0, 4.0])
+    assert pf.geodesic_distance(a, b) == pytest.approx(8.0, rel=1e-6)  # line of sight: exact
+    # The fast-marching field itself (used around corners) is within 2% too.
+    field = pf._field(np.array([[0.0, 4.0]]))
+    assert pf._field_value(field, 0.0, -4.0) == pytest.approx(8.0, rel=0.02)
+    assert pf._field_value(field, 0.3, -2.0) == pytest.approx(math.hypot(0.3, 6.0), rel=0.02)
+    path = pf.find_path(a, b)
+    assert len(path) == 2 and np.allclose(path[0], a) and np.allclose(path[-1], b)
+
+
+def test_geodesic_goes_around_an_obstacle() -> None:
+    pf = GridPathfinder.from_house(corridor_house(True))
+    a, b = np.array([-0.5, 0.0, -3.0]), np.array([-0.5, 0.0, 3.0])
+    d = pf.geodesic_distance(a, b)
+    path = pf.find_path(a, b)
+    length = sum(float(np.linalg.norm(p - q)) for p, q in zip(path[1:], path[:-1]))
+    # Around the box through the gap at x in [0.54, 0.84] (grown by the 0.1 m radius).
+    corner = (0.44 + 0.1, 0.3 + 0.1)
+    expected = 2 * math.hypot(corner[0] + 0.5, 3.0 - corner[1]) + 2 * corner[1]
+    assert d > 6.3  # Euclidean: 6.0
+    assert length == pytest.approx(expected, rel=0.01)
+    assert d == pytest.approx(expected, rel=0.03)
+    assert np.allclose(path[0], a) and np.allclose(path[-1], b) and len(path) >= 3
+    assert pf.geodesic_distance(a, [b, a + np.array([0.0, 0.0, 1.0])]) == pytest.approx(1.0, rel=1e-6)
+    # Unreachable (outside the house, snapped to the nearest navigable cell) is still finite; a goal cell
+    # that exists but the query point snaps: geodesic from a point inside the obstacle snaps out of it.
+    assert math.isfinite(pf.geodesic_distance(np.array([0.0, 0.0, 0.0]), b))
+
+
+def test_pathfinder_api_shapes() -> None:
+    pf = GridPathfinder.from_house(generate_house(2, max_rooms=6))
+    pf.seed(3)
+    p1 = pf.get_random_navigable_point()
+    pf.seed(3)
+    assert np.array_equal(p1, pf.get_random_navigable_point())
+    assert pf.is_navigable(p1) and not pf.is_navigable(p1 + np.array([0, 2.0, 0]))
+    lo, hi = pf.get_bounds()
+    assert lo.shape == hi.shape == (3,) and np.all(hi[[0, 2]] > lo[[0, 2]])
+    view = pf.get_topdown_view(0.1, float(p1[1]))
+    assert view.dtype == bool
+    assert view.shape == (math.ceil((hi[2] - lo[2]) / 0.1), math.ceil((hi[0] - lo[0]) / 0.1))
+    r, c = int((p1[2] - lo[2]) / 0.1), int((p1[0] - lo[0]) / 0.1)
+    assert view[r, c]
+    far = pf.snap_point([100.0, 0.0, 100.0])
+    assert pf.is_navigable(far)
+
+
+def test_semantic_topdown_is_exact() -> None:
+    house = corridor_house(True)
+    st = semantic_topdown(house, cell_size=0.05)
+
+    def at(x: float, z: float) -> int:
+        return int(st.ids[int((z - st.origin_xz[1]) / 0.05), int((x - st.origin_xz[0]) / 0.05)])
+
+    assert at(0.0, 0.0) == MPCAT40_ID["cabinet"]
+    assert at(0.7, 0.0) == MPCAT40_ID["floor"]
+    assert at(0.0, -CORRIDOR_HALF_LENGTH) == MPCAT40_ID["wall"]
+    assert at(0.0, 3.0) == MPCAT40_ID["floor"]
+    assert st.ids.dtype == np.int16
+    assert st.origin_xz[0] == pytest.approx(-1.0 - WALL_THICKNESS / 2)
+    # Doorways stay open in generated houses (lintels are ignored).
+    g = generate_house(4)
+    gt = g.semantic_topdown()
+    for d in g.doorways:
+        r = int((d.center_xz[1] - gt.origin_xz[1]) / 0.05)
+        c = int((d.center_xz[0] - gt.origin_xz[0]) / 0.05)
+        assert gt.ids[r, c] == MPCAT40_ID["floor"]
