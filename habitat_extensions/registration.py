@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 
 # Every module whose import registers something with habitat's registry or hydra's ConfigStore.
-REGISTERING_MODULES: tuple[str, ...] = ("habitat_extensions.simulator",)
+REGISTERING_MODULES: tuple[str, ...] = ("habitat_extensions.simulator", "habitat_extensions.datasets.r2r")
 
 
 def register_all() -> None:

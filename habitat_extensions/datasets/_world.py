@@ -1,0 +1,102 @@
+"""The one place where the dataset generator touches the embedded world (house, pathfinder, simulator)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+
+def house_seed(seed: int, index: int) -> int:
+    """The House seed of scene ``index``: independent of worker order, so parallel == serial output."""
+    return int(np.random.SeedSequence([seed, index, 0]).generate_state(1)[0])
+
+
+def make_house(params: Any, index: int, scene: str) -> Any:
+    from habitat_extensions.worlds.house import generate_house
+
+    return generate_house(
+        house_seed(params.seed, index), scene_id=scene, min_rooms=params.min_rooms, max_rooms=params.max_rooms
+    )
+
+
+def write_scene_files(house: Any, scenes_dir: Path) -> Path:
+    from habitat_extensions.worlds.house import write_scene
+
+    return write_scene(house, scenes_dir)
+
+
+def load_house_file(path: Path) -> Any:
+    from habitat_extensions.worlds.house import load_house
+
+    return load_house(path)
+
+
+def make_pathfinder(house: Any) -> Any:
+    from habitat_extensions.worlds.navigation import GridPathfinder
+
+    return GridPathfinder.from_house(house)
+
+
+_SIM_CONFIG: Optional[Any] = None  # the composed habitat.simulator config, once per process
+_SIM: Optional[Any] = None  # one simulator per process, reconfigured from scene to scene
+
+
+def simulator_config(scene: str) -> Any:
+    """habitat.simulator of ``config/vln_r2r_embedded.yaml`` (the config habitat.Env replays the gt with),
+    with no sensors (the follower needs none, and nothing gets rendered) and ``scene`` set."""
+    global _SIM_CONFIG
+    from habitat.config import read_write
+
+    if _SIM_CONFIG is None:
+        from habitat.config.default import get_config
+
+        yaml = Path(__file__).resolve().parents[2] / "config" / "vln_r2r_embedded.yaml"
+        _SIM_CONFIG = get_config(str(yaml)).habitat.simulator
+    cfg = _SIM_CONFIG.copy()
+    with read_write(cfg):
+        for agent in cfg.agents.values():
+            agent.sim_sensors = {}
+        cfg.scene = str(scene)
+    return cfg
+
+
+class FollowerAgent:
+    """GreedyFollower in the embedded simulator: the dynamics habitat.Env uses when it replays the gt actions."""
+
+    def __init__(self, scene_path: Path) -> None:
+        global _SIM
+        import habitat_extensions.simulator as embedded  # registers CM2Embedded-v0
+
+        cfg = simulator_config(str(scene_path))
+        if _SIM is None:
+            _SIM = embedded.EmbeddedSimulator(cfg)
+        else:
+            _SIM.reconfigure(cfg)
+        self.sim = _SIM
+        self._followers: dict[float, Any] = {}
+
+    @property
+    def pathfinder(self) -> Any:
+        return self.sim.pathfinder
+
+    def reset(self, position: np.ndarray, rotation_xyzw: np.ndarray) -> list[float]:
+        self.sim.set_agent_state([float(v) for v in position], [float(v) for v in rotation_xyzw])
+        return [float(v) for v in self.sim.get_agent_state().position]
+
+    def next_action(self, goal: np.ndarray, radius: float) -> Optional[int]:
+        from habitat_extensions.worlds.follower import GreedyFollower
+
+        follower = self._followers.get(radius)
+        if follower is None:
+            follower = self._followers[radius] = GreedyFollower(self.sim, goal_radius=radius)
+        return int(follower.get_next_action(goal))
+
+    def step(self, action: int) -> list[float]:
+        self.sim.step(action)
+        return [float(v) for v in self.sim.get_agent_state().position]
+
+
+def make_agent(scene_path: Path) -> FollowerAgent:
+    return FollowerAgent(scene_path)
