@@ -9,7 +9,13 @@ from __future__ import annotations
 import importlib
 
 # Every module whose import registers something with habitat's registry or hydra's ConfigStore.
-REGISTERING_MODULES: tuple[str, ...] = ("habitat_extensions.simulator", "habitat_extensions.datasets.r2r")
+REGISTERING_MODULES: tuple[str, ...] = (
+    "habitat_extensions.simulator",
+    "habitat_extensions.datasets.r2r",
+    "habitat_extensions.sensors",
+    "habitat_extensions.measures",
+    "habitat_extensions.configs",
+)
 
 
 def register_all() -> None:

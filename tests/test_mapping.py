@@ -1,0 +1,293 @@
+"""Ground projection, semantic projection and the global map against hand-computed geometry (no simulator)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from habitat_extensions.conventions import DEFAULT_MAP, LARGE_MAP, Occupancy, local_to_world, world_to_local
+from habitat_extensions.mapping import (
+    CameraIntrinsics,
+    GlobalMap,
+    GroundProjector,
+    compose_pose,
+    pose_from_position_rotation,
+    relative_pose,
+)
+from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES
+
+CAMERA_HEIGHT = 1.25
+CELL = DEFAULT_MAP.cell_size
+C = DEFAULT_MAP.center
+
+
+def synthetic_depth(width, height, hfov_deg, wall_distance=None, floor=True, ceiling=None, pitch=0.0):
+    """z-depth (H, W) of a pinhole camera at 1.25 m seeing a floor (y=0), a wall (z=-D), a ceiling.
+
+    Written independently of mapping.CameraIntrinsics: rays per unit z-depth in the camera frame, rotated by
+    the pitch about x; the hit parameter along the camera's optical axis is the z-depth.
+    """
+    f = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
+    u = (np.arange(width) + 0.5 - width / 2) / f
+    v = -(np.arange(height) + 0.5 - height / 2) / f
+    uu, vv = np.meshgrid(u, v)
+    cam = np.stack([uu, vv, -np.ones_like(uu)], -1)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    rot = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
+    ray = cam @ rot.T  # agent-frame direction per unit z-depth
+    t = np.full(uu.shape, np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if floor:
+            tf = np.where(ray[..., 1] < 0, -CAMERA_HEIGHT / ray[..., 1], np.inf)
+            t = np.minimum(t, tf)
+        if wall_distance is not None:
+            tw = np.where(ray[..., 2] < 0, wall_distance / -ray[..., 2], np.inf)
+            t = np.minimum(t, tw)
+        if ceiling is not None:
+            tc = np.where(ray[..., 1] > 0, (ceiling - CAMERA_HEIGHT) / ray[..., 1], np.inf)
+            t = np.minimum(t, tc)
+    return np.where(np.isfinite(t), t, 0.0).astype(np.float32)  # 0 = no hit, as habitat-sim
+
+
+def projector(width, height, hfov, pitch=0.0, **kw):
+    cam = CameraIntrinsics(
+        width, height, hfov, orientation=(pitch, 0.0, 0.0), normalize_depth=False, max_depth=10.0
+    )
+    return GroundProjector(cam, **kw)
+
+
+def as_batch(depth):
+    return torch.from_numpy(depth)[None, None]
+
+
+@pytest.mark.parametrize("hfov", [60, 90, 120])
+@pytest.mark.parametrize("size", [(64, 64), (128, 96), (256, 256)])
+def test_wall_lands_in_the_right_cells(hfov, size):
+    width, height = size
+    distance = 2.0
+    ids = projector(width, height, hfov).project_occupancy(
+        as_batch(synthetic_depth(width, height, hfov, distance))
+    )
+    ids = ids.ids[0].numpy()
+    occupied = np.argwhere(ids == Occupancy.OCCUPIED)
+    expected_row = C - distance / CELL  # z = -2 -> row 56
+    assert len(occupied) > 0
+    assert np.all(np.abs(occupied[:, 0] + 0.5 - expected_row) <= 1.0), np.unique(occupied[:, 0])
+    half_width = distance * math.tan(math.radians(hfov) / 2) / CELL
+    cols = occupied[:, 1] + 0.5 - C
+    assert cols.min() <= -half_width + 2 and cols.max() >= half_width - 2  # spans the field of view
+    assert np.all(np.abs(cols) <= half_width + 1)
+    # The floor between the wall and the camera is free where the camera sees it, nothing lies behind the
+    # wall or behind the agent.
+    free = np.argwhere(ids == Occupancy.FREE)
+    half_vfov = math.atan(height / 2 / (width / 2 / math.tan(math.radians(hfov) / 2)))
+    if CAMERA_HEIGHT / math.tan(half_vfov) < distance - 0.1:
+        assert len(free) > 0 and free[:, 0].min() >= expected_row - 1 and free[:, 0].max() < C
+    else:
+        assert len(free) == 0
+    assert np.all(ids[C:] == Occupancy.VOID) and np.all(ids[: int(expected_row) - 1] == Occupancy.VOID)
+
+
+def test_floor_projects_to_free_cells_from_the_visible_distance():
+    width = height = 128
+    hfov = 90
+    ids = (
+        projector(width, height, hfov)
+        .project_occupancy(as_batch(synthetic_depth(width, height, hfov)))
+        .ids[0]
+    )
+    ids = ids.numpy()
+    assert not np.any(ids == Occupancy.OCCUPIED)
+    free_rows = np.argwhere(ids == Occupancy.FREE)[:, 0]
+    # Lowest ray at 45 deg down (vfov 90): the floor is seen from 1.25 m ahead (row 96 - 25 = 71) outwards.
+    nearest = C - CAMERA_HEIGHT / math.tan(math.radians(45 * (1 - 1 / height))) / CELL
+    assert abs(free_rows.max() + 1 - nearest) <= 1.0
+    # The floor reaches the top of the map (4.8 m ahead) up to the gaps between far pixel rows (no ray filling).
+    assert free_rows.min() <= 8
+    assert np.all(ids[C:] == Occupancy.VOID)
+
+
+def test_ceiling_and_invalid_depth_are_ignored():
+    depth = synthetic_depth(64, 64, 90, floor=False, ceiling=2.6)
+    proj = projector(64, 64, 90)
+    assert np.all(proj.project_occupancy(as_batch(depth)).ids.numpy() == Occupancy.VOID)
+    bad = synthetic_depth(64, 64, 90, wall_distance=2.0)
+    bad[:5] = np.nan
+    bad[5:10] = np.inf
+    bad[10:12] = 10.0  # clipped at max_depth: no reading
+    ids = proj.project_occupancy(as_batch(bad)).ids[0].numpy()
+    clean = proj.project_occupancy(as_batch(synthetic_depth(64, 64, 90, wall_distance=2.0))).ids[0].numpy()
+    assert np.array_equal(ids == Occupancy.FREE, clean == Occupancy.FREE)
+    assert (ids == Occupancy.OCCUPIED).sum() > 0.7 * (clean == Occupancy.OCCUPIED).sum()
+
+
+def test_normalised_depth_and_pitch_from_the_sensor_config():
+    pitch = -math.radians(30)  # looking down
+    depth = synthetic_depth(96, 96, 90, wall_distance=3.0, pitch=pitch)
+    config = {
+        "width": 96, "height": 96, "hfov": 90, "position": [0.0, CAMERA_HEIGHT, 0.0],
+        "orientation": [pitch, 0.0, 0.0], "min_depth": 0.5, "max_depth": 5.0, "normalize_depth": True,
+    }  # fmt: skip
+    cam = CameraIntrinsics.from_sensor_config(config)
+    normalised = np.clip((depth - 0.5) / 4.5, 0.0, 1.0)
+    normalised[depth == 0] = 0.0
+    ids = GroundProjector(cam).project_occupancy(as_batch(normalised)).ids[0].numpy()
+    occupied = np.argwhere(ids == Occupancy.OCCUPIED)
+    assert len(occupied) > 0 and np.all(np.abs(occupied[:, 0] + 0.5 - (C - 3.0 / CELL)) <= 1.0)
+    assert (ids == Occupancy.FREE).sum() > 500
+
+
+def test_min_points_counts_per_cell():
+    depth = as_batch(synthetic_depth(64, 64, 90, wall_distance=4.0))
+    loose = projector(64, 64, 90).project_occupancy(depth).ids
+    strict = projector(64, 64, 90, min_floor_points=3, min_obstacle_points=3).project_occupancy(depth).ids
+    # Far away a 64-px camera puts fewer than 3 points in a 5 cm cell: the strict map keeps fewer cells.
+    assert (strict != Occupancy.VOID).sum() < (loose != Occupancy.VOID).sum()
+    assert torch.all((strict == Occupancy.VOID) | (strict == loose) | (loose == Occupancy.OCCUPIED))
+
+
+def test_one_hot_probs_match_ids():
+    proj = projector(64, 64, 90).project_occupancy(as_batch(synthetic_depth(64, 64, 90, wall_distance=2.0)))
+    assert proj.probs.shape == (1, 3, 192, 192) and proj.probs.dtype == torch.float32
+    assert torch.equal(proj.probs.argmax(1).to(torch.uint8), proj.ids)
+    assert torch.all(proj.probs.sum(1) == 1)
+
+
+def test_labels_follow_the_depth_projection():
+    width = height = 64
+    depth = synthetic_depth(width, height, 90, wall_distance=2.0)
+    f = width / 2
+    v = -(np.arange(height) + 0.5 - height / 2) / f
+    # Wall pixels (above the floor hit) are "structure", floor pixels "free-space".
+    floor_t = np.where(v[:, None] < 0, -CAMERA_HEIGHT / np.minimum(v[:, None], -1e-9), np.inf) * np.ones(
+        (1, width)
+    )
+    labels = np.where(floor_t < 2.0, CM2_CLASS_ID["free-space"], CM2_CLASS_ID["structure"])
+    proj = projector(width, height, 90)
+    points = proj.points(as_batch(depth))
+    sem = proj.project_labels(
+        torch.from_numpy(labels)[None], NUM_CM2_CLASSES, points, free_class=CM2_CLASS_ID["free-space"]
+    )
+    occ = proj.occupancy_from_points(points).ids[0].numpy()
+    ids = sem.ids[0].numpy()
+    assert np.all((ids == 0) == (occ == Occupancy.VOID))
+    assert np.all(ids[occ == Occupancy.OCCUPIED] == CM2_CLASS_ID["structure"])
+    assert np.all(ids[occ == Occupancy.FREE] == CM2_CLASS_ID["free-space"])
+    # The same labels as one-hot probabilities give the same histogram.
+    one_hot = (
+        torch.nn.functional.one_hot(torch.from_numpy(labels), NUM_CM2_CLASSES).permute(2, 0, 1)[None].float()
+    )
+    sem_p = proj.project_labels(one_hot, NUM_CM2_CLASSES, points, free_class=CM2_CLASS_ID["free-space"])
+    assert torch.equal(sem_p.ids, sem.ids)
+    assert torch.allclose(sem_p.probs, sem.probs, atol=1e-6)
+    assert torch.allclose(sem.probs.sum(1), torch.ones(1, 192, 192))
+
+
+# ---------------------------------------------------------------------------------------------- poses
+def test_relative_pose_matches_conventions_local_to_world():
+    start = np.array([2.0, -1.0, 0.3])
+    # Turn 90 degrees left, then walk 1 m forward (along the new heading, i.e. -z local).
+    yaw = start[2] + math.pi / 2
+    forward = local_to_world(np.array([0.0, -1.0]), start[:2], yaw)
+    rel = relative_pose(np.array([forward[0], forward[1], yaw]), start)
+    # In the start frame the agent turned left and walked 1 m to the left (x = -1).
+    np.testing.assert_allclose(rel, [-1.0, 0.0, math.pi / 2], atol=1e-9)
+    np.testing.assert_allclose(compose_pose(start, rel), [forward[0], forward[1], yaw], atol=1e-9)
+    # Quaternion [x, y, z, w] of a left turn by 0.3 rad -> yaw 0.3.
+    pose = pose_from_position_rotation([1, 0, 2], [0, math.sin(0.15), 0, math.cos(0.15)])
+    np.testing.assert_allclose(pose, [1, 2, 0.3], atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------------ global map
+def landmark_ids(local_xz, geometry=DEFAULT_MAP):
+    """An egocentric o_t with one occupied cell at agent-local (x, z) and free cells elsewhere nowhere."""
+    ids = torch.zeros(1, geometry.size, geometry.size, dtype=torch.uint8)
+    row, col = geometry.local_to_cell(local_xz[0], local_xz[1])
+    ids[0, math.floor(row), math.floor(col)] = Occupancy.OCCUPIED
+    return ids
+
+
+@pytest.mark.parametrize("yaw0", [0.0, 0.7])
+def test_crop_after_pose_change_puts_the_landmark_in_the_expected_cell(yaw0):
+    gmap = GlobalMap(1, size=512)
+    start = torch.tensor([[0.0, 0.0, yaw0]])
+    landmark_local = np.array([0.525, -2.025])  # a cell centre ahead-right of the agent
+    gmap.update(landmark_ids(landmark_local), start)
+    landmark_episode = local_to_world(landmark_local, [0.0, 0.0], yaw0)
+    # Turn 90 degrees left, then move 1 m forward: the landmark must move accordingly in the crop.
+    yaw = yaw0 + math.pi / 2
+    position = local_to_world(np.array([0.0, -1.0]), [0.0, 0.0], yaw)
+    for size in (DEFAULT_MAP.size, LARGE_MAP.size):
+        crop = gmap.egocentric_crop(torch.tensor([[position[0], position[1], yaw]]), size=size).ids[0].numpy()
+        expected = world_to_local(landmark_episode, position, yaw)
+        geometry = DEFAULT_MAP if size == 192 else LARGE_MAP
+        row, col = geometry.local_to_cell(expected[0], expected[1])
+        hits = np.argwhere(crop == Occupancy.OCCUPIED)
+        assert len(hits) >= 1, size
+        assert np.all(np.abs(hits + 0.5 - [row, col]) <= 1.0 + 1e-6), (hits, row, col)
+        assert (crop == Occupancy.VOID).sum() >= crop.size - 2
+
+
+def test_pure_rotation_of_the_crop():
+    gmap = GlobalMap(1, size=400)
+    gmap.update(landmark_ids(np.array([0.025, -2.025])), torch.zeros(1, 3))  # 2 m ahead
+    crop = gmap.egocentric_crop(torch.tensor([[0.0, 0.0, -math.pi / 2]])).ids[0]  # turned right 90 degrees
+    hits = torch.nonzero(crop == Occupancy.OCCUPIED)
+    # After turning right, what was ahead is on the left: local (x, z) = (-2.025, -0.025) -> (95, 55).
+    assert hits.tolist() == [[C - 1, C - 41]]
+
+
+def test_bayesian_updates_converge_and_keep_unseen_void():
+    gmap = GlobalMap(2, size=300, p_hit=0.7, p_miss=0.4, clamp=5.0)
+    ids = torch.zeros(2, 192, 192, dtype=torch.uint8)
+    ids[:, 50, 60] = Occupancy.OCCUPIED
+    ids[:, 70, 80] = Occupancy.FREE
+    pose = torch.zeros(2, 3)
+    log_hit = math.log(0.7 / 0.3)
+    for n in range(1, 12):
+        gmap.update(ids, pose)
+        crop = gmap.egocentric_crop(pose)
+        expected = min(n * log_hit, 5.0)
+        p = crop.probs[0, 1, 50, 60].item()
+        assert p == pytest.approx(1 / (1 + math.exp(-expected)), rel=1e-5)
+    free_logodds = max(11 * math.log(0.4 / 0.6), -5.0)
+    assert crop.probs[0, 2, 70, 80].item() == pytest.approx(1 / (1 + math.exp(free_logodds)), rel=1e-5)
+    for _ in range(10):
+        gmap.update(ids, pose)
+    assert gmap.egocentric_crop(pose).probs[0, 2, 70, 80].item() == pytest.approx(1 / (1 + math.exp(-5.0)))
+    unseen = torch.ones(192, 192, dtype=torch.bool)
+    unseen[50, 60] = unseen[70, 80] = False
+    assert torch.all(crop.ids[0][unseen] == Occupancy.VOID)
+    assert torch.all(crop.probs[0, 0][unseen] == 1) and crop.probs[0, 0, 50, 60] == 0
+    # Contradicting evidence: the occupied cell seen free many times turns free.
+    flipped = ids.clone()
+    flipped[:, 50, 60] = Occupancy.FREE
+    for _ in range(40):
+        gmap.update(flipped, pose)
+    assert gmap.egocentric_crop(pose).ids[0, 50, 60] == Occupancy.FREE
+    # Reset one environment only.
+    gmap.reset([0])
+    crop = gmap.egocentric_crop(pose)
+    assert torch.all(crop.ids[0] == Occupancy.VOID) and crop.ids[1, 50, 60] == Occupancy.FREE
+
+
+def test_projection_then_global_map_end_to_end_batched():
+    proj = projector(64, 64, 90)
+    depth = torch.stack([as_batch(synthetic_depth(64, 64, 90, wall_distance=d))[0] for d in (1.5, 3.0)])
+    o_t = proj.project_occupancy(depth)
+    gmap = GlobalMap(2, size=400)
+    gmap.update(o_t.ids, torch.zeros(2, 3))
+    crop = gmap.egocentric_crop(torch.zeros(2, 3))
+    # At the start pose the crop is o_t itself (same frame, nearest-neighbour warps).
+    assert torch.equal(crop.ids, o_t.ids)
+    # Semantic accumulation through the same registration.
+    gsem = GlobalMap(1, size=400, num_classes=NUM_CM2_CLASSES)
+    probs = torch.zeros(1, NUM_CM2_CLASSES, 192, 192)
+    probs[:, 0] = 1.0
+    probs[0, 0, 10, 20], probs[0, CM2_CLASS_ID["chair"], 10, 20] = 0.0, 1.0
+    gsem.update(o_t.ids[:1], torch.zeros(1, 3), semantic_probs=probs)
+    sem = gsem.egocentric_semantic_crop(torch.zeros(1, 3))
+    assert sem.ids[0, 10, 20] == CM2_CLASS_ID["chair"] and int((sem.ids != 0).sum()) == 1
