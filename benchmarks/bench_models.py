@@ -10,6 +10,7 @@ GPU peak memory is ``torch.cuda.max_memory_allocated``.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import resource
@@ -23,6 +24,7 @@ from typing import Callable
 import torch
 
 from cm2_habitat.models import CM2, CM2Loss, CM2ModelConfig, RGBSegmentationUNet
+from cm2_habitat.models.inference import prepare_for_inference
 from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES
 from habitat_extensions.semantics import NUM_CM2_CLASSES
 from habitat_extensions.text import EMBEDDED_TEXT_MODEL
@@ -106,6 +108,14 @@ def parameter_counts(model: CM2) -> dict[str, dict[str, int]]:
     return {name: count(module) for name, module in modules.items()}
 
 
+def inference_runner(net: torch.nn.Module, inputs: dict[str, torch.Tensor]) -> Callable[[], object]:
+    def run() -> object:
+        with torch.inference_mode():
+            return net(inputs)
+
+    return run
+
+
 def bench_device(
     model: CM2, device: torch.device, batch_sizes: list[int], repeats: int
 ) -> list[dict[str, object]]:
@@ -139,7 +149,7 @@ def bench_device(
 
         model.eval()
         cases = [
-            ("forward, instruction encoded once (policy)", forward(reused)),
+            ("forward, instruction encoded once", forward(reused)),
             ("forward, with text encoder", forward(batch)),
         ]
         if device.type == "cpu":
@@ -149,6 +159,14 @@ def bench_device(
                 model.to(memory_format=torch.channels_last)
             rows.append({"device": device.type, "batch": batch_size, "case": name, **measure(fn, device, n)})
             model.to(memory_format=torch.contiguous_format)
+        # What the policy runs: BatchNorm folded into the convolutions + channels_last, on a copy.
+        prepared = prepare_for_inference(copy.deepcopy(model))
+        case = "forward, encoded once, prepare_for_inference (policy)"
+        run_prepared = inference_runner(prepared, reused)
+        rows.append(
+            {"device": device.type, "batch": batch_size, "case": case, **measure(run_prepared, device, n)}
+        )
+        del prepared, run_prepared
         model.train()
         result = measure(train_step(batch, targets), device, max(1, n // 2), warmup=1)
         rows.append(
