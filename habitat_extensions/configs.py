@@ -18,7 +18,7 @@ from hydra.core.config_store import ConfigStore
 
 import habitat_extensions.measures
 import habitat_extensions.sensors  # noqa: F401  (registers the sensors)
-from habitat_extensions.conventions import DEFAULT_MAP, NUM_WAYPOINTS, PCW_THRESHOLD_M, SUCCESS_DISTANCE_M
+from habitat_extensions.conventions import DEFAULT_MAP, NUM_WAYPOINTS, PCW_THRESHOLD_M
 from habitat_extensions.mapping import HeightBands
 from habitat_extensions.text import EMBEDDED_TEXT_MODEL
 
@@ -114,14 +114,28 @@ class NavigationErrorMeasurementConfig(MeasurementConfig):
 
 
 @dataclass
+class NavigationErrorFallbackMeasurementConfig(MeasurementConfig):
+    """1 where navigation_error is the straight-line fallback (unreachable goal); needs navigation_error."""
+
+    type: str = "NavigationErrorFallback"
+
+
+@dataclass
 class OracleNavigationErrorMeasurementConfig(MeasurementConfig):
     type: str = "OracleNavigationError"
 
 
+# The success distance of the measures that need one follows habitat's success measure (one value to set);
+# a task without a success measure gets conventions.SUCCESS_DISTANCE_M (measures._measure_setting).
+_SUCCESS_DISTANCE = "${habitat.task.measurements.success.success_distance}"
+
+
 @dataclass
 class OracleSuccessMeasurementConfig(MeasurementConfig):
+    """Geodesic, like habitat's success (needs distance_to_goal)."""
+
     type: str = "OracleSuccess"
-    success_distance: float = SUCCESS_DISTANCE_M
+    success_distance: float = _SUCCESS_DISTANCE  # type: ignore[assignment]
 
 
 @dataclass
@@ -136,7 +150,7 @@ class NDTWMeasurementConfig(MeasurementConfig):
     """``gt_path`` ("{split}" is formatted with ``split``, by default the dataset's split)."""
 
     type: str = "NDTW"
-    success_distance: float = SUCCESS_DISTANCE_M
+    success_distance: float = _SUCCESS_DISTANCE  # type: ignore[assignment]
     gt_path: str = "data/datasets/R2R_VLNCE_v1-3_preprocessed/{split}/{split}_gt.json.gz"
     split: str = "${habitat.dataset.split}"
     fallback_to_reference_path: bool = True
@@ -173,6 +187,7 @@ MEASUREMENT_CONFIGS: dict = {
     "path_length": PathLengthMeasurementConfig,
     "steps_taken": StepsTakenMeasurementConfig,
     "navigation_error": NavigationErrorMeasurementConfig,
+    "navigation_error_fallback": NavigationErrorFallbackMeasurementConfig,
     "oracle_navigation_error": OracleNavigationErrorMeasurementConfig,
     "oracle_success": OracleSuccessMeasurementConfig,
     "safe_spl": SafeSPLMeasurementConfig,

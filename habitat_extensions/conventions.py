@@ -13,8 +13,10 @@ Tensors are channels first: (B, C, H, W).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 
@@ -32,6 +34,10 @@ FORWARD_STEP_M = 0.25
 TURN_ANGLE_DEG = 15.0
 SUCCESS_DISTANCE_M = 3.0
 MAX_EPISODE_STEPS = 500
+# The highest step the agent climbs: habitat's ``AgentConfig.max_climb`` default (habitat-lab
+# default_structured_configs.py), which is habitat-sim's ``NavMeshSettings.agent_max_climb`` default too.
+# Lower things neither block the embedded navigation grid nor count as obstacles in the projected maps.
+MAX_CLIMB_M = 0.2
 
 
 class Occupancy(IntEnum):
@@ -96,6 +102,54 @@ LARGE_MAP = MapGeometry(size=384)
 NUM_WAYPOINTS = 10
 HEATMAP_SIGMA_CELLS = 1.0
 PCW_THRESHOLD_M = 1.92
+
+
+def yaw_of_direction(dx: float, dz: float) -> float:
+    """Yaw (radians about +y, counter-clockwise seen from above) of an agent whose forward (-z local) points
+    along the world direction (dx, dz): forward(yaw) = (-sin yaw, -cos yaw)."""
+    return math.atan2(-float(dx), -float(dz))
+
+
+def quaternion_to_coeffs(rotation: Any) -> np.ndarray:
+    """A rotation as [x, y, z, w] (float64): a numpy-quaternion (w, x, y, z), a magnum-like quaternion
+    (``vector`` + ``scalar``) or anything array-like of 4 coefficients already in [x, y, z, w] order."""
+    try:
+        import quaternion as npq
+    except ImportError:  # pragma: no cover - numpy-quaternion comes with habitat
+        npq = None
+    if npq is not None and isinstance(rotation, npq.quaternion):
+        return np.array([rotation.x, rotation.y, rotation.z, rotation.w], dtype=np.float64)
+    if not isinstance(rotation, np.ndarray) and hasattr(rotation, "vector") and hasattr(rotation, "scalar"):
+        return np.array([*rotation.vector, rotation.scalar], dtype=np.float64)  # magnum.Quaternion
+    coeffs = np.asarray(rotation, dtype=np.float64).reshape(-1)
+    if coeffs.shape != (4,):
+        raise ValueError(f"expected a quaternion or 4 coefficients [x, y, z, w], got {rotation!r}")
+    return coeffs
+
+
+def quaternion_from_coeffs(rotation: Any) -> Any:
+    """A unit ``quaternion.quaternion`` (numpy-quaternion, habitat's type) from anything
+    :func:`quaternion_to_coeffs` accepts; a zero quaternion is a ValueError."""
+    import quaternion as npq
+
+    x, y, z, w = quaternion_to_coeffs(rotation)
+    q = npq.quaternion(w, x, y, z)
+    n = abs(q)
+    if not n > 1e-9:
+        raise ValueError(f"rotation {rotation!r} is not a valid quaternion")
+    return q / n
+
+
+def sensor_rotation_matrix(orientation: Sequence[float]) -> np.ndarray:
+    """(3, 3) rotation of a sensor ``orientation`` [x, y, z] (Euler radians: pitch, yaw, roll) in the agent
+    frame, as habitat-sim applies it: rotate about x, then y, then z, i.e. ``Rz @ Ry @ Rx``."""
+    pitch, yaw, roll = (float(v) for v in orientation)
+    cx, sx, cy, sy = math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+    cz, sz = math.cos(roll), math.sin(roll)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+    ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+    rz = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
+    return rz @ ry @ rx
 
 
 def yaw_from_quaternion_coeffs(q_xyzw: np.ndarray) -> float:

@@ -7,25 +7,30 @@ outside the house, free where the floor class -- floor / stairs -- is on top, oc
 
 Sources:
 - the embedded simulator: its exact geometry, ``sim.get_topdown_semantics(cell_size, max_height)``;
-- habitat-sim (``Sim-v0``, MP3D): ``pathfinder.get_topdown_view`` at the floor height for the floor, painted
-  over with the axis-aligned footprints of ``semantic_scene.objects`` whose box meets the obstacle height band
-  (largest first, so small objects stay on top; floors and ceilings skipped) and a one-wall-thick ring of
-  ``wall`` around the navigable area where no object is annotated. Built once per (scene, cell size, floor)
-  and cached on disk (``cache_dir``, atomic ``.npz`` writes) and in memory.
+- habitat-sim (``Sim-v0``, MP3D): ``pathfinder.get_topdown_view`` at the floor height for the floor (cell
+  centres = its sample points), a one-wall-thick ring of ``wall`` around the navigable area, and over the
+  non-navigable cells the footprints (OBB where given, else AABB) of ``semantic_scene.objects`` whose box meets
+  the obstacle height band (largest first, so small objects stay on top; floors and ceilings skipped).
+  Built once per (scene, scene-file fingerprint, cell size, floor) and cached on disk (``cache_dir``, atomic
+  ``.npz`` writes; an unreadable cache file is rebuilt with a warning) and in memory.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import itertools
+import json
+import logging
 import math
 import re
+import zipfile
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 
-from habitat_extensions.conventions import MapGeometry, Occupancy, local_to_world
+from habitat_extensions.conventions import MapGeometry, Occupancy, local_to_world, quaternion_from_coeffs
 from habitat_extensions.mapping import HeightBands
 from habitat_extensions.semantics import CM2_CLASS_ID, MPCAT40_ID, mpcat40_to_cm2
 
@@ -34,6 +39,8 @@ _FLOOR_KEY_RESOLUTION_M = 0.1
 # Thickness of the wall ring painted around habitat-sim's navigable area where annotations leave a gap.
 WALL_RING_M = 0.25
 _SKIP_MPCAT40 = {0, MPCAT40_ID["floor"], MPCAT40_ID["ceiling"]}
+
+logger = logging.getLogger(__name__)
 
 
 class SceneMap:
@@ -86,8 +93,15 @@ class SceneMap:
 
     @classmethod
     def from_file(cls, path: Path) -> SceneMap:
+        """Load a :meth:`to_bytes` file; a missing array or a wrong shape is a ValueError naming the file."""
         with np.load(path) as data:
-            return cls(data["mpcat40"], data["origin_xz"], float(data["cell_size"]))
+            mpcat40, origin, cell = data["mpcat40"], data["origin_xz"], data["cell_size"]
+        if mpcat40.ndim != 2 or np.size(origin) != 2 or np.size(cell) != 1:
+            raise ValueError(
+                f"{path}: not a scene map (mpcat40 {mpcat40.shape}, origin_xz {np.shape(origin)}, "
+                f"cell_size {np.shape(cell)})"
+            )
+        return cls(mpcat40, origin, float(cell))
 
 
 def _category_index(obj: Any) -> int:
@@ -111,13 +125,67 @@ def _aabb(obj: Any) -> Optional[tuple[np.ndarray, np.ndarray]]:
     return centre, sizes
 
 
+def _value(v: Any) -> Any:
+    return v() if callable(v) else v
+
+
+def _footprint_corners(obj: Any, centre: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """Ground-plane (x, z) corners of an object: its oriented box (habitat-sim ``obj.obb``: ``center``,
+    ``half_extents``, ``rotation`` as [x, y, z, w]) projected to the floor when it has one, else its AABB."""
+    obb = getattr(obj, "obb", None)
+    half = getattr(obb, "half_extents", None) if obb is not None else None
+    rotation = getattr(obb, "rotation", None) if obb is not None else None
+    if half is not None and rotation is not None:
+        import quaternion as npq
+
+        rot = npq.as_rotation_matrix(quaternion_from_coeffs(_value(rotation)))
+        c = np.asarray(_value(obb.center), dtype=np.float64).reshape(3)
+        h = np.asarray(_value(half), dtype=np.float64).reshape(3)
+        signs = np.array(list(itertools.product((-1.0, 1.0), repeat=3)))
+        return (c + (signs * h) @ rot.T)[:, [0, 2]]
+    lo, hi = centre - sizes / 2, centre + sizes / 2
+    return np.array([[lo[0], lo[2]], [hi[0], lo[2]], [hi[0], hi[2]], [lo[0], hi[2]]])
+
+
+def _rasterise(corners_xz: np.ndarray, origin: np.ndarray, cell: float, shape: tuple[int, int]) -> np.ndarray:
+    """Boolean (rows, cols) mask of the cells whose centres lie in the convex hull of ``corners_xz``."""
+    mask = np.zeros(shape, dtype=bool)
+    lo, hi = corners_xz.min(axis=0), corners_xz.max(axis=0)
+    c0 = max(0, math.ceil((lo[0] - origin[0]) / cell - 0.5))
+    c1 = min(shape[1], math.floor((hi[0] - origin[0]) / cell - 0.5) + 1)
+    r0 = max(0, math.ceil((lo[1] - origin[1]) / cell - 0.5))
+    r1 = min(shape[0], math.floor((hi[1] - origin[1]) / cell - 0.5) + 1)
+    if c1 <= c0 or r1 <= r0:
+        return mask
+    xs = origin[0] + (np.arange(c0, c1) + 0.5) * cell
+    zs = origin[1] + (np.arange(r0, r1) + 0.5) * cell
+    pts = np.stack(np.meshgrid(xs, zs), axis=-1).reshape(-1, 2)
+    try:
+        from scipy.spatial import ConvexHull, QhullError
+
+        equations = ConvexHull(corners_xz).equations  # inside: normal . p + offset <= 0
+    except (ImportError, QhullError, ValueError):
+        inside = np.ones(len(pts), dtype=bool)  # a degenerate (flat) footprint: its bounding rectangle
+    else:
+        inside = np.all(pts @ equations[:, :2].T + equations[:, 2] <= 1e-9, axis=1)
+    mask[r0:r1, c0:c1] = inside.reshape(r1 - r0, c1 - c0)
+    return mask
+
+
 def build_from_habitat_sim(sim: Any, floor_height: float, cell_size: float, bands: HeightBands) -> SceneMap:
-    """A :class:`SceneMap` from habitat-sim's pathfinder and semantic annotations (see the module docstring)."""
-    lower, upper = (np.asarray(v, dtype=np.float64) for v in sim.pathfinder.get_bounds())
+    """A :class:`SceneMap` from habitat-sim's pathfinder and semantic annotations (see the module docstring).
+
+    ``get_topdown_view`` pixel (h, w) is the navigability of the point (min_x + w * mpp, min_z + h * mpp) (its
+    corner rule), so the map's origin is half a cell below the navmesh's lower bound: cell centres are the
+    sample points. Objects are painted only on non-navigable cells (the navmesh is eroded by the agent radius,
+    so a navigable cell holds no obstacle): a rotated object's oversized AABB never covers the floor, and its
+    OBB footprint is used where habitat-sim gives one.
+    """
+    lower, _ = (np.asarray(v, dtype=np.float64) for v in sim.pathfinder.get_bounds())
     navigable = np.asarray(sim.pathfinder.get_topdown_view(cell_size, floor_height), dtype=bool)
     # get_topdown_view: rows follow z, columns x, from the navmesh's lower bound.
     nrows, ncols = navigable.shape
-    origin = np.array([lower[0], lower[2]])
+    origin = np.array([lower[0], lower[2]]) - 0.5 * cell_size
     ids = np.where(navigable, MPCAT40_ID["floor"], 0).astype(np.int16)
     # The ring of walls: non-navigable cells within WALL_RING_M of navigable ones.
     from scipy import ndimage
@@ -126,7 +194,7 @@ def build_from_habitat_sim(sim: Any, floor_height: float, cell_size: float, band
     near = ndimage.binary_dilation(navigable, structure=np.ones((3, 3), bool), iterations=ring) & ~navigable
     ids[near] = MPCAT40_ID["wall"]
     band_lo, band_hi = floor_height + bands.obstacle_min, floor_height + bands.obstacle_max
-    boxes = []
+    footprints = []
     for obj in getattr(sim.semantic_annotations(), "objects", []) or []:
         if obj is None:
             continue
@@ -137,15 +205,12 @@ def build_from_habitat_sim(sim: Any, floor_height: float, cell_size: float, band
         centre, sizes = box
         if centre[1] + sizes[1] / 2 < band_lo or centre[1] - sizes[1] / 2 > band_hi:
             continue  # another storey, or entirely below / above the obstacle band
-        boxes.append((sizes[0] * sizes[2], index, centre, sizes))
-    for _, index, centre, sizes in sorted(boxes, key=lambda b: -b[0]):
-        c0 = max(0, math.floor((centre[0] - sizes[0] / 2 - origin[0]) / cell_size + 0.5))
-        c1 = min(ncols, math.floor((centre[0] + sizes[0] / 2 - origin[0]) / cell_size + 0.5))
-        r0 = max(0, math.floor((centre[2] - sizes[2] / 2 - origin[1]) / cell_size + 0.5))
-        r1 = min(nrows, math.floor((centre[2] + sizes[2] / 2 - origin[1]) / cell_size + 0.5))
-        if c1 > c0 and r1 > r0:
-            ids[r0:r1, c0:c1] = index
-    del upper
+        mask = _rasterise(_footprint_corners(obj, centre, sizes), origin, cell_size, (nrows, ncols))
+        if mask.any():
+            footprints.append((int(mask.sum()), index, mask))
+    # Largest first, so small objects stay on top; never over navigable floor.
+    for _, index, mask in sorted(footprints, key=lambda f: -f[0]):
+        ids[mask & ~navigable] = index
     return SceneMap(ids, origin, cell_size)
 
 
@@ -158,10 +223,43 @@ def build_scene_map(sim: Any, floor_height: float, cell_size: float, bands: Heig
     return build_from_habitat_sim(sim, floor_height, cell_size, bands)
 
 
-def _cache_name(scene_id: str, cell_size: float, floor_key: float, bands: HeightBands) -> str:
+# Files beside a habitat-sim scene whose change changes its map (navmesh, MP3D's semantic .house).
+_SCENE_SIBLING_SUFFIXES = (".navmesh", ".house")
+
+
+def scene_fingerprint(sim: Any, scene_id: str) -> str:
+    """What identifies the scene's *content* for the disk cache (same name, new content -> new key).
+
+    The embedded simulator: a hash of the loaded house (the JSON beside its .glb). Otherwise, when
+    ``scene_id`` is a file: a hash of the JSON beside it if any, and size + mtime of the scene file, its
+    navmesh and its .house annotations. "" when nothing is known (the key is then the scene id alone).
+    """
+    house = getattr(sim, "house", None)
+    if house is not None and hasattr(house, "to_json"):
+        text = json.dumps(house.to_json(), sort_keys=True)
+        return "house:" + hashlib.sha1(text.encode()).hexdigest()
+    path = Path(scene_id)
+    parts = []
+    beside = path.with_suffix(".json")
+    if beside.is_file():
+        parts.append("json:" + hashlib.sha1(beside.read_bytes()).hexdigest())
+    for p in (path, *(path.with_suffix(x) for x in _SCENE_SIBLING_SUFFIXES)):
+        if p.is_file():
+            st = p.stat()
+            parts.append(f"{p.suffix}:{st.st_size}:{st.st_mtime_ns}")
+    return "|".join(parts)
+
+
+def _cache_name(
+    scene_id: str, cell_size: float, floor_key: float, bands: HeightBands, fingerprint: str = ""
+) -> str:
     stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(scene_id).stem or "scene")
-    digest = hashlib.sha1(f"{scene_id}|{bands}".encode()).hexdigest()[:10]
+    digest = hashlib.sha1(f"{scene_id}|{bands}|{fingerprint}".encode()).hexdigest()[:10]
     return f"{stem}_{digest}_{round(cell_size * 1000)}mm_floor{floor_key:+.1f}.npz"
+
+
+# What a damaged, truncated or foreign cache file raises on loading.
+_CACHE_READ_ERRORS = (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile)
 
 
 class SceneMapProvider:
@@ -181,20 +279,47 @@ class SceneMapProvider:
         if key in self._memory:
             return self._memory[key]
         path = None
+        scene_map = None
         if self.cache_dir is not None:
-            path = self.cache_dir / _cache_name(scene_id, self.cell_size, floor_key, self.bands)
+            fingerprint = scene_fingerprint(sim, scene_id)
+            path = self.cache_dir / _cache_name(scene_id, self.cell_size, floor_key, self.bands, fingerprint)
             if path.is_file():
-                self._memory[key] = SceneMap.from_file(path)
-                return self._memory[key]
+                try:
+                    scene_map = SceneMap.from_file(path)
+                except _CACHE_READ_ERRORS as err:
+                    logger.warning(
+                        "gt_maps: ignoring unreadable cache file %s (%s: %s); rebuilding it",
+                        path, type(err).__name__, err,
+                    )  # fmt: skip
+                else:
+                    if not math.isclose(scene_map.cell_size, self.cell_size):
+                        logger.warning(
+                            "gt_maps: cache file %s has cell size %s, not %s; rebuilding it",
+                            path, scene_map.cell_size, self.cell_size,
+                        )  # fmt: skip
+                        scene_map = None
+            if scene_map is not None:
+                self._remember(key, scene_map)
+                return scene_map
         scene_map = build_scene_map(sim, floor_height, self.cell_size, self.bands)
         if path is not None:
             from habitat_extensions.datasets.io import atomic_write_bytes
 
             atomic_write_bytes(path, scene_map.to_bytes())
+        self._remember(key, scene_map)
+        return scene_map
+
+    def _remember(self, key: tuple[str, float], scene_map: SceneMap) -> None:
         if len(self._memory) >= 8:  # a worker visits few scenes; bound the memory anyway
             self._memory.pop(next(iter(self._memory)))
         self._memory[key] = scene_map
-        return scene_map
 
 
-__all__ = ["WALL_RING_M", "SceneMap", "SceneMapProvider", "build_from_habitat_sim", "build_scene_map"]
+__all__ = [
+    "WALL_RING_M",
+    "SceneMap",
+    "SceneMapProvider",
+    "build_from_habitat_sim",
+    "build_scene_map",
+    "scene_fingerprint",
+]

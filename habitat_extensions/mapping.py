@@ -39,13 +39,17 @@ import torch.nn.functional as F
 
 from habitat_extensions.conventions import (
     DEFAULT_MAP,
+    MAX_CLIMB_M,
     NUM_OCCUPANCY_CLASSES,
     MapGeometry,
     Occupancy,
     local_to_world,
+    quaternion_to_coeffs,
+    sensor_rotation_matrix,
     world_to_local,
     yaw_from_quaternion_coeffs,
 )
+from habitat_extensions.utils import config_get
 
 Device = Union[str, torch.device, None]
 
@@ -56,18 +60,6 @@ Device = Union[str, torch.device, None]
 def wrap_angle(angle: float) -> float:
     """An angle wrapped to (-pi, pi]."""
     return math.atan2(math.sin(angle), math.cos(angle))
-
-
-def quaternion_to_coeffs(rotation: Any) -> np.ndarray:
-    """A rotation as [x, y, z, w]: accepts numpy-quaternion / magnum-like objects or a length-4 [x, y, z, w]."""
-    if hasattr(rotation, "imag") and hasattr(rotation, "real") and np.ndim(rotation.imag) == 1:
-        return np.array([*rotation.imag, rotation.real], dtype=np.float64)  # numpy-quaternion (w, x, y, z)
-    if hasattr(rotation, "vector") and hasattr(rotation, "scalar"):  # magnum.Quaternion
-        return np.array([*rotation.vector, rotation.scalar], dtype=np.float64)
-    coeffs = np.asarray(rotation, dtype=np.float64).reshape(-1)
-    if coeffs.shape != (4,):
-        raise ValueError(f"expected a quaternion or 4 coefficients [x, y, z, w], got {rotation!r}")
-    return coeffs
 
 
 def pose_from_position_rotation(position: Sequence[float], rotation: Any) -> np.ndarray:
@@ -97,22 +89,6 @@ def compose_pose(origin: np.ndarray, pose: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------
 # Camera
 # ----------------------------------------------------------------------------------------------------------
-def _euler_xyz_to_matrix(pitch: float, yaw: float, roll: float) -> np.ndarray:
-    """habitat-sim's sensor ``orientation`` [x, y, z] Euler radians: rotate about x, then y, then z."""
-    cx, sx, cy, sy, cz, sz = (
-        math.cos(pitch),
-        math.sin(pitch),
-        math.cos(yaw),
-        math.sin(yaw),
-        math.cos(roll),
-        math.sin(roll),
-    )
-    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
 @dataclass(frozen=True)
 class CameraIntrinsics:
     """A pinhole depth camera as habitat configures it (square pixels, principal point at the image centre).
@@ -135,7 +111,7 @@ class CameraIntrinsics:
         """From a habitat depth sensor config (``habitat.simulator.agents.<a>.sim_sensors.depth_sensor``)."""
 
         def get(key: str, default: Any) -> Any:
-            return config.get(key, default) if hasattr(config, "get") else getattr(config, key, default)
+            return config_get(config, key, default)
 
         return cls(
             width=int(get("width", 640)),
@@ -163,7 +139,7 @@ class CameraIntrinsics:
         v = (np.arange(self.height) + 0.5 - self.height / 2.0) / f
         uu, vv = np.meshgrid(u, v)  # (H, W): image rows go down, camera y goes up
         rays_cam = np.stack([uu, -vv, -np.ones_like(uu)], axis=-1).reshape(-1, 3)
-        rotation = _euler_xyz_to_matrix(*self.orientation)
+        rotation = sensor_rotation_matrix(self.orientation)
         return rays_cam @ rotation.T, np.asarray(self.position, dtype=np.float64)
 
     def metric_depth(self, depth: torch.Tensor) -> torch.Tensor:
@@ -178,13 +154,14 @@ class HeightBands:
     """Height bands (metres above the floor the agent stands on) that classify projected points.
 
     free: ``floor_min <= y < obstacle_min``; occupied: ``obstacle_min <= y < obstacle_max``; other points
-    (holes, stairs down, ceilings, things above the agent's head) are ignored. ``obstacle_min`` = 0.2 m is
-    habitat's default navmesh ``max_climb`` (lower things do not block the agent); ``obstacle_max`` = 1.5 m
-    is habitat's default agent height.
+    (holes, stairs down, ceilings, things above the agent's head) are ignored. ``obstacle_min`` is
+    :data:`~habitat_extensions.conventions.MAX_CLIMB_M` (0.2 m, habitat's agent ``max_climb``: lower things do
+    not block the agent, the embedded navigation grid uses the same value); ``obstacle_max`` = 1.5 m is
+    habitat's default agent height.
     """
 
     floor_min: float = -0.25
-    obstacle_min: float = 0.2
+    obstacle_min: float = MAX_CLIMB_M
     obstacle_max: float = 1.5
 
 

@@ -5,6 +5,13 @@ Definitions follow VLN-CE (Krantz et al. 2020) and Ilharco et al. 2019 (nDTW / S
 ``safe_spl`` and ``navigation_error`` are their NaN/inf-guarded variants (habitat's SPL is 0/0 = NaN when the
 start is on the goal, and inf/inf = NaN when the goal is unreachable, problems VLN-CE users report).
 
+Unreachable goals (geodesic distance_to_goal inf / NaN): ``navigation_error`` and ``oracle_navigation_error``
+stay finite for averaging by falling back to the straight-line distance, and say so: the
+``navigation_error_fallback`` measure is 1 when the current NE is such a fallback (``NavigationError.fallback``
+likewise). ``oracle_success`` uses the geodesic only, like habitat's ``success``: an agent behind a wall,
+closer than ``success_distance`` in a straight line, is no oracle success. ``success_distance`` of
+oracle_success and ndtw defaults to ``${habitat.task.measurements.success.success_distance}``.
+
 Differences to VLN-CE worth knowing: nDTW/SDTW use an exact DTW (O(n m) dynamic programming), not fastdtw
 (VLN-CE's default, an approximation with radius 1 that can *overestimate* the DTW distance, i.e.
 underestimate nDTW); on short paths the two agree, on long ones exact DTW gives nDTW >= fastdtw's.
@@ -22,16 +29,13 @@ from habitat.core.embodied_task import Measure
 from habitat.core.registry import registry
 
 from habitat_extensions.conventions import PCW_THRESHOLD_M, SUCCESS_DISTANCE_M
+from habitat_extensions.utils import config_get
 from habitat_extensions.waypoints import sample_path_waypoints
 
 logger = logging.getLogger(__name__)
 
 DISTANCE_TO_GOAL = "distance_to_goal"
 SUCCESS = "success"
-
-
-def _cfg(config: Any, key: str, default: Any) -> Any:
-    return config.get(key, default) if hasattr(config, "get") else getattr(config, key, default)
 
 
 def _finite(value: Any, fallback: float = 0.0) -> float:
@@ -127,19 +131,30 @@ class StepsTaken(Measure):
 class _DistanceToGoalMeasure(Measure):
     """Base of the measures that read habitat's ``distance_to_goal`` (which must come before them)."""
 
-    def __init__(self, sim: Any, config: Any, *args: Any, **kwargs: Any) -> None:
+    def __init__(
+        self, sim: Any, config: Any, *args: Any, task: Any = None, name: Optional[str] = None, **kwargs: Any
+    ) -> None:
         self._sim = sim
         self._config = config
-        self._success_distance = float(_cfg(config, "success_distance", SUCCESS_DISTANCE_M))
+        self._success_distance = float(
+            _measure_setting(config, task, name, "success_distance", SUCCESS_DISTANCE_M)
+        )
+        #: Whether the latest value is the straight-line fallback (the geodesic was unreachable).
+        self.fallback = False
         super().__init__()
 
-    def _distance(self, task: Any, episode: Any) -> float:
-        """distance_to_goal, or the straight-line distance when the geodesic is unreachable (inf / NaN)."""
-        distance = float(task.measurements.measures[DISTANCE_TO_GOAL].get_metric())
+    @staticmethod
+    def _geodesic(task: Any) -> float:
+        """habitat's distance_to_goal (geodesic; inf / NaN when the goal is unreachable)."""
+        return float(task.measurements.measures[DISTANCE_TO_GOAL].get_metric())
+
+    def _distance(self, task: Any, episode: Any) -> tuple[float, bool]:
+        """(distance_to_goal, False), or (the straight-line distance, True) when the geodesic is unreachable."""
+        distance = self._geodesic(task)
         if math.isfinite(distance):
-            return distance
+            return distance, False
         goal = np.asarray(episode.goals[0].position, dtype=np.float64)
-        return float(np.linalg.norm(_agent_position(self._sim) - goal))
+        return float(np.linalg.norm(_agent_position(self._sim) - goal)), True
 
     def reset_metric(self, *args: Any, episode: Any, task: Any, **kwargs: Any) -> None:
         task.measurements.check_measure_dependencies(self.uuid, [DISTANCE_TO_GOAL])
@@ -152,7 +167,8 @@ class _DistanceToGoalMeasure(Measure):
 
 @registry.register_measure
 class NavigationError(_DistanceToGoalMeasure):
-    """NE: the current (at the end: final) distance_to_goal, never inf (straight-line fallback)."""
+    """NE: the current (at the end: final) distance_to_goal, never inf: the straight-line distance where the
+    goal is unreachable (then :attr:`fallback` is True and the ``navigation_error_fallback`` measure is 1)."""
 
     cls_uuid: str = "navigation_error"
 
@@ -160,7 +176,28 @@ class NavigationError(_DistanceToGoalMeasure):
         return self.cls_uuid
 
     def update_metric(self, *args: Any, episode: Any, task: Any, **kwargs: Any) -> None:
-        self._metric = self._distance(task, episode)
+        self._metric, self.fallback = self._distance(task, episode)
+
+
+@registry.register_measure
+class NavigationErrorFallback(Measure):
+    """1.0 when the current ``navigation_error`` is the straight-line fallback (unreachable goal), else 0.0;
+    averaged over episodes: the fraction of NE values that are not geodesic. Depends on ``navigation_error``."""
+
+    cls_uuid: str = "navigation_error_fallback"
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__()
+
+    def _get_uuid(self, *args: Any, **kwargs: Any) -> str:
+        return self.cls_uuid
+
+    def reset_metric(self, *args: Any, task: Any, **kwargs: Any) -> None:
+        task.measurements.check_measure_dependencies(self.uuid, [NavigationError.cls_uuid])
+        self.update_metric(*args, task=task, **kwargs)
+
+    def update_metric(self, *args: Any, task: Any, **kwargs: Any) -> None:
+        self._metric = float(task.measurements.measures[NavigationError.cls_uuid].fallback)
 
 
 @registry.register_measure
@@ -176,13 +213,16 @@ class OracleNavigationError(_DistanceToGoalMeasure):
         self._metric = math.inf
 
     def update_metric(self, *args: Any, episode: Any, task: Any, **kwargs: Any) -> None:
-        self._metric = min(self._metric, self._distance(task, episode))
+        distance, fallback = self._distance(task, episode)
+        if distance < self._metric:
+            self._metric, self.fallback = distance, fallback
 
 
 @registry.register_measure
 class OracleSuccess(_DistanceToGoalMeasure):
     """OS: 1 if the agent was ever closer than ``success_distance`` (3 m) to the goal, else 0 (strictly closer,
-    like habitat's Success and VLN-CE's OracleSuccess)."""
+    like habitat's Success and VLN-CE's OracleSuccess). Geodesic distance only, as Success: an unreachable goal
+    (distance_to_goal inf) is never an oracle success, however close in a straight line."""
 
     cls_uuid: str = "oracle_success"
 
@@ -193,7 +233,7 @@ class OracleSuccess(_DistanceToGoalMeasure):
         self._metric = 0.0
 
     def update_metric(self, *args: Any, episode: Any, task: Any, **kwargs: Any) -> None:
-        if self._distance(task, episode) < self._success_distance:
+        if self._geodesic(task) < self._success_distance:  # False for inf and NaN
             self._metric = 1.0
 
 
@@ -253,25 +293,29 @@ def load_gt_locations(path: str) -> dict[str, Any]:
     return _GT_CACHE[path]
 
 
-def _resolve_split(config: Any, task: Any, name: Optional[str]) -> str:
-    """The ``split`` field, resolving ``${habitat.dataset.split}`` through the task config (which, unlike the
-    copy a measure receives, is still attached to the full habitat config)."""
+def _measure_setting(config: Any, task: Any, name: Optional[str], key: str, default: Any) -> Any:
+    """A measure config field, resolving interpolations (``${habitat.dataset.split}``,
+    ``${habitat.task.measurements.success.success_distance}``) through the task config, which, unlike the
+    detached copy a measure receives, is still attached to the full habitat config; then the copy itself;
+    then ``default`` (also when the field is empty or its interpolation cannot be resolved)."""
     candidates = []
     task_config = getattr(task, "_config", None)
     if task_config is not None and name is not None:
-        try:
-            candidates.append(lambda: task_config.measurements[name].split)
-        except Exception:  # pragma: no cover - defensive, config layouts vary
-            pass
-    candidates.append(lambda: config.split)
+        candidates.append(lambda: task_config.measurements[name][key])
+    candidates.append(lambda: config_get(config, key, None))
     for get in candidates:
         try:
             value = get()
-        except Exception:
+        except Exception:  # missing keys, unresolvable interpolations: config layouts vary
             continue
-        if value:
-            return str(value)
-    return ""
+        if value is not None and value != "":
+            return value
+    return default
+
+
+def _resolve_split(config: Any, task: Any, name: Optional[str]) -> str:
+    """The ``split`` field (``${habitat.dataset.split}`` by default), see :func:`_measure_setting`."""
+    return str(_measure_setting(config, task, name, "split", ""))
 
 
 @registry.register_measure
@@ -286,9 +330,9 @@ class NDTW(Measure):
         self, sim: Any, config: Any, *args: Any, task: Any = None, name: Optional[str] = None, **kwargs
     ):
         self._sim = sim
-        self._threshold = float(_cfg(config, "success_distance", SUCCESS_DISTANCE_M))
-        self._fallback = bool(_cfg(config, "fallback_to_reference_path", True))
-        pattern = str(_cfg(config, "gt_path", ""))
+        self._threshold = float(_measure_setting(config, task, name, "success_distance", SUCCESS_DISTANCE_M))
+        self._fallback = bool(config_get(config, "fallback_to_reference_path", True))
+        pattern = str(config_get(config, "gt_path", ""))
         split = _resolve_split(config, task, name)
         self._gt_path = pattern.format(split=split) if pattern else ""
         self._gt: Optional[dict[str, Any]] = None
@@ -324,8 +368,8 @@ class NDTW(Measure):
 
     def update_metric(self, *args: Any, **kwargs: Any) -> None:
         current = _agent_position(self._sim)
-        if self._locations and np.allclose(current, self._locations[-1]):
-            return  # VLN-CE appends a location only when the agent moved
+        if self._locations and np.max(np.abs(current - self._locations[-1])) <= 1e-6:
+            return  # VLN-CE appends a location only when the agent moved (1e-6 m: float noise, not a move)
         self._locations.append(current)
         if self._reference is None:
             self._metric = 0.0
@@ -378,7 +422,7 @@ class PCW(Measure):
     cls_uuid: str = "pcw"
 
     def __init__(self, sim: Any, config: Any, *args: Any, **kwargs: Any) -> None:
-        self._threshold = float(_cfg(config, "threshold", PCW_THRESHOLD_M))
+        self._threshold = float(config_get(config, "threshold", PCW_THRESHOLD_M))
         self._path: Optional[np.ndarray] = None
         self._reference: dict[int, np.ndarray] = {}
         self._total = 0.0
@@ -440,6 +484,7 @@ __all__ = [
     "PCW",
     "SDTW",
     "NavigationError",
+    "NavigationErrorFallback",
     "OracleNavigationError",
     "OracleSuccess",
     "PCWSteps",

@@ -39,7 +39,14 @@ from habitat.core.simulator import (
 )
 from omegaconf import DictConfig
 
-from habitat_extensions.conventions import FORWARD_STEP_M, TURN_ANGLE_DEG, Action
+from habitat_extensions.conventions import (
+    FORWARD_STEP_M,
+    MAX_CLIMB_M,
+    TURN_ANGLE_DEG,
+    Action,
+    quaternion_from_coeffs,
+    sensor_rotation_matrix,
+)
 from habitat_extensions.semantics import MPCAT40_NAMES
 from habitat_extensions.worlds.house import House, house_mesh, load_house
 from habitat_extensions.worlds.navigation import GridPathfinder, NavGrid, SemanticTopdown
@@ -47,7 +54,9 @@ from habitat_extensions.worlds.navigation import GridPathfinder, NavGrid, Semant
 SIM_NAME = "CM2Embedded-v0"
 EMBEDDED_SCENES_SUBDIR = "data/scene_datasets/cm2_embedded"
 _REPO_ROOT = Path(__file__).resolve().parents[1]
-# habitat-sim counts a step as a collision when the filter shortened it by more than this (metres).
+# A forward step collided when the move filter shortened it by more than this many metres. habitat-sim's agent
+# compares *squared* lengths, ``(filter_end - start).dot() + 1e-5 < (end - start).dot()`` (EPS in m^2, i.e. a
+# shortfall of ~2e-5 m on a 0.25 m step); comparing lengths with 1e-5 m is the same test to within 1e-5 m.
 _COLLISION_EPS = 1e-5
 
 
@@ -142,15 +151,7 @@ class EmbeddedAgentState(AgentState):
 
 def _as_quaternion(rotation: Any) -> quaternion.quaternion:
     """quaternion.quaternion, or [x, y, z, w] coefficients (habitat's storage order) -> unit quaternion."""
-    if isinstance(rotation, quaternion.quaternion):
-        q = rotation
-    else:
-        x, y, z, w = (float(v) for v in np.asarray(rotation, dtype=np.float64).reshape(4))
-        q = quaternion.quaternion(w, x, y, z)
-    n = abs(q)
-    if n < 1e-9:
-        raise ValueError(f"rotation {rotation!r} is not a valid quaternion")
-    return q / n
+    return quaternion_from_coeffs(rotation)
 
 
 def _yaw_quaternion(angle_rad: float) -> quaternion.quaternion:
@@ -158,12 +159,10 @@ def _yaw_quaternion(angle_rad: float) -> quaternion.quaternion:
 
 
 def _euler_quaternion(xyz: Sequence[float]) -> quaternion.quaternion:
-    """A sensor ``orientation`` (Euler radians about x, y, z) as habitat-sim applies it: Rz * Ry * Rx."""
-    x, y, z = (float(v) for v in xyz)
-    qx = quaternion.quaternion(math.cos(x / 2), math.sin(x / 2), 0, 0)
-    qy = quaternion.quaternion(math.cos(y / 2), 0, math.sin(y / 2), 0)
-    qz = quaternion.quaternion(math.cos(z / 2), 0, 0, math.sin(z / 2))
-    return qz * qy * qx
+    """A sensor ``orientation`` (Euler radians about x, y, z) as habitat-sim applies it
+    (:func:`habitat_extensions.conventions.sensor_rotation_matrix`: Rz * Ry * Rx)."""
+    q = quaternion.from_rotation_matrix(sensor_rotation_matrix(xyz))
+    return q / abs(q)
 
 
 class EmbeddedAgent:
@@ -296,11 +295,20 @@ class SemanticScene:
 class _Scene:
     """A loaded house with its pathfinder and mesh (CPU side; GL buffers live in the renderer)."""
 
-    def __init__(self, path: Path, house: House, agent_radius: float, agent_height: float) -> None:
+    def __init__(
+        self,
+        path: Path,
+        house: House,
+        agent_radius: float,
+        agent_height: float,
+        max_climb: float = MAX_CLIMB_M,
+    ) -> None:
         self.path = path
         self.house = house
         self.pathfinder = GridPathfinder(
-            NavGrid.from_house(house, agent_radius=agent_radius, agent_height=agent_height)
+            NavGrid.from_house(
+                house, agent_radius=agent_radius, agent_height=agent_height, max_climb=max_climb
+            )
         )
         self.mesh = house_mesh(house)
         self._semantic: Optional[SemanticScene] = None
@@ -319,8 +327,10 @@ class _Scene:
         return self._topdown[key]
 
 
-def resolve_scene_path(scene: str) -> Path:
-    """The scene file for a ``config.scene`` string (see the module docstring); clear error if none exists."""
+def find_embedded_scene_file(scene: str) -> Path:
+    """The embedded scene file (with its .json beside it) for a ``config.scene`` string (see the module
+    docstring); clear error if none exists. Not habitat's dataset rule (that is
+    :func:`habitat_extensions.datasets.validate.dataset_scene_path`)."""
     s = str(scene)
     p = Path(s)
     cands = [p]
@@ -380,7 +390,6 @@ class EmbeddedSimulator(Simulator):
             _yaw_quaternion(0),
         )
         self._prev_collided = False
-        self._prev_sim_obs: Optional[dict[str, Any]] = None
         self._rng = np.random.default_rng(int(config.seed) if "seed" in config else None)
         self._current_scene = str(config.scene)
         self._load_scene(self._current_scene)
@@ -437,12 +446,15 @@ class EmbeddedSimulator(Simulator):
         return get_agent_config(self.habitat_config)
 
     def _load_scene(self, scene: str) -> None:
-        path = resolve_scene_path(scene)
+        path = find_embedded_scene_file(scene)
         key = str(path.resolve())
         cached = self._scenes.get(key)
         if cached is None:
             agent_cfg = self._agent_cfg()
-            cached = _Scene(path, load_house(path), float(agent_cfg.radius), float(agent_cfg.height))
+            max_climb = float(agent_cfg.max_climb) if "max_climb" in agent_cfg else MAX_CLIMB_M
+            cached = _Scene(
+                path, load_house(path), float(agent_cfg.radius), float(agent_cfg.height), max_climb
+            )
             self._scenes[key] = cached
             if len(self._scenes) > self._SCENE_CACHE_SIZE:
                 self._scenes.popitem(last=False)
@@ -553,9 +565,7 @@ class EmbeddedSimulator(Simulator):
         return out
 
     def _observations(self) -> Observations:
-        sim_obs = self.get_sensor_observations()
-        self._prev_sim_obs = sim_obs
-        return self._sensor_suite.get_observations(sim_obs)
+        return self._sensor_suite.get_observations(self.get_sensor_observations())
 
     def render(self, mode: str = "rgb") -> Any:
         obs = self._observations()
@@ -678,14 +688,22 @@ class EmbeddedSimulator(Simulator):
         fix_thrashing: bool = True,
         thrashing_threshold: int = 16,
     ) -> Any:
-        """habitat-sim's ``make_greedy_follower`` (``next_action_along(goal)``) on :class:`GreedyFollower`."""
+        """habitat-sim's ``make_greedy_follower`` (``next_action_along(goal)``) on :class:`GreedyFollower`.
+
+        As habitat-sim's ``GreedyGeodesicFollower``: ``goal_radius`` defaults to 0.75 forward steps, and with
+        ``fix_thrashing`` a left/right oscillation of ``thrashing_threshold`` actions is broken (see
+        :class:`GreedyFollower`).
+        """
         from habitat_extensions.worlds.follower import GreedyFollower
 
+        self.get_agent(agent_id)
         return GreedyFollower(
             self,
-            goal_radius if goal_radius is not None else float(self._agent_cfg().radius),
+            goal_radius if goal_radius is not None else 0.75 * self._forward_step,
             stop_key=stop_key,
             forward_key=forward_key,
             left_key=left_key,
             right_key=right_key,
+            fix_thrashing=fix_thrashing,
+            thrashing_threshold=thrashing_threshold,
         )

@@ -55,7 +55,31 @@ def test_scene_splits_are_disjoint_and_deterministic():
         "train": 30,
         "val_seen": 3,
     }
-    assert gen.scene_id_for("cm2e_0001") == "cm2_embedded/cm2e_0001/cm2e_0001.glb"
+    assert gen.scene_id_for("cm2e_s0_0001") == "cm2_embedded/cm2e_s0_0001/cm2e_s0_0001.glb"
+    # Scene names carry the seed: datasets of two seeds under one --out never share a house.
+    assert set(tiny).isdisjoint(gen.assign_scene_splits(gen.GenerationParams(scenes=3, seed=1)))
+    assert gen.scene_name(12, 7) == "cm2e_s7_0012" and gen.scene_index("cm2e_s7_0012") == 12
+    assert gen.scene_index("cm2e_0003") == 3  # generator 1.0's seedless names still restore
+
+
+def test_goal_radius_is_the_success_distance():
+    from habitat_extensions.conventions import SUCCESS_DISTANCE_M
+
+    assert gen.GOAL_RADIUS_M == SUCCESS_DISTANCE_M
+
+
+def test_scene_files_of_another_house_are_never_overwritten(tmp_path):
+    from habitat_extensions.datasets import _world
+
+    params = gen.GenerationParams(scenes=1, seed=0, min_rooms=4, max_rooms=5)
+    scene = gen.scene_name(0, params.seed)
+    glb = _world.write_scene_files(_world.make_house(params, 0, scene), tmp_path)
+    before = glb.with_suffix(".json").read_bytes()
+    _world.write_scene_files(_world.make_house(params, 0, scene), tmp_path)  # the same house: fine
+    other = gen.GenerationParams(scenes=1, seed=0, min_rooms=6, max_rooms=8)
+    with pytest.raises(DatasetError, match=rf"{scene}\.json: a scene of this name exists with a different"):
+        _world.write_scene_files(_world.make_house(other, 0, scene), tmp_path)
+    assert glb.with_suffix(".json").read_bytes() == before
 
 
 def test_json_gz_is_atomic_and_byte_reproducible(tmp_path):
@@ -109,7 +133,13 @@ def _fake_shard(index: int, role: str, n: int) -> dict:
                 "actions": [1, 0],
             }
         )
-    return {"scene": gen.scene_name(index), "index": index, "role": role, "trajectories": trajs, "stats": {}}
+    return {
+        "scene": gen.scene_name(index, 0),
+        "index": index,
+        "role": role,
+        "trajectories": trajs,
+        "stats": {},
+    }
 
 
 def test_assemble_ids_unique_and_test_withheld():

@@ -18,7 +18,7 @@ import pytest
 from habitat_extensions.conventions import SUCCESS_DISTANCE_M, Action
 from habitat_extensions.datasets import generate as gen
 from habitat_extensions.datasets.io import read_json_gz
-from habitat_extensions.datasets.validate import resolve_scene_path, validate_dataset
+from habitat_extensions.datasets.validate import dataset_scene_path, validate_dataset
 
 TINY = gen.GenerationParams(scenes=3, episodes_per_scene=9, seed=7)
 REPO = Path(__file__).resolve().parent.parent
@@ -72,7 +72,7 @@ def test_layout_is_r2r_vlnce(tiny_root):
     ep = data["episodes"][0]
     assert set(ep) == {"episode_id", "trajectory_id", "scene_id", "start_position", "start_rotation", "info",
                        "goals", "reference_path", "instruction"}  # fmt: skip
-    assert ep["scene_id"].startswith("cm2_embedded/cm2e_") and ep["scene_id"].endswith(".glb")
+    assert ep["scene_id"].startswith(f"cm2_embedded/cm2e_s{TINY.seed}_") and ep["scene_id"].endswith(".glb")
     assert ep["goals"][0]["radius"] == 3.0 and 4 <= len(ep["reference_path"]) <= 7
     assert ep["reference_path"][0] == ep["start_position"]
     assert ep["reference_path"][-1] == ep["goals"][0]["position"]
@@ -183,7 +183,7 @@ def test_missing_scene_file_is_reported(tiny_root, tmp_path):
     scenes_copy = tmp_path / "scenes"
     shutil.copytree(layout.scenes_root, scenes_copy)
     data = read_json_gz(layout.dataset_dir / "val_seen" / "val_seen.json.gz")
-    victim = resolve_scene_path(data["episodes"][0]["scene_id"], str(scenes_copy))
+    victim = dataset_scene_path(data["episodes"][0]["scene_id"], str(scenes_copy))
     os.remove(victim)
     problems = validate_dataset(layout.data_path_pattern(), str(scenes_copy), "val_seen")
     assert problems and all("not found" in p.message and victim in p.message for p in problems)
@@ -199,12 +199,27 @@ def test_resume_with_other_params_is_refused(tiny_root):
     # The same params again: already complete, nothing rebuilt; a lost scene file is rewritten byte for byte.
     train = tiny_root / "datasets" / gen.DATASET_NAME / "train" / "train.json.gz"
     before = train.stat().st_mtime_ns
-    glb = gen.Layout(tiny_root).scenes_dir / "cm2e_0001" / "cm2e_0001.glb"
+    scene = gen.scene_name(1, TINY.seed)
+    glb = gen.Layout(tiny_root).scenes_dir / scene / f"{scene}.glb"
     original = glb.read_bytes()
     glb.unlink()
     gen.generate(tiny_root, TINY, progress=False)
     assert train.stat().st_mtime_ns == before
     assert glb.read_bytes() == original
+
+
+def test_second_dataset_under_the_same_out_leaves_the_first_scenes_alone(tiny_root):
+    scenes_dir = gen.Layout(tiny_root).scenes_dir
+    before = {p: p.read_bytes() for p in sorted(scenes_dir.rglob("*")) if p.is_file()}
+    other = gen.GenerationParams(scenes=1, episodes_per_scene=3, seed=TINY.seed + 1)
+    manifest = gen.generate(tiny_root, other, name="R2R_VLNCE_other_seed", progress=False)
+    assert set(manifest["scene_splits"]) == {gen.scene_name(0, other.seed)}
+    assert (scenes_dir / gen.scene_name(0, other.seed)).is_dir()
+    for path, data in before.items():
+        assert path.read_bytes() == data, path
+    # The first dataset still validates against its (untouched) scenes.
+    layout = gen.Layout(tiny_root)
+    assert validate_dataset(layout.data_path_pattern(), str(layout.scenes_root), "val_seen") == []
 
 
 def _cli(out: Path, extra: tuple[str, ...] = ()) -> list[str]:

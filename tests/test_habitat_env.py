@@ -54,6 +54,24 @@ def test_config_composes_stock_task_and_dataset():
     assert cfg.habitat.environment.max_episode_steps == 500
 
 
+def test_measures_take_their_success_distance_from_the_success_measure():
+    import habitat
+
+    import habitat_extensions.configs  # noqa: F401  (registers the measure configs)
+
+    cfg = habitat.get_config(str(CONFIG), overrides=["+extensions=vlnce_measures"])
+    m = cfg.habitat.task.measurements
+    assert m.success.success_distance == SUCCESS_DISTANCE_M
+    assert m.oracle_success.success_distance == m.ndtw.success_distance == SUCCESS_DISTANCE_M
+    assert "navigation_error_fallback" in m
+    cfg = habitat.get_config(
+        str(CONFIG),
+        overrides=["+extensions=vlnce_measures", "habitat.task.measurements.success.success_distance=2.5"],
+    )
+    m = cfg.habitat.task.measurements
+    assert m.oracle_success.success_distance == m.ndtw.success_distance == 2.5
+
+
 def test_env_loads_episodes_and_instruction_sensor(tiny_root):
     env = make_env(tiny_root, "val_unseen")
     try:

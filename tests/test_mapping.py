@@ -201,6 +201,47 @@ def test_relative_pose_matches_conventions_local_to_world():
     np.testing.assert_allclose(pose, [1, 2, 0.3], atol=1e-12)
 
 
+def test_quaternion_coefficients_from_every_rotation_type():
+    from types import SimpleNamespace
+
+    import quaternion
+
+    from habitat_extensions.conventions import quaternion_from_coeffs, quaternion_to_coeffs
+
+    xyzw = np.array([0.0, math.sin(0.15), 0.0, math.cos(0.15)])
+    q = quaternion.quaternion(xyzw[3], *xyzw[:3])  # habitat's (w, x, y, z)
+    magnum_like = SimpleNamespace(vector=xyzw[:3], scalar=xyzw[3])
+    for rotation in (xyzw, xyzw.astype(np.float32), list(xyzw), tuple(xyzw), q, magnum_like):
+        np.testing.assert_allclose(quaternion_to_coeffs(rotation), xyzw, atol=1e-7)
+        pose = pose_from_position_rotation([1.0, 0.0, 2.0], rotation)
+        np.testing.assert_allclose(pose, [1.0, 2.0, 0.3], atol=1e-6)
+    unit = quaternion_from_coeffs(xyzw * 2.0)  # normalised, habitat's (w, x, y, z)
+    np.testing.assert_allclose(quaternion.as_float_array(unit), quaternion.as_float_array(q), atol=1e-15)
+    with pytest.raises(ValueError, match="4 coefficients"):
+        quaternion_to_coeffs(np.zeros(3))
+    with pytest.raises(ValueError, match="not a valid quaternion"):
+        quaternion_from_coeffs(np.zeros(4))
+
+
+def test_sensor_orientation_is_one_rotation_for_projection_and_rendering():
+    import quaternion
+
+    from habitat_extensions.conventions import sensor_rotation_matrix
+    from habitat_extensions.simulator import _euler_quaternion
+
+    orientation = (-0.4, 0.3, 0.2)
+    rot = sensor_rotation_matrix(orientation)
+    np.testing.assert_allclose(quaternion.as_rotation_matrix(_euler_quaternion(orientation)), rot, atol=1e-12)
+    # Rz @ Ry @ Rx: a pure pitch tilts the optical axis (-z) down for a negative angle.
+    down = sensor_rotation_matrix((-0.4, 0.0, 0.0)) @ np.array([0.0, 0.0, -1.0])
+    np.testing.assert_allclose(down, [0.0, -math.sin(0.4), -math.cos(0.4)], atol=1e-12)
+    cam = CameraIntrinsics(4, 4, orientation=orientation)
+    rays, _ = cam.agent_rays()
+    f = cam.focal
+    first = np.array([(0.5 - 2.0) / f, -(0.5 - 2.0) / f, -1.0])
+    np.testing.assert_allclose(rays[0], rot @ first, atol=1e-12)
+
+
 # ------------------------------------------------------------------------------------------ global map
 def landmark_ids(local_xz, geometry=DEFAULT_MAP):
     """An egocentric o_t with one occupied cell at agent-local (x, z) and free cells elsewhere nowhere."""

@@ -19,6 +19,7 @@ from habitat_extensions.measures import (
     PCW,
     SDTW,
     NavigationError,
+    NavigationErrorFallback,
     OracleNavigationError,
     OracleSuccess,
     PathLength,
@@ -71,6 +72,7 @@ class Runner:
             PathLength(sim=sim, config=c({})),
             StepsTaken(sim=sim, config=c({})),
             NavigationError(sim=sim, config=c({})),
+            NavigationErrorFallback(sim=sim, config=c({})),
             OracleNavigationError(sim=sim, config=c({})),
             OracleSuccess(sim=sim, config=c({"success_distance": 3.0})),
             SafeSPL(sim=sim, config=c({})),
@@ -122,7 +124,8 @@ def test_ndtw_of_exact_and_parallel_paths():
     assert ndtw(reference, reference) == 1.0
     # A parallel path 0.5 m to the side: matched point by point, DTW = m * 0.5 -> nDTW = exp(-0.5 / 3).
     assert ndtw(straight(9, offset=0.5), reference) == pytest.approx(math.exp(-0.5 / 3.0), rel=1e-12)
-    # Denser sampling of the same line costs nothing extra at the shared points only.
+    # A one-point reference (the start): every path point is matched to it, DTW = 0 + 1 + ... + 8 m, and the
+    # normaliser is len(reference) * 3 m = 3 m.
     assert ndtw(reference, straight(9)[:1]) == pytest.approx(math.exp(-sum(range(9)) / 3.0))
 
 
@@ -162,6 +165,7 @@ def test_episode_metrics_on_a_constructed_path(tmp_path):
     assert metrics["navigation_error"] == pytest.approx(2.5)
     assert metrics["oracle_navigation_error"] == pytest.approx(2.5)
     assert metrics["oracle_success"] == 1.0 and metrics["success"] == 1.0
+    assert metrics["navigation_error_fallback"] == 0.0  # reachable: NE is the geodesic
     assert metrics["safe_spl"] == pytest.approx(7.5 / max(7.5, 7.0)) == metrics["spl"]
     assert metrics["sdtw"] == pytest.approx(metrics["ndtw"])
     path = np.array([*straight(6), [1.0, 0.0, -5.0], [0.0, 0.0, -5.0]])  # the repeat is not a new location
@@ -200,10 +204,13 @@ def test_never_moved_and_unreachable_episodes_stay_finite():
     # Never moved: STOP at once on the start.
     metrics = Runner(FakeSim()).run(make_episode(reference, reference[-1]), [reference[0], reference[0]])
     assert metrics["path_length"] == 0.0 and metrics["ndtw"] == pytest.approx(math.exp(-3 / 9))
-    # Unreachable goal: habitat's distance_to_goal and SPL become inf / NaN, ours stay finite.
+    # Unreachable goal: habitat's distance_to_goal and SPL become inf / NaN, ours stay finite. NE falls back
+    # to the straight-line distance (0 m: the agent stands on the goal, behind a "wall") and says so; oracle
+    # success is geodesic like success, so standing behind the wall is no oracle success.
     metrics = Runner(FakeSim(unreachable=True)).run(make_episode(reference, reference[-1]), [*straight(3)])
     assert math.isinf(metrics["distance_to_goal"])
-    assert metrics["navigation_error"] == pytest.approx(0.0) and metrics["oracle_success"] == 1.0
+    assert metrics["navigation_error"] == pytest.approx(0.0) and metrics["navigation_error_fallback"] == 1.0
+    assert metrics["oracle_success"] == 0.0 and metrics["success"] == 0.0
     assert metrics["safe_spl"] == 0.0
     for key in (
         "path_length",
@@ -215,3 +222,60 @@ def test_never_moved_and_unreachable_episodes_stay_finite():
         "pcw",
     ):
         assert math.isfinite(metrics[key]), key
+
+
+def test_oracle_success_is_geodesic_even_when_close_in_a_straight_line():
+    class WallSim(FakeSim):
+        """The goal is 2 m away in a straight line but 10 m around a wall."""
+
+        def geodesic_distance(self, a, goals, episode=None):
+            return super().geodesic_distance(a, goals) + 8.0
+
+    reference = straight(3)
+    metrics = Runner(WallSim()).run(make_episode(reference, reference[-1]), [*straight(1), [0.0, 0.0, -0.1]])
+    assert metrics["oracle_success"] == 0.0 and metrics["success"] == 0.0
+    assert metrics["oracle_navigation_error"] == pytest.approx(9.9)
+
+
+def test_success_distance_follows_the_success_measure_through_the_task_config():
+    root = OmegaConf.create(
+        {
+            "habitat": {
+                "task": {
+                    "measurements": {
+                        "success": {"success_distance": 2.5},
+                        "oracle_success": {
+                            "success_distance": "${habitat.task.measurements.success.success_distance}"
+                        },
+                        "ndtw": {"success_distance": "${habitat.task.measurements.success.success_distance}"},
+                    }
+                }
+            }
+        }
+    )
+    task = SimpleNamespace(_config=root.habitat.task)
+    # habitat's EmbodiedTask hands each measure a detached copy (OmegaConf.create), whose interpolation
+    # cannot resolve on its own.
+    detached = OmegaConf.create(root.habitat.task.measurements.oracle_success)
+    oracle = OracleSuccess(sim=FakeSim(), config=detached, task=task, name="oracle_success")
+    assert oracle._success_distance == 2.5
+    nd = NDTW(
+        sim=FakeSim(), config=OmegaConf.create(root.habitat.task.measurements.ndtw), task=task, name="ndtw"
+    )
+    assert nd._threshold == 2.5
+    # Without a task (or a success measure) the VLN-CE default.
+    assert OracleSuccess(sim=FakeSim(), config=detached)._success_distance == 3.0
+
+
+def test_ndtw_appends_every_real_move_far_from_the_origin():
+    sim = FakeSim()
+    measure = NDTW(sim=sim, config=OmegaConf.create({"gt_path": ""}))
+    episode = make_episode(straight(3, offset=100.0), [100.0, 0.0, -2.0])
+    sim.position = np.array([100.0, 0.0, 0.0])
+    measure.reset_metric(episode=episode)
+    sim.position = np.array([100.0 + 1e-7, 0.0, 0.0])  # float noise: not a move
+    measure.update_metric(episode=episode)
+    assert len(measure._locations) == 1
+    sim.position = np.array([100.0005, 0.0, 0.0])  # 0.5 mm: a move (np.allclose's rtol would hide it)
+    measure.update_metric(episode=episode)
+    assert len(measure._locations) == 2

@@ -36,6 +36,7 @@ LAB_SENSORS = (
     "instruction_tokens",
     "reference_waypoints",
 )
+EXACT_FREE_MIN = 0.99  # cell-for-cell free agreement (measured 0.998 on the tiny dataset)
 SIZE = 64  # small frames keep the tests fast; the projection math is tested at full size in test_mapping
 
 
@@ -93,6 +94,12 @@ def _neighbourhood_match(pred: np.ndarray, gt: np.ndarray, value: int, gt_values
             near |= padded[dr : dr + mask.shape[0], dc : dc + mask.shape[1]]
     cells = pred == value
     return float(near[cells].mean()) if cells.any() else 1.0
+
+
+def _exact_match(pred: np.ndarray, gt: np.ndarray, value: int, gt_values) -> float:
+    """Fraction of cells with pred == value where gt holds one of gt_values in the same cell (no slack)."""
+    cells = pred == value
+    return float(np.isin(gt[cells], gt_values).mean()) if cells.any() else 1.0
 
 
 def test_vln_env_sensors_from_yaml(tiny_root, tmp_path):
@@ -157,6 +164,7 @@ def test_relative_pose_and_waypoints_follow_the_simulator(tiny_root, tmp_path):
         predicted = sample_path_waypoints(reference, 10)  # a perfect path predictor
         traversed = [obs["reference_waypoints"][:, 3].copy()]
         agreement = []
+        exact = []
         # The global map registered by the relative_pose sensor must agree with the exact map at every pose.
         gmap = GlobalMap(1, size=512)
         gmap.update(
@@ -184,6 +192,15 @@ def test_relative_pose_and_waypoints_follow_the_simulator(tiny_root, tmp_path):
                         ),  # structure
                     )
                 )
+                # Cell for cell, no 3x3 slack: free floor seen in the projection is free in the exact map.
+                exact.append(
+                    [
+                        _exact_match(
+                            obs["projected_occupancy"], np.roll(obs["gt_occupancy_map"], shift, axis), 2, [2]
+                        )
+                        for shift, axis in ((0, 0), (1, 0), (-1, 0), (1, 1), (-1, 1))
+                    ]
+                )
         crop = gmap.egocentric_crop(pose).ids[0].numpy()
         assert (crop != Occupancy.VOID).sum() > 2 * (obs["projected_occupancy"] != Occupancy.VOID).sum()
         assert _neighbourhood_match(crop, obs["gt_occupancy_map"], 1, [1]) > 0.9
@@ -193,6 +210,10 @@ def test_relative_pose_and_waypoints_follow_the_simulator(tiny_root, tmp_path):
         assert traversed[-1].sum() >= 9  # the agent followed the path to (within a step of) the goal
         agreement = np.asarray(agreement)
         assert agreement.mean(0).min() > 0.9, agreement.mean(0)
+        # [as is, gt shifted one cell +row, -row, +col, -col]: the check is exact enough that a one-cell shift
+        # fails it (free interiors dominate, so only the shifts towards the seen edges show).
+        exact = np.asarray(exact).mean(0)
+        assert exact[0] > EXACT_FREE_MIN and exact[1:].min() < EXACT_FREE_MIN, exact
         metrics = env.get_metrics()
         # Replaying the gt actions reproduces gt["locations"]: exact DTW 0 -> nDTW 1, SDTW 1.
         assert metrics["ndtw"] == pytest.approx(1.0, abs=1e-6) and metrics["sdtw"] == pytest.approx(
@@ -265,3 +286,19 @@ def test_pointnav_task_with_lab_sensors_from_overrides(tiny_root):
         assert env.get_metrics()["path_length"] == pytest.approx(0.0, abs=1e-6)
     finally:
         env.close()
+
+
+def test_instance_to_class_warns_once_per_scene_without_objects(caplog):
+    import logging
+    from types import SimpleNamespace
+
+    from habitat_extensions.sensors import InstanceToClass
+
+    empty = SimpleNamespace(semantic_annotations=lambda: SimpleNamespace(objects=[]))
+    to_class = InstanceToClass()
+    with caplog.at_level(logging.WARNING, logger="habitat_extensions.sensors"):
+        for scene in ("mp3d/abc/abc.glb", "mp3d/abc/abc.glb", "mp3d/xyz/xyz.glb", "mp3d/abc/abc.glb"):
+            assert not to_class(empty, scene, np.array([[0, 3], [7, 1]])).any()  # all void
+    messages = [r.getMessage() for r in caplog.records]
+    assert len(messages) == 2 and "mp3d/abc/abc.glb" in messages[0] and "mp3d/xyz/xyz.glb" in messages[1]
+    assert all("every pixel maps to void" in m for m in messages)

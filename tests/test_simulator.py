@@ -10,6 +10,7 @@ from conftest import CORRIDOR_HALF_LENGTH, CORRIDOR_HALF_WIDTH, make_habitat_con
 
 from habitat_extensions.conventions import (
     FORWARD_STEP_M,
+    Action,
     local_to_world,
     quaternion_coeffs_from_yaw,
     yaw_from_quaternion_coeffs,
@@ -113,6 +114,42 @@ def test_greedy_follower_reaches_goal(make_sim, house_glbs) -> None:
     assert action == 0
     assert sim.geodesic_distance(sim.get_agent_state().position, b) <= 0.25 + 1e-6
     assert sim.make_greedy_follower(0, 0.25).next_action_along(b) == 0
+    # habitat-sim's GreedyGeodesicFollower default: goal_radius = 0.75 forward steps.
+    default = sim.make_greedy_follower()
+    assert default.goal_radius == pytest.approx(0.75 * FORWARD_STEP_M)
+    assert default.fix_thrashing and default.thrashing_threshold == 16
+
+
+def test_greedy_follower_breaks_left_right_thrashing() -> None:
+    from types import SimpleNamespace
+
+    from habitat_extensions.worlds.follower import GreedyFollower
+
+    class FlipSim:
+        """The next path corner flips between the agent's left and right at every query: a turn oscillation."""
+
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def get_agent_state(self):
+            return SimpleNamespace(position=np.zeros(3), rotation=quaternion_coeffs_from_yaw(0.0))
+
+        def geodesic_distance(self, a, goals, episode=None):
+            return 5.0
+
+        def get_straight_shortest_path_points(self, a, b):
+            self.calls += 1
+            side = -1.0 if self.calls % 2 else 1.0
+            return [np.zeros(3), np.array([side, 0.0, -1.0]), np.asarray(b)]
+
+    goal = np.array([0.0, 0.0, -5.0])
+    plain = GreedyFollower(FlipSim(), goal_radius=0.2)
+    assert {plain.get_next_action(goal) for _ in range(40)} == {Action.TURN_LEFT, Action.TURN_RIGHT}
+    fixed = GreedyFollower(FlipSim(), goal_radius=0.2, fix_thrashing=True, thrashing_threshold=6)
+    actions = [fixed.get_next_action(goal) for _ in range(14)]
+    assert actions[:5] == [Action.TURN_LEFT, Action.TURN_RIGHT] * 2 + [Action.TURN_LEFT]
+    assert actions[5] == Action.MOVE_FORWARD and actions[11] == Action.MOVE_FORWARD  # then it restarts
+    assert Action.MOVE_FORWARD not in actions[6:11]
 
 
 def test_semantic_annotations_mimic_habitat_sim(make_sim, house_glbs) -> None:
@@ -139,7 +176,7 @@ def test_unknown_scene_error_names_it(house_glbs) -> None:
     with pytest.raises(FileNotFoundError, match=r"nope/nope\.glb"):
         simmod.EmbeddedSimulator(config=cfg.habitat.simulator)
     with pytest.raises(FileNotFoundError, match="missing_scene"):
-        simmod.resolve_scene_path("missing_scene")
+        simmod.find_embedded_scene_file("missing_scene")
 
 
 def test_reconfigure_switches_scenes_and_frees_gl_buffers(make_sim, house_glbs) -> None:

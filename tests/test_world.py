@@ -143,9 +143,18 @@ def test_pathfinder_api_shapes() -> None:
     assert lo.shape == hi.shape == (3,) and np.all(hi[[0, 2]] > lo[[0, 2]])
     view = pf.get_topdown_view(0.1, float(p1[1]))
     assert view.dtype == bool
-    assert view.shape == (math.ceil((hi[2] - lo[2]) / 0.1), math.ceil((hi[0] - lo[0]) / 0.1))
-    r, c = int((p1[2] - lo[2]) / 0.1), int((p1[0] - lo[0]) / 0.1)
-    assert view[r, c]
+    # habitat-sim's PathFinder::getTopDownView: int(span / mpp) pixels (truncated), pixel (h, w) samples the
+    # corner point (min_x + w mpp, min_z + h mpp).
+    assert view.shape == (int((hi[2] - lo[2]) / 0.1), int((hi[0] - lo[0]) / 0.1))
+    assert view.any()
+    for h, w in [(0, 0), *np.argwhere(view)[:: max(1, int(view.sum()) // 40)], *np.argwhere(~view)[::97]]:
+        x, z = float(lo[0]) + w * 0.1, float(lo[2]) + h * 0.1
+        assert view[h, w] == pf.grid.is_navigable_xz(x + 1e-7, z + 1e-7), (h, w)
+    # At the grid's own resolution every navigable cell's lower corner is its sample: the view is the grid.
+    fine = pf.get_topdown_view(pf.grid.cell_size, float(p1[1]))
+    r0, c0 = pf.grid.cell_of(float(lo[0]) + 1e-6, float(lo[2]) + 1e-6)
+    expect = pf.grid.nav[r0 : r0 + fine.shape[0], c0 : c0 + fine.shape[1]]
+    assert np.array_equal(fine, expect)
     far = pf.snap_point([100.0, 0.0, 100.0])
     assert pf.is_navigable(far)
 

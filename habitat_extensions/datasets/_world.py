@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any, Optional
 
@@ -22,8 +23,28 @@ def make_house(params: Any, index: int, scene: str) -> Any:
 
 
 def write_scene_files(house: Any, scenes_dir: Path) -> Path:
+    """Write the house's scene files; refuse (DatasetError naming the file) to replace a scene of the same
+    name whose description differs: another dataset under the same ``--out`` may use it."""
+    from habitat_extensions.datasets.io import DatasetError
     from habitat_extensions.worlds.house import write_scene
 
+    existing = Path(scenes_dir) / house.scene_id / f"{house.scene_id}.json"
+    if existing.is_file():
+        wanted = json.loads(json.dumps(house.to_json()))
+        try:
+            found = json.loads(existing.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise DatasetError(
+                f"unreadable scene description ({err}); not overwriting it: move it away to regenerate",
+                file=existing,
+            ) from err
+        if found != wanted:
+            raise DatasetError(
+                "a scene of this name exists with a different house (another dataset generated into the same "
+                "--out with other house parameters?); not overwriting it: choose another --out, or move the "
+                "scene away",
+                file=existing,
+            )
     return write_scene(house, scenes_dir)
 
 

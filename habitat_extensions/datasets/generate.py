@@ -7,7 +7,7 @@ Usage::
 
 Layout written under ``--out`` (the paths VLN-CE uses, with ``mp3d`` -> ``cm2_embedded``)::
 
-    scene_datasets/cm2_embedded/<scene>/<scene>.glb (+ .json, the House)
+    scene_datasets/cm2_embedded/<scene>/<scene>.glb (+ .json, the House); <scene> = cm2e_s<seed>_<index>
     datasets/R2R_VLNCE_v1-3_embedded/{train,val_seen,val_unseen}/{split}.json.gz, {split}_gt.json.gz
     datasets/R2R_VLNCE_v1-3_embedded/test/test.json.gz (goals / reference_path withheld), test_withheld.json.gz
     datasets/R2R_VLNCE_v1-3_embedded/manifest.json (written last: generator version, params, statistics)
@@ -17,6 +17,10 @@ Layout written under ``--out`` (the paths VLN-CE uses, with ``mp3d`` -> ``cm2_em
 Resumable and atomic: every shard and final file is written to a temp file and ``os.replace``d; the final
 split folder is assembled in a staging folder and renamed into place only when every file is complete, so a
 killed run never leaves a partial split, and a rerun skips finished scenes and gives byte-identical files.
+
+Scene names carry the generation seed, so datasets of other seeds (another ``--name``) share ``--out``
+without touching each other's houses; a scene file that exists with other content (e.g. another
+``--min-rooms``) is never overwritten: the run stops with an error naming the file.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import argparse
 import math
 import multiprocessing as mp
 import os
+import re
 import shutil
 import sys
 import time
@@ -49,7 +54,7 @@ GENERATOR_VERSION = "1.0"
 DATASET_NAME = "R2R_VLNCE_v1-3_embedded"
 SCENE_DATASET = "cm2_embedded"
 SPLITS: tuple[str, ...] = ("train", "val_seen", "val_unseen", "test")
-GOAL_RADIUS_M = 3.0  # R2R-CE's goal radius (its success distance)
+GOAL_RADIUS_M = SUCCESS_DISTANCE_M  # R2R-CE's goal radius is its success distance
 WAYPOINT_RADIUS_M = 0.5  # the follower counts an intermediate reference node reached within this
 STOP_RADIUS_M = 0.25  # ... and stops this close to the goal (one forward step)
 
@@ -111,8 +116,21 @@ class Layout:
         return str(self.dataset_dir / "{split}" / "{split}.json.gz")
 
 
-def scene_name(index: int) -> str:
-    return f"cm2e_{index:04d}"
+def scene_name(index: int, seed: int) -> str:
+    """The house of scene ``index`` of a generation ``seed``: unique per (seed, index), so datasets generated
+    with other seeds under the same ``--out`` never share (and overwrite) a scene."""
+    return f"cm2e_s{seed}_{index:04d}"
+
+
+_SCENE_INDEX = re.compile(r"_(\d+)$")
+
+
+def scene_index(scene: str) -> int:
+    """Inverse of :func:`scene_name` (also reads the seedless ``cm2e_<index>`` of generator 1.0 datasets)."""
+    m = _SCENE_INDEX.search(scene)
+    if m is None:
+        raise ValueError(f"{scene!r} is not a generated scene name")
+    return int(m.group(1))
 
 
 def scene_id_for(scene: str) -> str:
@@ -129,7 +147,7 @@ def assign_scene_splits(params: GenerationParams) -> dict[str, str]:
     roles = {}
     for rank, idx in enumerate(order):
         role = "val_unseen" if rank < n_unseen else "test" if rank < n_unseen + n_test else "train"
-        roles[scene_name(int(idx))] = role
+        roles[scene_name(int(idx), params.seed)] = role
     return dict(sorted(roles.items()))
 
 
@@ -227,7 +245,7 @@ def build_scene(index: int, role: str, params: GenerationParams, layout: Layout)
     """Build one house and its paths (with instructions and follower ground truth); returns the shard."""
     from habitat_extensions.datasets import _world
 
-    scene = scene_name(index)
+    scene = scene_name(index, params.seed)
     house = _world.make_house(params, index, scene)
     glb = _world.write_scene_files(house, layout.scenes_dir)
     agent = _world.make_agent(glb)
@@ -464,8 +482,10 @@ def generate(
     core = _manifest_core(params, name)
     final_manifest = layout.dataset_dir / "manifest.json"
     if _check_manifest(final_manifest, core):
-        _restore_scene_files(range(params.scenes), params, layout)  # in case scene_datasets/ was deleted
-        return read_json_gz(final_manifest)
+        manifest = read_json_gz(final_manifest)
+        # In case scene_datasets/ was deleted: the scenes this dataset names (its own names, whatever they are).
+        _restore_scene_files(sorted(manifest.get("scene_splits", {})), params, layout)
+        return manifest
     if layout.dataset_dir.exists():
         raise ManifestMismatchError(
             f"{layout.dataset_dir} exists but has no manifest.json (not written by this generator, or damaged); "
@@ -480,7 +500,7 @@ def generate(
     shards: dict[str, dict[str, Any]] = {}
     pending: list[tuple[int, str, dict[str, Any], str, str]] = []
     for index in range(params.scenes):
-        scene = scene_name(index)
+        scene = scene_name(index, params.seed)
         path = layout.shard(scene)
         if path.is_file():
             try:
@@ -491,7 +511,7 @@ def generate(
             except DatasetError:
                 pass  # unreadable shard: rebuild it
         pending.append((index, roles[scene], params.to_dict(), str(layout.out), name))
-    _restore_scene_files([s["index"] for s in shards.values()], params, layout)
+    _restore_scene_files(sorted(shards), params, layout)
 
     bar = tqdm(total=params.scenes, initial=len(shards), desc="scenes", unit="scene", disable=not progress)
     if workers <= 1 or len(pending) <= 1:
@@ -527,17 +547,17 @@ def generate(
     return manifest
 
 
-def _restore_scene_files(indices: Sequence[int], params: GenerationParams, layout: Layout) -> None:
+def _restore_scene_files(scenes: Sequence[str], params: GenerationParams, layout: Layout) -> None:
     """Finished scenes whose files are gone (deleted, or a kill between shard and scene): rewrite them.
 
-    Houses are deterministic from (seed, index), so the rewritten files equal the lost ones.
+    Houses are deterministic from (seed, index, scene name), so the rewritten files equal the lost ones.
     """
     from habitat_extensions.datasets import _world
 
-    for index in indices:
-        scene = scene_name(index)
+    for scene in scenes:
         if not (layout.scenes_dir / scene / f"{scene}.glb").is_file():
-            _world.write_scene_files(_world.make_house(params, index, scene), layout.scenes_dir)
+            house = _world.make_house(params, scene_index(scene), scene)
+            _world.write_scene_files(house, layout.scenes_dir)
 
 
 def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:

@@ -22,6 +22,8 @@ from typing import Any, Optional
 
 import numpy as np
 
+from habitat_extensions.conventions import yaw_of_direction
+
 PAD_TOKEN = "<pad>"
 UNK_TOKEN = "<unk>"
 PAD_INDEX = 0
@@ -98,11 +100,6 @@ class PathFacts:
     start_room: Optional[str]
     length_m: float = 0.0
     used_landmarks: list[str] = field(default_factory=list)
-
-
-def yaw_of_direction(dx: float, dz: float) -> float:
-    """habitat yaw (radians, + = left turn) of an agent facing along (dx, dz): facing(yaw) = (-sin, -cos)."""
-    return math.atan2(-dx, -dz)
 
 
 def signed_turn_deg(d_in: Sequence[float], d_out: Sequence[float]) -> float:

@@ -26,11 +26,11 @@ from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
+from habitat.datasets.vln.r2r_vln_dataset import DEFAULT_SCENE_PATH_PREFIX  # what R2RVLN-v1 strips
 
 from habitat_extensions.conventions import Action
 from habitat_extensions.datasets.io import DatasetError, read_json_gz
 
-DEFAULT_SCENE_PATH_PREFIX = "data/scene_datasets/"  # what habitat's R2RVLN-v1 loader strips
 NAVIGABLE_TOLERANCE_M = 0.3  # a point counts as navigable if it snaps this close on the embedded grid
 
 
@@ -45,8 +45,9 @@ class Problem:
         return f"{where}: {self.message}"
 
 
-def resolve_scene_path(scene_id: str, scenes_dir: str) -> str:
-    """The scene file habitat's R2RVLN-v1 loader opens for ``scene_id``."""
+def dataset_scene_path(scene_id: str, scenes_dir: str) -> str:
+    """The scene file habitat's R2RVLN-v1 loader opens for an episode's ``scene_id`` (not the embedded
+    simulator's own look-up of ``config.scene``: that is ``simulator.find_embedded_scene_file``)."""
     if scene_id.startswith(DEFAULT_SCENE_PATH_PREFIX):
         scene_id = scene_id[len(DEFAULT_SCENE_PATH_PREFIX) :]
     return os.path.join(scenes_dir, scene_id)
@@ -141,7 +142,7 @@ def _check_episode(
     scene_id = ep.get("scene_id")
     if not isinstance(scene_id, str):
         return
-    scene_path = resolve_scene_path(scene_id, scenes_dir)
+    scene_path = dataset_scene_path(scene_id, scenes_dir)
     if not os.path.isfile(scene_path):
         bad(f"unknown scene {scene_id!r}: scene file {scene_path} not found")
         return

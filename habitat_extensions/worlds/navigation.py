@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Optional, Union
 import numpy as np
 from scipy import ndimage
 
+from habitat_extensions.conventions import DEFAULT_MAP, MAX_CLIMB_M
 from habitat_extensions.semantics import MPCAT40_ID
 
 if TYPE_CHECKING:
@@ -28,8 +29,10 @@ if TYPE_CHECKING:
 DEFAULT_AGENT_RADIUS = 0.1
 DEFAULT_AGENT_HEIGHT = 1.5
 # Boxes whose top is below floor + this do not block (door sills, rugs); the floor itself never blocks.
-DEFAULT_MAX_CLIMB = 0.1
-CELL_SIZE = 0.05
+# habitat's agent max_climb (conventions.MAX_CLIMB_M, 0.2 m); the simulator passes its agent config's value.
+DEFAULT_MAX_CLIMB = MAX_CLIMB_M
+# The grid's cells are the egocentric map's (5 cm).
+CELL_SIZE = DEFAULT_MAP.cell_size
 _NON_OBSTACLE = frozenset({MPCAT40_ID["floor"], MPCAT40_ID["ceiling"]})
 _STRUCTURE_PRIORITY = frozenset({MPCAT40_ID["wall"], MPCAT40_ID["window"], MPCAT40_ID["column"]})
 
@@ -297,16 +300,24 @@ class GridPathfinder:
         return np.array([x, self.grid.floor_y, z], dtype=np.float32)
 
     def get_topdown_view(self, meters_per_pixel: float, height: float, eps: float = 0.5) -> np.ndarray:
-        """Boolean navigability image over :meth:`get_bounds`: rows along +z, columns along +x."""
+        """Boolean navigability image over :meth:`get_bounds`: rows along +z, columns along +x.
+
+        habitat-sim's ``PathFinder::getTopDownView`` rule: ``int(span / meters_per_pixel)`` pixels per axis
+        (truncated) and pixel (h, w) is the navigability of the *corner* point (min_x + w * mpp, min_z + h * mpp),
+        not of a pixel centre. A point exactly on a grid-cell boundary (up to float32 noise of the bounds)
+        counts in the cell above it.
+        """
         lo, hi = self._bounds
-        w = max(math.ceil((hi[0] - lo[0]) / meters_per_pixel), 1)
-        h = max(math.ceil((hi[2] - lo[2]) / meters_per_pixel), 1)
+        mpp32 = np.float32(meters_per_pixel)  # habitat-sim divides float spans by a float
+        w = int(np.float32(hi[0] - lo[0]) / mpp32)
+        h = int(np.float32(hi[2] - lo[2]) / mpp32)
         if abs(height - self.grid.floor_y) > max(eps, 0.5):
             return np.zeros((h, w), dtype=bool)
-        xs = lo[0] + (np.arange(w) + 0.5) * meters_per_pixel
-        zs = lo[2] + (np.arange(h) + 0.5) * meters_per_pixel
-        cols = np.floor((xs - self.grid.origin[0]) / self.grid.cell_size).astype(np.int64)
-        rows = np.floor((zs - self.grid.origin[1]) / self.grid.cell_size).astype(np.int64)
+        xs = float(lo[0]) + np.arange(w) * meters_per_pixel
+        zs = float(lo[2]) + np.arange(h) * meters_per_pixel
+        cs = self.grid.cell_size
+        cols = np.floor((xs - self.grid.origin[0]) / cs + 1e-4).astype(np.int64)
+        rows = np.floor((zs - self.grid.origin[1]) / cs + 1e-4).astype(np.int64)
         ok_c = (cols >= 0) & (cols < self.grid.shape[1])
         ok_r = (rows >= 0) & (rows < self.grid.shape[0])
         out = self.grid.nav[np.clip(rows, 0, self.grid.shape[0] - 1)][
