@@ -7,7 +7,11 @@ from pathlib import Path
 
 from habitat_extensions.registration import register_all as register_habitat_extensions
 
-REGISTERING_MODULES: tuple[str, ...] = ("cm2_habitat.trainer",)
+REGISTERING_MODULES: tuple[str, ...] = (
+    "cm2_habitat.configs",
+    "cm2_habitat.trainer",
+    "cm2_habitat.policy",
+)
 
 
 def config_dir() -> Path:

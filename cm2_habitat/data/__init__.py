@@ -1,0 +1,1 @@
+"""CM2 training data: collection along reference paths, the LMDB sample store and training batches."""

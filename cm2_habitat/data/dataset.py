@@ -1,0 +1,136 @@
+"""Training batches from a :class:`~cm2_habitat.data.store.SampleStore`, with a resumable, rank-aware order.
+
+A stored sample holds uint8 maps; here they become the model's inputs and the losses' targets:
+occupancy_input (3, S, S) = u8 / 255; chi_hat ids -> one-hot (27, S, S); GT maps -> int64 targets (and one-hot
+for cm2_gt); waypoints (k, 4) [row, col, visible, traversed] -> Gaussian heatmaps (k, 24, 24); relative pose ->
+the start heatmap P^0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset, Sampler
+
+from cm2_habitat.models.targets import gaussian_heatmaps, start_heatmap
+from habitat_extensions.conventions import MapGeometry, world_to_local
+from habitat_extensions.semantics import NUM_CM2_CLASSES
+
+from .store import SampleStore
+
+
+def sample_to_tensors(
+    sample: dict[str, np.ndarray], episode: dict[str, np.ndarray], geometry: MapGeometry, variant: str = "cm2"
+) -> dict[str, torch.Tensor]:
+    """One stored sample (+ its episode arrays) -> model inputs and loss targets (unbatched)."""
+    out: dict[str, torch.Tensor] = {}
+    gt_semantic = torch.from_numpy(sample["gt_semantic"].astype(np.int64))
+    out["occupancy_target"] = torch.from_numpy(sample["gt_occupancy"].astype(np.int64))
+    out["semantic_target"] = gt_semantic
+    if variant == "cm2":
+        out["occupancy_input"] = torch.from_numpy(sample["occupancy_input"]).float() / 255.0
+        chi = torch.from_numpy(sample["semantic_projection"].astype(np.int64))
+        out["semantic_projection"] = F.one_hot(chi, NUM_CM2_CLASSES).permute(2, 0, 1).float()
+    else:
+        out["semantic_map_gt"] = F.one_hot(gt_semantic, NUM_CM2_CLASSES).permute(2, 0, 1).float()
+    wp = torch.from_numpy(sample["waypoints"].astype(np.float32))
+    out["waypoint_heatmaps"] = gaussian_heatmaps(
+        wp[:, :2] / geometry.heatmap_downsample, geometry.heatmap_size
+    )
+    out["waypoint_visible"] = wp[:, 2]
+    out["waypoint_traversed"] = wp[:, 3]
+    out["waypoint_rc"] = wp[:, :2] / geometry.heatmap_downsample  # heatmap coords, for PCW
+    pose = sample["relative_pose"].astype(np.float64)
+    start_local = world_to_local(np.zeros(2), pose[:2], float(pose[2]))
+    out["start_heatmap"] = start_heatmap(start_local, geometry)
+    out["instruction_ids"] = torch.from_numpy(episode["instruction_ids"].astype(np.int64))
+    out["instruction_mask"] = torch.from_numpy(episode["instruction_mask"].astype(np.int64))
+    return out
+
+
+def collate(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Stack; instructions are padded to the longest in the batch (mask 0 on padding)."""
+    batch: dict[str, torch.Tensor] = {}
+    longest = max(int(item["instruction_ids"].shape[0]) for item in items)
+    for key in items[0]:
+        values = [item[key] for item in items]
+        if key in ("instruction_ids", "instruction_mask"):
+            values = [F.pad(v, (0, longest - v.shape[0])) for v in values]
+        batch[key] = torch.stack(values)
+    return batch
+
+
+class CM2SampleDataset(Dataset):
+    """Map-style dataset over every sample of the completed episodes of a store (fixed, sorted order)."""
+
+    def __init__(self, path: str, geometry: MapGeometry, variant: str = "cm2") -> None:
+        self.path, self.geometry, self.variant = path, geometry, variant
+        store = SampleStore(path, readonly=True)
+        self.index = store.index()
+        store.close()
+        if not self.index:
+            raise RuntimeError(f"sample store {path} has no completed episodes: run the collect stage first")
+        self._store: SampleStore | None = None
+        self._episodes: dict[str, dict[str, np.ndarray]] = {}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _open(self) -> SampleStore:
+        # Opened lazily so each DataLoader worker has its own LMDB handle.
+        if self._store is None:
+            self._store = SampleStore(self.path, readonly=True)
+        return self._store
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        key, t = self.index[i]
+        store = self._open()
+        if key not in self._episodes:
+            self._episodes[key] = store.get_episode(key)
+        return sample_to_tensors(store.get_sample(key, t), self._episodes[key], self.geometry, self.variant)
+
+
+class ResumableBatchSampler(Sampler[list[int]]):
+    """Batches of epoch-wise permutations from (seed, epoch), split across ranks, starting at ``start_sample``.
+
+    The order depends only on (seed, epoch), never on global RNG state, and the position is just the number of
+    samples this rank has consumed, so a resumed run (and a DataLoader with prefetching workers) draws exactly
+    the same batches. Every rank gets ``length // world_size`` indices per epoch (the tail is dropped).
+    """
+
+    def __init__(
+        self,
+        length: int,
+        batch_size: int,
+        seed: int,
+        rank: int = 0,
+        world_size: int = 1,
+        start_sample: int = 0,
+    ) -> None:
+        self.length, self.batch_size, self.seed = length, batch_size, seed
+        self.rank, self.world_size, self.start_sample = rank, world_size, start_sample
+        self.per_rank = length // world_size
+        if self.per_rank == 0:
+            raise RuntimeError(f"{length} samples cannot be split over {world_size} ranks")
+        self._cache: tuple[int, list[int]] | None = None
+
+    def order(self, epoch: int) -> list[int]:
+        if self._cache is None or self._cache[0] != epoch:
+            generator = torch.Generator().manual_seed(self.seed * 100_003 + epoch)
+            perm = torch.randperm(self.length, generator=generator)[: self.per_rank * self.world_size]
+            self._cache = (epoch, perm[self.rank :: self.world_size].tolist())
+        return self._cache[1]
+
+    def index_at(self, n: int) -> int:
+        """The dataset index of this rank's n-th sample overall."""
+        return self.order(n // self.per_rank)[n % self.per_rank]
+
+    def __iter__(self):
+        n = self.start_sample
+        while True:
+            yield [self.index_at(n + i) for i in range(self.batch_size)]
+            n += self.batch_size
+
+    def __len__(self) -> int:  # infinite; DataLoader only needs it for len(loader)
+        return 1 << 62

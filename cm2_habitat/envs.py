@@ -1,0 +1,197 @@
+"""Vector environments for CM2: habitat VectorEnv workers that import our registrations first.
+
+``CM2VectorEnvFactory`` is a habitat-baselines ``VectorEnvFactory`` (select it with
+``habitat_baselines.vector_env_factory._target_: cm2_habitat.envs.CM2VectorEnvFactory``). It splits scenes over
+workers like ``HabitatVectorEnvFactory`` but builds :class:`CM2Env` (a habitat ``RLEnv``) instead of the gym
+wrapper, because CM2 steps with ``{"action": a, "action_args": {"predicted_waypoints": ...}}`` for the PCW
+measure, which the gym wrapper's discrete action space rejects. Workers are separate processes and do not
+inherit the parent's registry: :func:`make_cm2_env` calls ``register_all()`` inside the worker.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from collections.abc import Collection
+from typing import Any
+
+import habitat
+import numpy as np
+from habitat import ThreadedVectorEnv, VectorEnv, logger
+from habitat.config import read_write
+from habitat_baselines.common.env_factory import VectorEnvFactory
+from omegaconf import DictConfig
+
+AGENT_STATE_KEY = "_cm2_agent_state"
+
+
+class CM2Env(habitat.RLEnv):
+    """habitat.Env as an RLEnv with no reward; ``info`` is the task's metrics after every step."""
+
+    def __init__(self, config: DictConfig, dataset: habitat.Dataset | None = None) -> None:
+        super().__init__(config, dataset)
+        self.original_action_space = self.action_space  # VectorEnv asks every worker for it
+
+        self._semantic_frames = False
+        self._to_class: Any = None
+        self._follower: Any = None
+        self._follower_target = 0
+
+    # ---- optional extras, switched on by the caller through VectorEnv.call --------------------------------
+    def enable_semantic_frames(self) -> bool:
+        """Add "semantic_frame" (H, W) uint8 CM2 class ids of the semantic camera to every observation."""
+        from habitat_extensions.sensors import InstanceToClass
+
+        self._semantic_frames, self._to_class = True, InstanceToClass()
+        return True
+
+    def _extras(self, observations: Any) -> Any:
+        if self._semantic_frames:
+            semantic = np.asarray(observations["semantic"])
+            observations["semantic_frame"] = self._to_class(
+                self.habitat_env.sim,
+                self.habitat_env.current_episode.scene_id,
+                semantic.reshape(semantic.shape[:2]),
+            )
+        return observations
+
+    def reset(self, *args: Any, **kwargs: Any) -> Any:
+        self._follower_target = 0
+        return self._extras(super().reset(*args, **kwargs))
+
+    def step(self, *args: Any, **kwargs: Any) -> tuple[Any, float, bool, dict]:
+        observations, reward, done, info = super().step(*args, **kwargs)
+        # The state after this step, taken before VectorEnv's auto-reset (the leaderboard path needs it).
+        info = {**info, AGENT_STATE_KEY: self.agent_state()}
+        return self._extras(observations), reward, done, info
+
+    def follower_action(self, goal_radius: float = 0.5) -> int:
+        """The greedy geodesic follower's action towards the next reference-path node (STOP at the last)."""
+        from habitat_extensions.worlds.follower import GreedyFollower
+
+        if self._follower is None:
+            self._follower = GreedyFollower(self.habitat_env.sim, goal_radius)
+        path = self.habitat_env.current_episode.reference_path
+        while self._follower_target < len(path) - 1:
+            action = self._follower.get_next_action(path[self._follower_target])
+            if int(action) != 0:
+                return int(action)
+            self._follower_target += 1  # reached this node: on to the next one
+        return int(self._follower.get_next_action(path[-1]))
+
+    def get_reward_range(self) -> tuple[float, float]:
+        return (0.0, 0.0)
+
+    def get_reward(self, observations: Any) -> float:
+        return 0.0
+
+    def get_done(self, observations: Any) -> bool:
+        return self.habitat_env.episode_over
+
+    def get_info(self, observations: Any) -> dict:
+        return self.habitat_env.get_metrics()
+
+    def agent_state(self) -> dict[str, list[float]]:
+        """World position (x, y, z) and rotation [x, y, z, w] of the agent (for the leaderboard file)."""
+        from habitat_extensions.mapping import quaternion_to_coeffs
+
+        state = self.habitat_env.sim.get_agent_state()
+        return {
+            "position": [float(v) for v in state.position],
+            "rotation": [float(v) for v in quaternion_to_coeffs(state.rotation)],
+        }
+
+
+def make_cm2_env(config: DictConfig, episode_ids: Collection[str] | None = None) -> CM2Env:
+    """Worker-side constructor: registrations, the dataset (optionally filtered to ``episode_ids``), the env."""
+    import torch
+
+    from cm2_habitat.registration import register_all
+
+    # One thread per worker: the sensors' torch ops on small tensors run ~10x slower when every worker
+    # spawns a thread per core (measured on 2 cores: 0.61 s -> 0.065 s per step at 192 x 192).
+    torch.set_num_threads(1)
+    register_all()
+    dataset = habitat.make_dataset(config.habitat.dataset.type, config=config.habitat.dataset)
+    if episode_ids is not None:
+        wanted = {str(e) for e in episode_ids}
+        dataset.episodes = [e for e in dataset.episodes if str(e.episode_id) in wanted]
+    env = CM2Env(config, dataset)
+    env.seed(config.habitat.seed)
+    return env
+
+
+def dataset_episodes(config: DictConfig) -> list[Any]:
+    """The episodes of ``config.habitat.dataset`` (loaded in the calling process)."""
+    dataset = habitat.make_dataset(config.habitat.dataset.type, config=config.habitat.dataset)
+    return list(dataset.episodes)
+
+
+class CM2VectorEnvFactory(VectorEnvFactory):
+    def construct_envs(
+        self,
+        config: DictConfig,
+        workers_ignore_signals: bool = False,
+        enforce_scenes_greater_eq_environments: bool = False,
+        is_first_rank: bool = True,
+        episode_ids: Collection[str] | None = None,
+        shuffle_scenes: bool = True,
+    ) -> VectorEnv:
+        """One worker per scene group (at most ``habitat_baselines.num_environments``).
+
+        episode_ids: run only these episodes (resumed collection / evaluation); scenes without any are dropped.
+        Each worker gets a disjoint set of scenes when there are enough; otherwise fewer workers are made (so an
+        episode is never run twice, which evaluation and collection both rely on).
+        """
+        num_environments = int(config.habitat_baselines.num_environments)
+        if num_environments < 1:
+            raise RuntimeError("habitat_baselines.num_environments must be strictly positive")
+        episodes = dataset_episodes(config)
+        if episode_ids is not None:
+            wanted = {str(e) for e in episode_ids}
+            episodes = [e for e in episodes if str(e.episode_id) in wanted]
+        scenes = sorted({e.scene_id for e in episodes})
+        if not scenes:
+            raise RuntimeError(
+                f"no episodes to run in {config.habitat.dataset.data_path} (split {config.habitat.dataset.split})"
+            )
+        if shuffle_scenes:
+            random.Random(config.habitat.seed).shuffle(scenes)
+        num_environments = min(num_environments, len(scenes))
+        splits: list[list[str]] = [[] for _ in range(num_environments)]
+        for i, scene in enumerate(scenes):
+            splits[i % num_environments].append(scene)
+
+        configs = []
+        for index, scene_split in enumerate(splits):
+            proc_config = config.copy()
+            with read_write(proc_config):
+                task_config = proc_config.habitat
+                task_config.seed = task_config.seed + index
+                # The dataset loader matches content_scenes against the scene file's basename.
+                task_config.dataset.content_scenes = [
+                    os.path.splitext(os.path.basename(s))[0] for s in scene_split
+                ]
+            configs.append(proc_config)
+        ids = None if episode_ids is None else [str(e.episode_id) for e in episodes]
+        vector_env_cls = ThreadedVectorEnv if int(os.environ.get("HABITAT_ENV_DEBUG", 0)) else VectorEnv
+        if vector_env_cls is ThreadedVectorEnv:
+            logger.warn("HABITAT_ENV_DEBUG: threaded vector env")
+        return vector_env_cls(
+            make_env_fn=make_cm2_env,
+            env_fn_args=tuple((c, ids) for c in configs),
+            workers_ignore_signals=workers_ignore_signals,
+        )
+
+
+def construct_envs(config: DictConfig, **kwargs: Any) -> VectorEnv:
+    """Instantiate ``habitat_baselines.vector_env_factory`` (ours by default) and build the envs."""
+    from hydra.utils import instantiate
+
+    factory = instantiate(config.habitat_baselines.vector_env_factory)
+    if not isinstance(factory, CM2VectorEnvFactory):
+        raise TypeError(
+            "CM2 needs habitat_baselines.vector_env_factory._target_=cm2_habitat.envs.CM2VectorEnvFactory "
+            f"(got {type(factory).__name__}): its workers register CM2's sensors and accept action_args"
+        )
+    return factory.construct_envs(config, **kwargs)

@@ -1,0 +1,124 @@
+"""Weight-free local planner on an egocentric occupancy map: an FMM distance field from the short-term goal.
+
+The map follows ``habitat_extensions.conventions``: the agent stands at the centre (row H/2, col W/2) facing up
+(decreasing row); its left is decreasing column. ``skfmm.distance`` gives the geodesic distance to the goal over
+the non-occupied cells (obstacles inflated by the agent radius); the action is the one that descends it with the
+VLN-CE action set (0.25 m forward, 15 degree turns).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import skfmm
+from scipy import ndimage
+
+from habitat_extensions.conventions import DEFAULT_MAP, FORWARD_STEP_M, TURN_ANGLE_DEG, Action, MapGeometry
+
+UNREACHABLE = 1e9
+
+
+@dataclass
+class PlannerConfig:
+    obstacle_inflation_m: float = 0.15
+    goal_radius_m: float = 0.3
+    num_directions: int = 72
+    lookahead_cells: float = 10.0
+
+
+def inflate_obstacles(occupied: np.ndarray, radius_cells: float) -> np.ndarray:
+    """Occupied cells grown by ``radius_cells`` (Euclidean), bool (H, W)."""
+    if radius_cells <= 0 or not occupied.any():
+        return occupied.astype(bool)
+    return ndimage.distance_transform_edt(~occupied.astype(bool)) <= radius_cells
+
+
+def distance_field(traversable: np.ndarray, goal_rc: tuple[float, float]) -> np.ndarray:
+    """Geodesic distance (cells) from every traversable cell to the goal; UNREACHABLE elsewhere.
+
+    A goal inside an obstacle is moved to the nearest traversable cell first.
+    """
+    traversable = traversable.astype(bool)
+    h, w = traversable.shape
+    gr = int(np.clip(math.floor(goal_rc[0]), 0, h - 1))
+    gc = int(np.clip(math.floor(goal_rc[1]), 0, w - 1))
+    if not traversable[gr, gc]:
+        if not traversable.any():
+            return np.full((h, w), UNREACHABLE)
+        _, (rows, cols) = ndimage.distance_transform_edt(~traversable, return_indices=True)
+        gr, gc = int(rows[gr, gc]), int(cols[gr, gc])
+    phi = np.ones((h, w))
+    phi[gr, gc] = -1.0
+    field = skfmm.distance(np.ma.MaskedArray(phi, ~traversable), dx=1.0)
+    out = np.ma.filled(field, UNREACHABLE).astype(np.float64)
+    out[out < 0] = 0.0  # the goal cell itself (zero level sits half a cell away)
+    return out
+
+
+def _segment_free(traversable: np.ndarray, start: np.ndarray, end: np.ndarray) -> bool:
+    n = math.ceil(np.abs(end - start).max()) * 2 + 1
+    pts = np.floor(start[None] + np.linspace(0.0, 1.0, n)[:, None] * (end - start)[None]).astype(int)
+    h, w = traversable.shape
+    if (pts < 0).any() or (pts[:, 0] >= h).any() or (pts[:, 1] >= w).any():
+        return False
+    return bool(traversable[pts[:, 0], pts[:, 1]].all())
+
+
+class FMMPlanner:
+    """Chooses MOVE_FORWARD / TURN_LEFT / TURN_RIGHT towards a goal on an egocentric map (no STOP: the controller
+    decides when to stop)."""
+
+    def __init__(self, config: PlannerConfig | None = None, geometry: MapGeometry = DEFAULT_MAP) -> None:
+        self.config = config or PlannerConfig()
+        self.geometry = geometry
+        self.step_cells = FORWARD_STEP_M / geometry.cell_size
+        self.half_turn = math.radians(TURN_ANGLE_DEG) / 2.0
+
+    def traversable(self, occupied: np.ndarray) -> np.ndarray:
+        """Non-occupied cells after inflation; the agent's own footprint is always traversable."""
+        radius = self.config.obstacle_inflation_m / self.geometry.cell_size
+        free = ~inflate_obstacles(occupied, radius)
+        c = self.geometry.center
+        r = max(1, math.ceil(radius))
+        free[c - r : c + r + 1, c - r : c + r + 1] = True
+        return free
+
+    def act(self, occupied: np.ndarray, goal_rc: tuple[float, float]) -> int | None:
+        """The action towards ``goal_rc`` (continuous map (row, col)); None when the goal is already reached."""
+        centre = np.array([self.geometry.size / 2.0, self.geometry.size / 2.0])
+        goal = np.asarray(goal_rc, dtype=np.float64)
+        if np.linalg.norm(goal - centre) * self.geometry.cell_size <= self.config.goal_radius_m:
+            return None
+        traversable = self.traversable(occupied)
+        field = distance_field(traversable, tuple(goal))
+        # Candidate headings theta (counter-clockwise from "up", i.e. positive = to the agent's left), scored by
+        # the field bilinearly interpolated a little beyond one step (a 5-cell circle alone quantises badly).
+        thetas = np.linspace(-math.pi, math.pi, self.config.num_directions, endpoint=False)
+        radius = max(self.step_cells, self.config.lookahead_cells)
+        ends = centre[None] + radius * np.stack([-np.cos(thetas), -np.sin(thetas)], axis=1)
+        # map_coordinates indexes cell centres at integers: shift by half a cell.
+        values = ndimage.map_coordinates(field, (ends - 0.5).T, order=1, mode="constant", cval=UNREACHABLE)
+        # Directions whose next step would cross an obstacle are not candidates (else turn-back-and-forth at
+        # the corner of an inflated obstacle).
+        steps = centre[None] + self.step_cells * np.stack([-np.cos(thetas), -np.sin(thetas)], axis=1)
+        blocked = np.array([not _segment_free(traversable, centre, end) for end in steps])
+        values[blocked] = UNREACHABLE
+        if values.min() >= UNREACHABLE / 2:
+            # Goal unreachable on this map: head straight for it.
+            d = goal - centre
+            theta = math.atan2(-d[1], -d[0])
+        else:
+            # Among near-best directions prefer the one closest to the current heading (fewer turns).
+            near = np.flatnonzero(values <= values.min() + 0.02 * radius)
+            theta = float(thetas[near[np.argmin(np.abs(thetas[near]))]])
+        if abs(theta) <= self.half_turn + 1e-6:
+            forward_end = centre + self.step_cells * np.array([-1.0, 0.0])
+            if _segment_free(traversable, centre, forward_end):
+                return int(Action.MOVE_FORWARD)
+            # Blocked straight ahead although the field descends there (discretisation): turn off the obstacle.
+            left = values[np.argmin(np.abs(thetas - 2 * self.half_turn))]
+            right = values[np.argmin(np.abs(thetas + 2 * self.half_turn))]
+            theta = 1.0 if left <= right else -1.0
+        return int(Action.TURN_LEFT if theta > 0 else Action.TURN_RIGHT)

@@ -1,0 +1,390 @@
+"""The CM2 navigation policy: observations -> maps -> CM2 -> waypoints -> controller -> actions.
+
+Data flows one way: simulator observations (depth, RGB, ``relative_pose``, ``instruction_tokens``) ->
+:class:`ObservationMapper` (ground projection, per-environment :class:`~habitat_extensions.mapping.GlobalMap`,
+egocentric crop, segmenter chi_hat) -> :class:`~cm2_habitat.models.CM2` -> decoded waypoints (mode + confidence)
+-> :class:`~cm2_habitat.controller.WaypointController` -> actions. Per-environment episode state (global map,
+encoded instruction, collision marks) is reset where habitat's not-done mask is False.
+
+The same :class:`ObservationMapper` builds the training inputs during data collection, so training and
+navigation see identical inputs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from habitat_baselines.common.baseline_registry import baseline_registry
+from habitat_baselines.rl.ppo.policy import Policy
+from torch import nn
+
+from cm2_habitat.controller import DDPPOLocalPolicy, WaypointController
+from cm2_habitat.models import CM2, RGBSegmentationUNet, decode_waypoints
+from cm2_habitat.models.inference import prepare_for_inference
+from cm2_habitat.models.targets import start_heatmap
+from cm2_habitat.planner import FMMPlanner, PlannerConfig
+from habitat_extensions.conventions import Action, MapGeometry, Occupancy, local_to_world, world_to_local
+from habitat_extensions.mapping import CameraIntrinsics, GlobalMap, GroundProjector
+from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES
+
+# Observation uuids (habitat's stock sensors and habitat_extensions.sensors).
+RGB, DEPTH = "rgb", "depth"
+RELATIVE_POSE = "relative_pose"
+INSTRUCTION = "instruction_tokens"
+PROJECTED_SEMANTICS = "projected_semantics"
+GT_SEMANTIC_MAP = "gt_semantic_map"
+GT_OCCUPANCY_MAP = "gt_occupancy_map"
+REFERENCE_WAYPOINTS = "reference_waypoints"
+FREE_SPACE = CM2_CLASS_ID["free-space"]
+
+
+def quantize(probs: torch.Tensor) -> torch.Tensor:
+    """Probabilities -> uint8 (how the store keeps them); the model always sees the de-quantized values."""
+    return (probs.clamp(0, 1) * 255.0).round().to(torch.uint8)
+
+
+def load_segmenter(cm2_cfg: Any, device: torch.device) -> RGBSegmentationUNet:
+    """The pretrained RGB segmenter named by ``cm2.segmenter.checkpoint`` (clear error when missing/bad)."""
+    import os
+
+    path = cm2_cfg.segmenter.checkpoint
+    if not os.path.isfile(path):
+        raise FileNotFoundError(
+            f"segmenter checkpoint {path!r} (cm2.segmenter.checkpoint) does not exist: run the segmenter stage "
+            "(--config-name=rgb_segmentation) first, or set cm2.segmenter.use_gt_semantics=True"
+        )
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        net = RGBSegmentationUNet(use_depth=bool(state["use_depth"]), widths=tuple(state["widths"]))
+        net.load_state_dict(state["state_dict"])
+    except Exception as err:
+        raise ValueError(
+            f"segmenter checkpoint {path!r} (cm2.segmenter.checkpoint) is unusable: {err}"
+        ) from err
+    return prepare_for_inference(net.to(device))
+
+
+def segment(
+    segmenter: RGBSegmentationUNet, rgb: torch.Tensor, depth_m: torch.Tensor, downsample: int = 1
+) -> torch.Tensor:
+    """Per-pixel class probabilities (B, 27, H, W) from RGB (B, H, W, 3) uint8 (and depth (B, 1, H, W) m)."""
+    image = rgb.permute(0, 3, 1, 2).float() / 255.0
+    if segmenter.use_depth:
+        image = torch.cat([image, depth_m], dim=1)
+    size = image.shape[-2:]
+    if downsample > 1:
+        image = F.interpolate(image, scale_factor=1.0 / downsample, mode="bilinear", align_corners=False)
+    logits = segmenter(image)
+    if downsample > 1:
+        logits = F.interpolate(logits, size=size, mode="bilinear", align_corners=False)
+    return logits.softmax(dim=1)
+
+
+class ObservationMapper:
+    """Per-environment mapping state and the map inputs of CM2 for one batch of observations."""
+
+    def __init__(
+        self,
+        num_envs: int,
+        camera: CameraIntrinsics,
+        geometry: MapGeometry,
+        segmenter: RGBSegmentationUNet | None,
+        use_gt_semantics: bool,
+        device: torch.device,
+        global_size: int | None = None,
+        segmenter_downsample: int = 1,
+    ) -> None:
+        self.geometry, self.device = geometry, device
+        self.projector = GroundProjector(camera, geometry, device=device)
+        # Large enough for a 500-step episode (125 m of travel is unlikely; VLN-CE paths are ~10 m).
+        self.global_map = GlobalMap(
+            num_envs,
+            size=global_size or 4 * geometry.size,
+            cell_size=geometry.cell_size,
+            egocentric=geometry,
+            device=device,
+        )
+        self.segmenter, self.use_gt_semantics = segmenter, use_gt_semantics
+        self.segmenter_downsample = segmenter_downsample
+
+    @torch.no_grad()
+    def step(self, observations: dict[str, torch.Tensor], reset: torch.Tensor) -> dict[str, torch.Tensor]:
+        """reset (B,) bool: first step of a new episode. Returns uint8 "occupancy_input" (B, 3, S, S) quantized
+        accumulated occupancy and "semantic_projection" (B, S, S) chi_hat class ids of this frame."""
+        if reset.any():
+            self.global_map.reset(torch.nonzero(reset).flatten().tolist())
+        depth = observations[DEPTH].to(self.device).float().permute(0, 3, 1, 2)  # (B, 1, H, W)
+        pose = observations[RELATIVE_POSE].to(self.device).float()
+        points = self.projector.points(depth)
+        self.global_map.update(self.projector.occupancy_from_points(points).ids, pose)
+        occupancy = quantize(self.global_map.egocentric_crop(pose, self.geometry.size).probs)
+        if self.use_gt_semantics or self.segmenter is None:
+            if PROJECTED_SEMANTICS not in observations:
+                raise KeyError(f"no segmenter and no {PROJECTED_SEMANTICS!r} observation for chi_hat")
+            chi = observations[PROJECTED_SEMANTICS].to(self.device).to(torch.uint8)
+        else:
+            probs = segment(
+                self.segmenter,
+                observations[RGB].to(self.device),
+                self.projector.camera.metric_depth(depth),
+                self.segmenter_downsample,
+            )
+            chi = self.projector.project_labels(probs, NUM_CM2_CLASSES, points, free_class=FREE_SPACE).ids
+        return {"occupancy_input": occupancy, "semantic_projection": chi}
+
+
+def model_inputs(
+    maps: dict[str, torch.Tensor],
+    pose: torch.Tensor,
+    geometry: MapGeometry,
+    variant: str,
+    gt_semantic: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """uint8 maps + episode poses -> the float tensors CM2 takes (same transform as the training dataset)."""
+    out: dict[str, torch.Tensor] = {}
+    if variant == "cm2":
+        out["occupancy_input"] = maps["occupancy_input"].float() / 255.0
+        out["semantic_projection"] = (
+            F.one_hot(maps["semantic_projection"].long(), NUM_CM2_CLASSES).permute(0, 3, 1, 2).float()
+        )
+    else:
+        if gt_semantic is None:
+            raise KeyError(f"cm2_gt needs the {GT_SEMANTIC_MAP!r} observation")
+        out["semantic_map_gt"] = F.one_hot(gt_semantic.long(), NUM_CM2_CLASSES).permute(0, 3, 1, 2).float()
+    poses = pose.detach().cpu().double().numpy()
+    heatmaps = [start_heatmap(world_to_local(np.zeros(2), p[:2], float(p[2])), geometry) for p in poses]
+    out["start_heatmap"] = torch.stack(heatmaps).to(pose.device)
+    return out
+
+
+@dataclass
+class PolicyOutput:
+    actions: torch.Tensor  # (B,) int64
+    waypoints_episode_xz: np.ndarray  # (B, k, 2) predicted waypoints in the episode-start frame
+    waypoints_local_xz: np.ndarray  # (B, k, 2) agent-local
+    confidence: np.ndarray  # (B, k)
+    goal_index: np.ndarray  # (B,) zeta
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+@baseline_registry.register_policy
+class CM2Policy(nn.Module, Policy):
+    """CM2 + segmenter + controller for B environments (habitat-baselines policy registry name "CM2Policy").
+
+    Stateless across episodes apart from the mapping state; no recurrent hidden state (the paper's model is
+    temporally independent), so habitat's ``rnn_hidden_states`` / ``prev_actions`` are ignored.
+    """
+
+    def __init__(
+        self,
+        cm2_cfg: Any,
+        model: CM2,
+        camera: CameraIntrinsics,
+        num_envs: int,
+        segmenter: RGBSegmentationUNet | None = None,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        nn.Module.__init__(self)
+        Policy.__init__(self, None)
+        self.cfg, self.model = cm2_cfg, model
+        self.device = torch.device(device)
+        self.geometry = model.config.geometry
+        self.variant = model.config.variant
+        self.num_envs = num_envs
+        self.mapper = ObservationMapper(
+            num_envs,
+            camera,
+            self.geometry,
+            segmenter,
+            bool(cm2_cfg.segmenter.use_gt_semantics),
+            self.device,
+            segmenter_downsample=int(cm2_cfg.segmenter.input_downsample),
+        )
+        c = cm2_cfg.controller
+        local_policy = None
+        if c.local_policy == "ddppo":
+            local_policy = DDPPOLocalPolicy(c.ddppo_checkpoint, num_envs, self.device)
+        elif c.local_policy != "fmm":
+            raise ValueError(f"cm2.controller.local_policy must be 'fmm' or 'ddppo', got {c.local_policy!r}")
+        planner = FMMPlanner(
+            PlannerConfig(obstacle_inflation_m=c.obstacle_inflation_m, goal_radius_m=c.waypoint_reached_m),
+            self.geometry,
+        )
+        self.controller = WaypointController(c.tau, c.gamma, planner, self.geometry, local_policy)
+        self.local_policy = local_policy
+        self._features: torch.Tensor | None = None
+        self._mask: torch.Tensor | None = None
+        self._collisions: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
+        self._last: list[tuple[np.ndarray, int] | None] = [None] * num_envs
+
+    @classmethod
+    def from_config(
+        cls, config: Any, observation_space: Any = None, action_space: Any = None, **kwargs: Any
+    ) -> CM2Policy:
+        """Build from a full habitat config; weights come from :meth:`load_checkpoint`."""
+        from cm2_habitat.configs import model_config
+
+        device = kwargs.get("device", "cpu")
+        model = CM2(model_config(config.cm2)).to(device).eval()
+        depth_cfg = config.habitat.simulator.agents.main_agent.sim_sensors.depth_sensor
+        segmenter = None
+        if config.cm2.model.variant == "cm2" and not config.cm2.segmenter.use_gt_semantics:
+            segmenter = load_segmenter(config.cm2, torch.device(device))
+        return cls(
+            config.cm2,
+            model,
+            CameraIntrinsics.from_sensor_config(depth_cfg),
+            kwargs.get("num_envs", config.habitat_baselines.num_environments),
+            segmenter,
+            device,
+        )
+
+    def load_checkpoint(self, path: str) -> dict:
+        from cm2_habitat.trainer import load_checkpoint_file
+
+        checkpoint = load_checkpoint_file(path)
+        try:
+            self.model.load_state_dict(checkpoint["state_dict"])
+        except RuntimeError as err:
+            raise ValueError(
+                f"checkpoint {path!r} does not match the model of this config (cm2.model): {err}"
+            ) from err
+        prepare_for_inference(self.model)  # BatchNorm folding + channels_last: the policy never trains
+        return checkpoint
+
+    def pause(self, keep: list[int]) -> None:
+        """Drop the state of paused environments (habitat's VectorEnv.pause_at), keeping ``keep`` in order."""
+        gm = self.mapper.global_map
+        gm.occupancy = gm.occupancy[keep]
+        gm.num_envs = len(keep)
+        if self._features is not None:
+            self._features, self._mask = self._features[keep], self._mask[keep]
+        self._collisions = [self._collisions[i] for i in keep]
+        self._last = [self._last[i] for i in keep]
+        if self.local_policy is not None:
+            lp = self.local_policy
+            lp.hidden, lp.prev_actions, lp.not_done = (
+                lp.hidden[keep],
+                lp.prev_actions[keep],
+                lp.not_done[keep],
+            )
+        self.num_envs = len(keep)
+
+    @torch.no_grad()
+    def _encode(self, tokens: torch.Tensor, reset: torch.Tensor) -> None:
+        ids, mask = tokens[:, 0].long(), tokens[:, 1].long()
+        if (
+            self._features is None
+            or self._features.shape[0] != ids.shape[0]
+            or self._features.shape[1] != ids.shape[1]
+        ):
+            reset = torch.ones_like(reset)
+            self._features = torch.zeros(
+                ids.shape[0], ids.shape[1], self.model.config.feature_dim, device=self.device
+            )
+            self._mask = torch.zeros(ids.shape[0], ids.shape[1], dtype=torch.bool, device=self.device)
+        rows = torch.nonzero(reset).flatten()
+        if len(rows):
+            features, mask_b = self.model.encode_instruction(ids[rows], mask[rows])
+            self._features[rows], self._mask[rows] = features, mask_b
+
+    def _obstacles(
+        self, i: int, occupancy_u8: torch.Tensor, occupied_prob: torch.Tensor | None, pose: np.ndarray
+    ) -> np.ndarray:
+        occ = occupancy_u8.float() / 255.0  # (3, S, S)
+        observed_occupied = (occ[1] > occ[2]) & (occ[0] < 0.5)
+        obstacles = observed_occupied.cpu().numpy()
+        if occupied_prob is not None:
+            unobserved = (occ[0] >= 0.5).cpu().numpy()
+            obstacles |= unobserved & (
+                occupied_prob.cpu().numpy() > self.cfg.controller.predicted_occupied_threshold
+            )
+        if self._collisions[i]:
+            local = world_to_local(np.stack(self._collisions[i]), pose[:2], float(pose[2]))
+            rows, cols = self.geometry.local_to_cell(local[:, 0], local[:, 1])
+            s = self.geometry.size
+            for r, c in zip(np.floor(rows).astype(int), np.floor(cols).astype(int)):
+                obstacles[max(r - 1, 0) : min(r + 2, s), max(c - 1, 0) : min(c + 2, s)] = True
+        return obstacles
+
+    @torch.no_grad()
+    def act(
+        self,
+        observations: dict[str, torch.Tensor],
+        rnn_hidden_states: Any = None,
+        prev_actions: Any = None,
+        masks: torch.Tensor | None = None,
+        deterministic: bool = True,
+    ) -> PolicyOutput:
+        """observations: batched (``habitat_baselines.utils.common.batch_obs``); masks: habitat's (B, 1) not-done
+        masks (False at the first step of an episode, which resets that environment's state)."""
+        if masks is None:
+            raise ValueError("CM2Policy.act needs the not-done masks (False on an episode's first step)")
+        reset = ~masks.reshape(-1).bool().to(self.device)
+        pose_t = observations[RELATIVE_POSE].to(self.device).float()
+        poses = pose_t.cpu().double().numpy()
+        for i in torch.nonzero(reset).flatten().tolist():
+            self._collisions[i], self._last[i] = [], None
+            if self.local_policy is not None:
+                self.local_policy.reset(i)
+        self._encode(observations[INSTRUCTION].to(self.device), reset)
+        maps = self.mapper.step(observations, reset)
+        gt = observations.get(GT_SEMANTIC_MAP)
+        batch = model_inputs(
+            maps, pose_t, self.geometry, self.variant, None if gt is None else gt.to(self.device)
+        )
+        batch["instruction_features"], batch["instruction_mask"] = self._features, self._mask
+        outputs = self.model(batch)
+        decoded = decode_waypoints(outputs["waypoint_heatmaps"], self.geometry)
+        local = decoded.local_xz.cpu().double().numpy()
+        confidence = decoded.confidence.cpu().double().numpy()
+        occupied_prob = None
+        if "occupancy_logits" in outputs and self.cfg.controller.use_predicted_occupancy:
+            occupied_prob = outputs["occupancy_logits"].softmax(1)[:, int(Occupancy.OCCUPIED)]
+        depth_np = observations[DEPTH].cpu().numpy() if self.local_policy is not None else None
+        actions, zetas = [], []
+        for i in range(poses.shape[0]):
+            # A forward step that did not move the agent: remember an obstacle just ahead of where it stood.
+            if self._last[i] is not None and self._last[i][1] == int(Action.MOVE_FORWARD):
+                prev = self._last[i][0]
+                if np.linalg.norm(poses[i, :2] - prev[:2]) < 0.05:
+                    ahead = local_to_world(np.array([0.0, -0.2]), prev[:2], float(prev[2]))
+                    self._collisions[i].append(ahead)
+            obstacles = self._obstacles(
+                i, maps["occupancy_input"][i], None if occupied_prob is None else occupied_prob[i], poses[i]
+            )
+            depth_i = None
+            if depth_np is not None:
+                depth_i = self.mapper.projector.camera.metric_depth(
+                    torch.as_tensor(depth_np[i, ..., 0])
+                ).numpy()
+            out = self.controller.act(local[i], confidence[i], obstacles, depth_i, env_index=i)
+            actions.append(out.action)
+            zetas.append(out.goal_index)
+            self._last[i] = (poses[i].copy(), out.action)
+        episode_xz = np.stack(
+            [local_to_world(local[i], poses[i, :2], float(poses[i, 2])) for i in range(poses.shape[0])]
+        )
+        extras = {"maps": maps, "outputs": outputs, "decoded": decoded}
+        return PolicyOutput(
+            torch.tensor(actions, dtype=torch.long), episode_xz, local, confidence, np.array(zetas), extras
+        )
+
+
+def episode_to_world_xyz(
+    points_episode_xz: np.ndarray, start_position: Any, start_rotation: Any
+) -> np.ndarray:
+    """Episode-frame (k, 2) points -> world (k, 3) at the start height (what the PCW measure reads)."""
+    from habitat_extensions.mapping import pose_from_position_rotation
+
+    origin = pose_from_position_rotation(start_position, start_rotation)
+    xz = local_to_world(points_episode_xz, origin[:2], float(origin[2]))
+    y = np.full((xz.shape[0], 1), float(start_position[1]))
+    return np.concatenate([xz[:, :1], y, xz[:, 1:]], axis=1)
+
+
+__all__ = ["CM2Policy", "ObservationMapper", "PolicyOutput", "episode_to_world_xyz", "model_inputs"]

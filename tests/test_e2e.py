@@ -1,0 +1,134 @@
+"""End to end through ``python -m habitat_baselines.run`` from a directory outside the repository: a tiny
+generated dataset, segmenter pretraining, data collection with chi_hat, CM2 training, evaluation and
+leaderboard inference (tiny model, 64 x 64 maps, a few steps)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "cm2.model.map_size=64",
+    "cm2.model.feature_dim=16",
+    "cm2.model.num_heads=2",
+    "cm2.model.map_unet_widths=[4,8,8,16]",
+    "cm2.model.waypoint_unet_widths=[8,8,16,16]",
+    "cm2.model.trainable_bert_layers=0",
+    "cm2.train.batch_size=2",
+    "cm2.segmenter.widths=[4,8,8,16]",
+    "cm2.segmenter.input_downsample=4",
+    "habitat_baselines.num_environments=2",
+    "habitat.simulator.agents.main_agent.sim_sensors.rgb_sensor.width=64",
+    "habitat.simulator.agents.main_agent.sim_sensors.rgb_sensor.height=64",
+    "habitat.simulator.agents.main_agent.sim_sensors.depth_sensor.width=64",
+    "habitat.simulator.agents.main_agent.sim_sensors.depth_sensor.height=64",
+    "habitat.simulator.agents.main_agent.sim_sensors.semantic_sensor.width=64",
+    "habitat.simulator.agents.main_agent.sim_sensors.semantic_sensor.height=64",
+]
+
+
+def run(cwd: Path, *overrides: str, config: str = "cm2", timeout: int = 600) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "habitat_baselines.run", f"--config-name={config}", *TINY, *overrides]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return proc
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    work = tmp_path_factory.mktemp("e2e")
+    assert not str(work).startswith(str(ROOT))
+    gen = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "habitat_extensions.datasets.generate",
+            "--out",
+            str(work / "data"),
+            "--scenes",
+            "3",
+            "--episodes-per-scene",
+            "3",
+            "--no-progress",
+        ],
+        cwd=work,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert gen.returncode == 0, gen.stderr[-3000:]
+    return work
+
+
+def test_train_eval_inference_end_to_end(workdir: Path) -> None:
+    # 1. Segmenter pretraining (frames along train reference paths).
+    run(
+        workdir,
+        "cm2.segmenter.num_frames=8",
+        "cm2.segmenter.num_updates=3",
+        "cm2.segmenter.batch_size=2",
+        config="rgb_segmentation",
+    )
+    assert (workdir / "data/cm2/segmenter.pth").is_file()
+    # 2. Collection (chi_hat from the segmenter) + joint training, one backward pass per update.
+    run(
+        workdir,
+        "cm2.data.num_episodes=2",
+        "cm2.data.every_n_steps=4",
+        "habitat_baselines.num_updates=4",
+        "habitat_baselines.checkpoint_interval=2",
+        "habitat_baselines.log_interval=1",
+    )
+    ckpts = sorted(p.name for p in (workdir / "data/cm2/cm2/checkpoints").iterdir())
+    assert ckpts == ["ckpt.0.pth", "ckpt.1.pth"]
+    losses = [json.loads(x) for x in (workdir / "data/cm2/cm2/tb/losses.jsonl").read_text().splitlines()]
+    assert [r["update"] for r in losses] == [0, 1, 2, 3]
+    assert all(math.isfinite(r["loss"]) and r["loss_semantic"] > 0 for r in losses)
+    store_meta = workdir / "data/cm2/cm2/train_lmdb/data.mdb"
+    assert store_meta.stat().st_size > 0
+    # 3. Evaluation of every checkpoint in the folder (exits when done), then again: nothing left to do.
+    proc = run(
+        workdir,
+        "habitat_baselines.evaluate=True",
+        "habitat_baselines.test_episode_count=1",
+        "habitat.environment.max_episode_steps=12",
+        "cm2.eval.save_frames=True",
+        "cm2.eval.max_frame_episodes=1",
+    )
+    gifs = list((workdir / "data/cm2/cm2/videos").rglob("episode_*.gif"))
+    assert len(gifs) == 2  # one episode per checkpoint: RGB | map + waypoints | attention | top-down path
+    for ckpt_id in (0, 1):
+        stats = json.loads((workdir / f"data/cm2/cm2/eval/stats_ckpt{ckpt_id}_val_unseen.json").read_text())
+        assert stats["num_episodes"] == 1
+        for key in ("TL", "NE", "OS", "SR", "SPL", "nDTW", "SDTW", "PCW"):
+            assert math.isfinite(stats[key]), key
+        assert 0.0 <= stats["PCW"] <= 1.0 and stats["steps"] <= 12
+    proc = run(workdir, "habitat_baselines.evaluate=True", "habitat_baselines.test_episode_count=1")
+    assert "already evaluated" in proc.stdout + proc.stderr
+    # 4. Leaderboard inference on the test split (no goals).
+    run(
+        workdir,
+        "habitat_baselines.evaluate=True",
+        "cm2.inference.enabled=True",
+        "habitat_baselines.test_episode_count=2",
+        "habitat.environment.max_episode_steps=10",
+    )
+    predictions = json.loads((workdir / "data/cm2/cm2/predictions_test.json").read_text())
+    assert len(predictions) == 2
+    for path in predictions.values():
+        assert 2 <= len(path) <= 11  # start state + one entry per step
+        for n, entry in enumerate(path):
+            assert set(entry) == {"position", "heading", "stop"}
+            assert len(entry["position"]) == 3 and all(isinstance(v, float) for v in entry["position"])
+            assert -math.pi <= entry["heading"] <= math.pi
+            assert entry["stop"] is False or n == len(path) - 1
+        if len(path) < 11:  # ended before the step limit: only STOP does that
+            assert path[-1]["stop"] is True

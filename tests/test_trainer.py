@@ -1,0 +1,230 @@
+"""The cm2 trainer on a synthetic sample store: resume reproduces the loss sequence, non-finite losses stop
+after saving state, DDP over gloo with two CPU processes, and clear errors for bad checkpoints / configs."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+
+from cm2_habitat.data.synthetic import write_synthetic_store
+from cm2_habitat.registration import config_dir, register_all
+from cm2_habitat.trainer import CM2Trainer, NonFiniteLossError, list_checkpoints, load_checkpoint_file
+
+register_all()
+
+TINY = [
+    "cm2.stage=train",
+    "cm2.model.map_size=64",
+    "cm2.model.feature_dim=16",
+    "cm2.model.num_heads=2",
+    "cm2.model.map_unet_widths=[4,8,8,16]",
+    "cm2.model.waypoint_unet_widths=[8,8,16,16]",
+    "cm2.model.trainable_bert_layers=0",
+    "cm2.train.batch_size=2",
+    "cm2.train.image_interval=0",
+    "habitat_baselines.log_interval=1",
+]
+
+
+def make_config(tmp: Path, *overrides: str):
+    from habitat.config.default import patch_config
+
+    with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
+        cfg = compose(
+            "cm2",
+            overrides=[
+                *TINY,
+                f"cm2.data.store_path={tmp / 'store'}",
+                f"habitat_baselines.checkpoint_folder={tmp / 'ckpt'}",
+                f"habitat_baselines.tensorboard_dir={tmp / 'tb'}",
+                *overrides,
+            ],
+        )
+    return patch_config(cfg)
+
+
+def losses(tmp: Path) -> list[dict]:
+    return [json.loads(line) for line in (tmp / "tb" / "losses.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("synthetic") / "store"
+    write_synthetic_store(str(path), episodes=3, steps=5, map_size=64)
+    return path
+
+
+def _with_store(tmp: Path, store: Path) -> None:
+    (tmp / "store").symlink_to(store)
+
+
+@pytest.mark.slow  # ~30 s alone, ~80 s on the shared machine
+def test_resume_after_interruption_reproduces_losses(tmp_path: Path, store: Path) -> None:
+    full, interrupted = tmp_path / "full", tmp_path / "interrupted"
+    for d in (full, interrupted):
+        d.mkdir()
+        _with_store(d, store)
+    common = ["habitat_baselines.checkpoint_interval=2"]
+    CM2Trainer(make_config(full, *common, "habitat_baselines.num_updates=6")).train()
+    # An interrupted run: stopped after update 4 had been logged, but its last checkpoint is the one at 4;
+    # a line for update 4 .. 5 of a half-finished run would be recomputed (simulated by a stale extra line).
+    CM2Trainer(make_config(interrupted, *common, "habitat_baselines.num_updates=4")).train()
+    with open(interrupted / "tb" / "losses.jsonl", "a") as f:
+        f.write(json.dumps({"update": 4, "loss": -1.0}) + "\n")
+    CM2Trainer(make_config(interrupted, *common, "habitat_baselines.num_updates=6")).train()
+    a, b = losses(full), losses(interrupted)
+    assert [r["update"] for r in b] == list(range(6))
+    assert [r["loss"] for r in a] == [r["loss"] for r in b]  # bitwise identical, dropout included
+    assert len({r["loss"] for r in a}) > 1  # it did train
+    ckpt = load_checkpoint_file(list_checkpoints(str(interrupted / "ckpt"))[-1])
+    assert ckpt["extra_state"]["update"] == 6 and ckpt["extra_state"]["samples_seen"] == 12
+    assert {"torch", "numpy", "python"} <= set(ckpt["extra_state"]["rng"])
+    assert "optimizer" in ckpt
+
+
+def test_nonfinite_loss_saves_state_then_stops(tmp_path: Path, store: Path, monkeypatch) -> None:
+    from cm2_habitat.models import losses as loss_module
+
+    _with_store(tmp_path, store)
+    original = loss_module.CM2Loss.forward
+    calls = {"n": 0}
+
+    def forward(self, outputs, targets):
+        result = original(self, outputs, targets)
+        calls["n"] += 1
+        if calls["n"] == 3:
+            result["loss"] = result["loss"] * float("nan")
+        return result
+
+    monkeypatch.setattr(loss_module.CM2Loss, "forward", forward)
+    with pytest.raises(NonFiniteLossError, match=r"update 2"):
+        CM2Trainer(
+            make_config(
+                tmp_path, "habitat_baselines.num_updates=10", "habitat_baselines.checkpoint_interval=100"
+            )
+        ).train()
+    saved = list_checkpoints(str(tmp_path / "ckpt"))
+    assert len(saved) == 1
+    assert load_checkpoint_file(saved[0])["extra_state"]["update"] == 2
+
+
+def test_bad_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match=r"missing.pth"):
+        load_checkpoint_file(str(tmp_path / "missing.pth"))
+    garbage = tmp_path / "garbage.pth"
+    garbage.write_bytes(b"\x00not a torch file")
+    with pytest.raises(ValueError, match=r"garbage.pth.*not a readable"):
+        load_checkpoint_file(str(garbage))
+    wrong = tmp_path / "wrong.pth"
+    torch.save({"model": {}}, wrong)
+    with pytest.raises(ValueError, match=r"wrong.pth.*state_dict"):
+        load_checkpoint_file(str(wrong))
+
+
+def test_checkpoint_of_another_model_is_a_clear_error(tmp_path: Path, store: Path) -> None:
+    from cm2_habitat.policy import CM2Policy
+
+    _with_store(tmp_path, store)
+    CM2Trainer(make_config(tmp_path, "habitat_baselines.num_updates=1")).train()
+    path = list_checkpoints(str(tmp_path / "ckpt"))[-1]
+    cfg = make_config(tmp_path, "cm2.model.feature_dim=32", "cm2.segmenter.use_gt_semantics=True")
+    policy = CM2Policy.from_config(cfg, num_envs=1)
+    with pytest.raises(ValueError, match=r"ckpt\.0\.pth.*cm2\.model"):
+        policy.load_checkpoint(path)
+
+
+def test_bad_config_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigCompositionException, match=r"cm2.train.lrr"):
+        make_config(tmp_path, "cm2.train.lrr=0.1")
+    with pytest.raises(ValueError, match=r"cm2.stage"):
+        CM2Trainer(make_config(tmp_path, "cm2.stage=bogus")).train()
+    with pytest.raises(ValueError, match=r"variant"):
+        CM2Trainer(make_config(tmp_path, "cm2.model.variant=cm3")).train()
+    with pytest.raises(FileNotFoundError, match=r"segmenter checkpoint"):
+        from cm2_habitat.policy import CM2Policy
+
+        CM2Policy.from_config(
+            make_config(tmp_path, f"cm2.segmenter.checkpoint={tmp_path / 'none.pth'}"), num_envs=1
+        )
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_cpu_processes_over_gloo(tmp_path: Path, store: Path) -> None:
+    _with_store(tmp_path, store)
+    port = _free_port()
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node=2",
+        f"--master_port={port}",
+        "-m",
+        "habitat_baselines.run",
+        "--config-name=cm2",
+        *TINY,
+        f"cm2.data.store_path={tmp_path / 'store'}",
+        f"habitat_baselines.checkpoint_folder={tmp_path / 'ckpt'}",
+        f"habitat_baselines.tensorboard_dir={tmp_path / 'tb'}",
+        "habitat_baselines.num_updates=3",
+        "habitat_baselines.checkpoint_interval=3",
+        "cm2.train.ddp_backend=gloo",
+    ]
+    env = {**os.environ, "MAIN_PORT": str(_free_port()), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-5000:]
+    ckpt = load_checkpoint_file(list_checkpoints(str(tmp_path / "ckpt"))[-1])
+    assert ckpt["extra_state"]["world_size"] == 2
+    assert isinstance(ckpt["extra_state"]["rng"], list) and len(ckpt["extra_state"]["rng"]) == 2
+    # Each rank consumed its own half of every epoch: 3 updates x batch 2 per rank.
+    assert ckpt["extra_state"]["samples_seen"] == 6
+    assert [r["update"] for r in losses(tmp_path)] == [0, 1, 2]
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_reproduces_losses(tmp_path: Path, store: Path) -> None:
+    """A real kill -9 of `python -m habitat_baselines.run` mid-training, then a restart."""
+    import signal
+    import time
+
+    def cmd(d: Path) -> list[str]:
+        return [
+            sys.executable,
+            "-m",
+            "habitat_baselines.run",
+            "--config-name=cm2",
+            *TINY,
+            f"cm2.data.store_path={d / 'store'}",
+            f"habitat_baselines.checkpoint_folder={d / 'ckpt'}",
+            f"habitat_baselines.tensorboard_dir={d / 'tb'}",
+            "habitat_baselines.num_updates=10",
+            "habitat_baselines.checkpoint_interval=2",
+        ]
+
+    full, killed = tmp_path / "full", tmp_path / "killed"
+    for d in (full, killed):
+        d.mkdir()
+        _with_store(d, store)
+    subprocess.run(cmd(full), cwd=full, check=True, capture_output=True, timeout=600)
+    proc = subprocess.Popen(cmd(killed), cwd=killed, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 600
+    while not (killed / "ckpt" / "ckpt.1.pth").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    subprocess.run(cmd(killed), cwd=killed, check=True, capture_output=True, timeout=600)
+    assert [r["loss"] for r in losses(full)] == [r["loss"] for r in losses(killed)]
+    assert [r["update"] for r in losses(killed)] == list(range(10))
