@@ -1,0 +1,454 @@
+"""Reproduce CM2's experiments on the embedded benchmark and write ``results/``.
+
+Usage::
+
+    python -m experiments.run                       # --budget small: every variant, then the report
+    python -m experiments.run --only random oracle_reference   # some variants (and what they depend on)
+    python -m experiments.run --budget full --work /scratch/cm2   # the paper's sample counts (GPU machine)
+    python -m experiments.run --report-only          # re-render results/README.md from the cached runs
+    python -m experiments.run --list                 # the plan: variants, kinds, hashes, cached or not
+
+Builds the dataset if missing, runs each variant with fixed seeds and caches its result as
+``<out>/runs/<budget>/<variant>.json``; a rerun skips a variant whose JSON exists with the same config hash
+(its own config chained with those of its dependencies), so a killed run resumes. CM2 stages themselves
+resume too (the trainer from its last checkpoint, the evaluation per episode), in work folders named by hash
+under ``--work`` (default ``<data root>/experiments/<budget>``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+import traceback
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+from experiments import baselines as bl
+from experiments import cm2_runs
+from experiments.common import atomic_write_json, config_hash
+from experiments.variants import BUDGETS, MODEL_SPECS, STORE_SPECS, Budget, Variant, closure, plan
+
+RESULT_VERSION = 1  # bump when a result's meaning changes: every cached run is redone
+logger = logging.getLogger("experiments")
+
+
+class Runner:
+    """Runs variants of one budget with caching; ``run(variant)`` returns its result dict."""
+
+    def __init__(
+        self,
+        budget: Budget,
+        out: Path,
+        work: Path,
+        seed: int = 0,
+        force: Sequence[str] = (),
+        data_root: Optional[Path] = None,
+    ) -> None:
+        self.budget, self.out, self.work, self.seed = budget, out, work, seed
+        self.paths = bl.DataPaths(data_root or (bl.REPO / budget.data_root))
+        self.dataset_params = self._existing_params() or budget.dataset.to_dict()
+        self.variants = plan(budget, seed, self.dataset_params)
+        self.force = set(force)
+        self._hashes: dict[str, str] = {}
+        self.handlers: dict[str, Callable[[Variant], dict[str, Any]]] = {
+            "baseline": self._baseline,
+            "segmenter": self._segmenter,
+            "store": self._store,
+            "train": self._train,
+            "subset": self._subset,
+            "nav_eval": self._nav_eval,
+            "map_eval": self._map_eval,
+            "qualitative": self._qualitative,
+        }
+
+    # ---- caching -------------------------------------------------------------------------------------------
+    def full_hash(self, name: str) -> str:
+        if name not in self._hashes:
+            v = self.variants[name]
+            deps = {d: self.full_hash(d) for d in v.depends}
+            self._hashes[name] = config_hash(
+                {"v": RESULT_VERSION, "kind": v.kind, "config": v.config, "deps": deps}
+            )
+        return self._hashes[name]
+
+    def result_path(self, name: str) -> Path:
+        return self.out / "runs" / self.budget.name / f"{name}.json"
+
+    def cached(self, name: str) -> Optional[dict[str, Any]]:
+        """The stored result if it is finished and matches the current config hash."""
+        path = self.result_path(name)
+        if not path.is_file():
+            return None
+        try:
+            result = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+        if result.get("status") != "ok" or result.get("config_hash") != self.full_hash(name):
+            return None
+        return result
+
+    def workdir(self, name: str) -> Path:
+        return self.work / f"{name}-{self.full_hash(name)}"
+
+    def run(self, name: str) -> dict[str, Any]:
+        """Run ``name`` unless cached (dependencies must have been run before)."""
+        v = self.variants[name]
+        if name not in self.force:
+            hit = self.cached(name)
+            if hit is not None:
+                logger.info(f"[skip] {name}: cached ({self.result_path(name)})")
+                return hit
+        for dep in v.depends:
+            if self.cached(dep) is None:
+                raise RuntimeError(f"{name} needs {dep}, which has no finished result")
+        logger.info(f"[run] {name} ({v.kind})")
+        t0 = time.perf_counter()
+        record: dict[str, Any] = {
+            "name": name,
+            "kind": v.kind,
+            "label": v.label,
+            "config": v.config,
+            "depends": list(v.depends),
+            "config_hash": self.full_hash(name),
+            "budget": self.budget.name,
+            "splits_planned": list(v.splits),
+        }
+        try:
+            payload = self.handlers[v.kind](v)
+        except Exception as err:
+            record.update(
+                status="failed",
+                error=f"{type(err).__name__}: {err}",
+                wall_s=time.perf_counter() - t0,
+                traceback=traceback.format_exc()[-4000:],
+            )
+            atomic_write_json(self.result_path(name), record)
+            raise
+        record.update(status="ok", wall_s=time.perf_counter() - t0, finished_at=time.time(), **payload)
+        atomic_write_json(self.result_path(name), record)
+        logger.info(f"[done] {name} in {record['wall_s']:.1f} s")
+        return record
+
+    def dep(self, name: str) -> dict[str, Any]:
+        hit = self.cached(name)
+        if hit is None:
+            raise RuntimeError(f"dependency {name} has no finished result")
+        return hit
+
+    # ---- dataset -------------------------------------------------------------------------------------------
+    def _existing_params(self) -> Optional[dict[str, Any]]:
+        manifest = self.paths.dataset_dir / "manifest.json"
+        if not manifest.is_file():
+            return None
+        return json.loads(manifest.read_text()).get("params")
+
+    def ensure_dataset(self) -> dict[str, Any]:
+        """Generate the budget's dataset if there is none at the data root; an existing one is used as it is
+        (its own generation parameters enter the variants' hashes). Returns the manifest."""
+        from habitat_extensions.datasets import generate as gen
+
+        if self.paths.exists():
+            manifest = json.loads((self.paths.dataset_dir / "manifest.json").read_text())
+            if manifest.get("params") != self.budget.dataset.to_dict():
+                logger.warning(
+                    f"using the existing dataset at {self.paths.root} ({manifest.get('params')}), "
+                    f"not the {self.budget.name} budget's ({self.budget.dataset})"
+                )
+            return manifest
+
+        # One worker on the shared small machine; every core for the large dataset of the full budget.
+        workers = 1 if self.budget.name == "small" else (os.cpu_count() or 1)
+        manifest = gen.generate(self.paths.root, self.budget.dataset, workers=workers, progress=False)
+        self.dataset_params = manifest["params"]
+        self.variants = plan(self.budget, self.seed, self.dataset_params)
+        self._hashes.clear()
+        return manifest
+
+    # ---- kinds ---------------------------------------------------------------------------------------------
+    def _baseline(self, v: Variant) -> dict[str, Any]:
+        stats = bl.train_statistics(self.paths)
+        res = bl.run_baseline(
+            v.config["agent"],
+            self.paths,
+            v.splits,
+            seed=self.seed,
+            max_episodes=int(v.config["episodes"]),
+            stats=stats,
+            max_episode_steps=int(v.config["max_steps"]),
+        )
+        for split, r in res.splits.items():
+            logger.info(f"  {v.name} {split}: {bl.format_row(r['aggregate'])}")
+        return {"splits": res.splits, "train_statistics": stats.to_dict()}
+
+    def _common(self, name: str) -> dict[str, Any]:
+        return {
+            **cm2_runs.data_overrides(self.paths),
+            "habitat.seed": self.seed,
+            "cm2.seed": self.seed,
+            "habitat_baselines.num_environments": self.budget.num_environments,
+            "cm2.segmenter.input_downsample": self.budget.segmenter_downsample,
+        }
+
+    def _segmenter_ckpt(self) -> str:
+        return self.dep("segmenter")["checkpoint"]
+
+    def _segmenter(self, v: Variant) -> dict[str, Any]:
+        wd = self.workdir(v.name)
+        ckpt = wd / "segmenter.pth"
+        o = {
+            **self._common(v.name),
+            "cm2.segmenter.checkpoint": str(ckpt),
+            "cm2.segmenter.frames_path": str(wd / "frames"),
+            "cm2.segmenter.num_frames": self.budget.seg_frames,
+            "cm2.segmenter.num_updates": self.budget.seg_updates,
+            "habitat_baselines.tensorboard_dir": str(wd / "tb"),
+        }
+        wall = cm2_runs.run_stage("rgb_segmentation", o, self.work / "logs" / f"{v.name}.log")
+        return {
+            "checkpoint": str(ckpt),
+            "stage_wall_s": wall,
+            "curves": cm2_runs.learning_curves(wd / "tb", 1),
+        }
+
+    def _store(self, v: Variant) -> dict[str, Any]:
+        wd = self.workdir(v.name)
+        spec = STORE_SPECS[v.name.removeprefix("store_")]
+        o = {
+            **self._common(v.name),
+            **spec["overrides"],
+            "cm2.stage": "collect",
+            "cm2.data.split": "train",
+            "cm2.data.num_episodes": v.config["episodes"],
+            "cm2.data.store_path": str(wd / "store"),
+            "habitat_baselines.tensorboard_dir": str(wd / "tb"),
+        }
+        if spec["needs_segmenter"]:
+            o["cm2.segmenter.checkpoint"] = self._segmenter_ckpt()
+        wall = cm2_runs.run_stage(spec["config_name"], o, self.work / "logs" / f"{v.name}.log")
+        return {"store_path": str(wd / "store"), "stage_wall_s": wall}
+
+    def _model_overrides(self, model: str) -> dict[str, Any]:
+        spec = MODEL_SPECS[model]
+        o = dict(spec["overrides"])
+        if spec["config_name"] == "cm2":
+            o["cm2.segmenter.checkpoint"] = self._segmenter_ckpt()
+        return o
+
+    def _train(self, v: Variant) -> dict[str, Any]:
+        model = v.name.removeprefix("model_")
+        spec = MODEL_SPECS[model]
+        wd = self.workdir(v.name)
+        store = self.dep(f"store_{spec['store']}")["store_path"]
+        updates, batch = int(v.config["updates"]), int(v.config["batch_size"])
+        interval = max(1, math.ceil(updates / max(1, int(v.config["checkpoints"]))))
+        o = {
+            **self._common(v.name),
+            **self._model_overrides(model),
+            "cm2.stage": "cm2",
+            "cm2.data.split": "train",
+            "cm2.data.num_episodes": self.budget.train_episodes,
+            "cm2.data.store_path": store,
+            "habitat_baselines.num_updates": updates,
+            "cm2.train.batch_size": batch,
+            "habitat_baselines.checkpoint_interval": interval,
+            "habitat_baselines.num_checkpoints": int(v.config["checkpoints"]),
+            "habitat_baselines.checkpoint_folder": str(wd / "checkpoints"),
+            "habitat_baselines.tensorboard_dir": str(wd / "tb"),
+            "habitat_baselines.log_interval": max(1, min(25, updates // 20)),
+        }
+        wall = cm2_runs.run_stage(spec["config_name"], o, self.work / "logs" / f"{v.name}.log")
+        ckpt = cm2_runs.latest_checkpoint(wd / "checkpoints")
+        if ckpt is None:
+            raise cm2_runs.StageError(f"training {v.name} left no checkpoint in {wd / 'checkpoints'}")
+        return {
+            "checkpoint": str(ckpt),
+            "samples": updates * batch,
+            "stage_wall_s": wall,
+            "curves": cm2_runs.learning_curves(wd / "tb", batch),
+        }
+
+    def _subset(self, v: Variant) -> dict[str, Any]:
+        return cm2_runs.write_subset_datasets(
+            self.paths,
+            self.workdir(v.name),
+            int(v.config["episodes_per_split"]),
+            ("val_seen", "val_unseen"),
+            self.seed,
+        )
+
+    def _eval_overrides(
+        self, model: str, split: str, out_dir: Path, subset_kind: str, tau: float
+    ) -> dict[str, Any]:
+        sub = self.dep("eval_subset")
+        o = {
+            **self._common(model),
+            **cm2_runs.data_overrides(self.paths, sub["data_path"][subset_kind], sub["gt_path"][subset_kind]),
+            **self._model_overrides(model),
+            "habitat_baselines.evaluate": True,
+            "habitat_baselines.eval_ckpt_path_dir": self.dep(f"model_{model}")["checkpoint"],
+            "habitat_baselines.eval.split": split,
+            "habitat_baselines.test_episode_count": -1,
+            "cm2.eval.output_dir": str(out_dir),
+            "cm2.controller.tau": float(tau),
+            "habitat_baselines.tensorboard_dir": str(out_dir / "tb"),
+            "habitat_baselines.video_dir": str(out_dir / "videos"),
+            "habitat.environment.max_episode_steps": self.budget.max_episode_steps,
+        }
+        if MODEL_SPECS[model]["config_name"] == "cm2_gt":
+            # Work-around: the CM2-GT policy still builds chi_hat for its (unused) map input and fails without a
+            # segmenter; GT projected semantics satisfy it and do not change what CM2-GT sees (the GT map).
+            o["cm2.segmenter.use_gt_semantics"] = True
+        return o
+
+    def _nav_eval(self, v: Variant) -> dict[str, Any]:
+        model = v.config["model"]
+        kind = "subset_shuffled" if v.config["shuffle"] else "subset"
+        splits: dict[str, Any] = {}
+        for split in v.splits:
+            out_dir = self.workdir(v.name) / split
+            o = self._eval_overrides(model, split, out_dir, kind, v.config["tau"])
+            wall = cm2_runs.run_stage(
+                MODEL_SPECS[model]["config_name"], o, self.work / "logs" / f"{v.name}_{split}.log"
+            )
+            ev = cm2_runs.read_eval_output(out_dir, split)
+            agg = bl.aggregate(ev["episodes"]) if ev["episodes"] else {}
+            agg["PCW"] = ev["stats"].get("PCW", float("nan"))
+            splits[split] = {
+                "aggregate": agg,
+                "stats": ev["stats"],
+                "episodes": ev["episodes"],
+                "wall_s": wall,
+            }
+            logger.info(f"  {v.name} {split}: {bl.format_row(agg)}")
+        return {"splits": splits}
+
+    def _val_store(self, split: str) -> Path:
+        """Validation samples (CM2 inputs with the segmenter's chi_hat, GT maps, waypoints) of the subset."""
+        seg = self.dep("segmenter")
+        sub = self.dep("eval_subset")
+        key = config_hash(
+            {
+                "seg": seg["config_hash"],
+                "sub": sub["config_hash"],
+                "split": split,
+                "n": self.budget.map_eval_episodes,
+            }
+        )
+        path = self.work / f"val_store_{split}-{key}"
+        o = {
+            **self._common("val_store"),
+            **cm2_runs.data_overrides(self.paths, sub["data_path"]["subset"], sub["gt_path"]["subset"]),
+            "cm2.stage": "collect",
+            "cm2.data.split": split,
+            "cm2.data.num_episodes": self.budget.map_eval_episodes,
+            "cm2.data.store_path": str(path / "store"),
+            "cm2.segmenter.checkpoint": seg["checkpoint"],
+            "habitat_baselines.tensorboard_dir": str(path / "tb"),
+        }
+        cm2_runs.run_stage("cm2", o, self.work / "logs" / f"val_store_{split}.log")  # no-op when complete
+        return path / "store"
+
+    def _map_eval(self, v: Variant) -> dict[str, Any]:
+        split = v.config["split"]
+        store = self._val_store(split)
+        ckpt = Path(self.dep(f"model_{v.config['model']}")["checkpoint"])
+        metrics = cm2_runs.map_metrics(store, ckpt, max_samples=int(v.config["samples"]))
+        logger.info(
+            f"  {v.name} {split}: IoU {metrics['IoU']:.3f} F1 {metrics['F1']:.3f} PCW {metrics['PCW']:.3f}"
+        )
+        extra: dict[str, Any] = {}
+        if v.config["model"] == "cm2":
+            from experiments import figures
+
+            extra["figures"] = figures.attention_figures(store, ckpt, self.out / "figures")
+        return {"split": split, "metrics": metrics, **extra}
+
+    def _qualitative(self, v: Variant) -> dict[str, Any]:
+        from experiments import figures
+
+        split = v.splits[0]
+        out_dir = self.workdir(v.name) / split
+        o = self._eval_overrides(v.config["model"], split, out_dir, "subset", 0.5)
+        o.update(
+            {
+                "cm2.eval.save_frames": True,
+                "cm2.eval.max_frame_episodes": int(v.config["episodes"]),
+                "habitat_baselines.test_episode_count": int(v.config["episodes"]),
+            }
+        )
+        wall = cm2_runs.run_stage(
+            MODEL_SPECS[v.config["model"]]["config_name"], o, self.work / "logs" / f"{v.name}.log"
+        )
+        figs = figures.episode_strips(out_dir / "videos", self.out / "figures")
+        return {"figures": figs, "stage_wall_s": wall}
+
+
+def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__.split("\n")[0])
+    p.add_argument("--budget", choices=sorted(BUDGETS), default="small")
+    p.add_argument("--only", nargs="+", metavar="NAME", help="variants to run (their dependencies run too)")
+    p.add_argument("--out", default="results", help="report folder (README.md, runs/, figures/)")
+    p.add_argument(
+        "--work", default=None, help="checkpoints, stores, eval outputs (default <data>/experiments/<budget>)"
+    )
+    p.add_argument("--data-root", default=None, help="dataset root (default: the budget's, e.g. data)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", nargs="*", default=[], metavar="NAME", help="rerun these even if cached")
+    p.add_argument("--report-only", action="store_true", help="only re-render the report from cached runs")
+    p.add_argument("--list", action="store_true", help="print the plan and exit")
+    p.add_argument(
+        "--keep-going", action="store_true", help="after a failed variant, run the ones not needing it"
+    )
+    return p.parse_args(argv)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = _parse(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    budget = BUDGETS[args.budget]
+    out = Path(args.out)
+    data_root = Path(args.data_root) if args.data_root else bl.REPO / budget.data_root
+    work = Path(args.work) if args.work else data_root / "experiments" / budget.name
+    runner = Runner(budget, out, work, seed=args.seed, force=args.force, data_root=data_root)
+    default = list(budget.default_variants) if budget.default_variants else list(runner.variants)
+    names = closure(runner.variants, args.only or default)
+    if args.list:
+        for n in names:
+            v = runner.variants[n]
+            state = "cached" if runner.cached(n) else "todo"
+            print(f"{n:24s} {v.kind:12s} {runner.full_hash(n)} {state}  deps={','.join(v.depends) or '-'}")
+        return 0
+    from experiments import report
+
+    failed: list[str] = []
+    t0 = time.perf_counter()
+    if not args.report_only:
+        if not runner.paths.exists():
+            logger.info(f"building the dataset under {runner.paths.root} ({budget.dataset})")
+        runner.ensure_dataset()
+        for n in names:
+            if any(d in failed for d in runner.variants[n].depends):
+                logger.warning(f"[skip] {n}: a dependency failed")
+                failed.append(n)
+                continue
+            try:
+                runner.run(n)
+                report.write_report(runner, out)  # cheap: the report is current after every variant
+            except Exception as err:
+                logger.error(f"[fail] {n}: {err}")
+                failed.append(n)
+                if not args.keep_going:
+                    break
+    path = report.write_report(runner, out)
+    logger.info(f"report: {path} ({time.perf_counter() - t0:.0f} s this run)")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

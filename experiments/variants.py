@@ -1,0 +1,394 @@
+"""The experiment plan: budgets and variants (what is trained, what is evaluated, with which settings).
+
+A variant's ``config`` is everything that determines its result; its hash (chained with the hashes of the
+variants it depends on) names its work folder and is stored in its result JSON, so a finished variant is
+skipped only while nothing it depends on has changed.
+
+CM2 runs go through the trainer's own entry point, ``python -m habitat_baselines.run --config-name=<cfg>``,
+with the overrides listed in each variant (see :mod:`experiments.cm2_runs`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from habitat_extensions.conventions import MAX_EPISODE_STEPS
+from habitat_extensions.datasets.generate import GenerationParams
+
+SPLITS: tuple[str, ...] = ("val_seen", "val_unseen")
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Sizes of one budget. Samples = updates x batch size."""
+
+    name: str
+    dataset: GenerationParams
+    data_root: str  # relative to the repository (the generator's --out)
+    eval_episodes_per_split: int  # CM2 evaluation subset (spread over scenes; baselines report it too)
+    seg_frames: int
+    seg_updates: int
+    train_episodes: int  # train episodes collected for CM2 / CM2-GT (-1: all)
+    cm2_updates: int
+    cm2_gt_updates: int
+    ablation_updates: int  # CM2-GT-384 and the appendix CM2-GT variants
+    batch_size: int
+    map_eval_episodes: int  # val_unseen episodes whose samples give Table 3's IoU / F1 / PCW
+    map_eval_samples: int  # evenly spaced samples of those (-1: all)
+    num_environments: int
+    max_episode_steps: int = 500  # the paper's (and VLN-CE's) step budget
+    # RGB frames are downsampled by this for the segmenter (pretraining, collection and evaluation alike).
+    segmenter_downsample: int = 1
+    qualitative_episodes: int = 1
+    checkpoints: int = 2  # checkpoints per training (the last is evaluated)
+    # What a plain ``--budget <name>`` runs (None: every variant); the rest still runs with ``--only``.
+    default_variants: Optional[tuple[str, ...]] = None
+    notes: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {k: v for k, v in self.__dict__.items() if k not in ("notes", "default_variants")}
+        d["dataset"] = self.dataset.to_dict()
+        return d
+
+
+# The small budget's default run: Table 1 (baselines, CM2, CM2-GT, no-language), Table 3, Table 4's tau rows.
+SMALL_DEFAULT: tuple[str, ...] = (
+    "random",
+    "handcrafted",
+    "oracle_shortest",
+    "oracle_reference",
+    "eval_subset",
+    "cm2_gt",
+    "cm2_gt_tau1.0",
+    "cm2_gt_tau1.5",
+    "cm2",
+    "cm2_no_language",
+    "map_cm2",
+    "map_cm2_no_map_attn",
+    "qualitative",
+)
+
+BUDGETS: dict[str, Budget] = {
+    # 2 shared CPU cores, well under an hour in all; CM2 training cut to a few thousand samples (see README).
+    "small": Budget(
+        name="small",
+        dataset=GenerationParams(),  # 30 houses x 90 episodes: the generator's default
+        data_root="data",
+        eval_episodes_per_split=3,
+        seg_frames=150,
+        seg_updates=80,
+        train_episodes=8,
+        cm2_updates=100,
+        cm2_gt_updates=100,
+        ablation_updates=60,
+        batch_size=8,
+        map_eval_episodes=-1,  # every episode of the evaluation subset
+        map_eval_samples=40,
+        num_environments=2,
+        segmenter_downsample=2,  # 4x fewer pixels through the segmentation UNet at every step
+        max_episode_steps=125,  # val reference paths need <= 121 steps; at 500 an undertrained agent costs ~8 min/episode
+        checkpoints=2,
+        default_variants=SMALL_DEFAULT,
+        notes=(
+            "CPU, 2 cores; a smoke-scale reproduction: 800 samples per model (paper: 500-700K), 8 train "
+            "episodes collected, 3 evaluation episodes per split, episodes capped at 125 steps (paper: 500), "
+            "RGB downsampled 2x for the segmenter. "
+            "The CM2-GT-384 and appendix path-prediction variants are not in the default small run "
+            "(`--only cm2_gt_384 cm2_gt_no_p0 cm2_gt_no_xi cm2_gt_no_p0_no_xi cm2_tau1.0 cm2_tau1.5` adds them)."
+        ),
+    ),
+    # A wiring check of every variant kind in minutes (numbers are meaningless): `--budget smoke --out /tmp/x`.
+    "smoke": Budget(
+        name="smoke",
+        dataset=GenerationParams(),
+        data_root="data",
+        eval_episodes_per_split=1,
+        seg_frames=16,
+        seg_updates=2,
+        train_episodes=2,
+        cm2_updates=2,
+        cm2_gt_updates=2,
+        ablation_updates=2,
+        batch_size=2,
+        map_eval_episodes=-1,
+        map_eval_samples=8,
+        num_environments=1,
+        segmenter_downsample=4,
+        max_episode_steps=15,
+        checkpoints=1,
+        notes="Wiring check only: 2 updates per model, 1 episode per split, 15-step episodes.",
+    ),
+    # The paper's sample counts (Sec. 4 / appendix: ~700K samples for CM2, ~500K for CM2-GT) for a GPU machine.
+    # 150 houses x 90 episodes gives ~10K train episodes, R2R-CE's 10,819 train episodes in scale.
+    "full": Budget(
+        name="full",
+        dataset=GenerationParams(scenes=150, episodes_per_scene=90),
+        data_root="data/full",
+        eval_episodes_per_split=-1,
+        seg_frames=20_000,
+        seg_updates=20_000,
+        train_episodes=-1,
+        cm2_updates=87_500,  # x 8 = 700K samples
+        cm2_gt_updates=62_500,  # x 8 = 500K samples
+        ablation_updates=62_500,
+        batch_size=8,
+        map_eval_episodes=-1,
+        map_eval_samples=-1,
+        num_environments=8,
+        checkpoints=10,
+        notes="GPU machine; the paper's sample counts.",
+    ),
+}
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One unit of work with a cached result: ``kind`` in baseline | segmenter | train | nav_eval | map_eval |
+    qualitative."""
+
+    name: str
+    kind: str
+    config: dict[str, Any]
+    depends: tuple[str, ...] = ()
+    label: str = ""
+    splits: tuple[str, ...] = SPLITS
+    groups: tuple[str, ...] = field(default_factory=tuple)  # tables it appears in
+
+
+# Models: the config name of the trainer's yaml and the overrides that make the variant.
+MODEL_SPECS: dict[str, dict[str, Any]] = {
+    "cm2": {"config_name": "cm2", "overrides": {}, "updates": "cm2_updates", "store": "cm2"},
+    "cm2_no_map_attn": {
+        "config_name": "cm2",
+        "overrides": {"cm2.model.use_map_attention": False},
+        "updates": "cm2_updates",
+        "store": "cm2",  # the same training data as CM2 (as config/cm2_no_map_attn.yaml)
+    },
+    "cm2_gt": {"config_name": "cm2_gt", "overrides": {}, "updates": "cm2_gt_updates", "store": "cm2_gt"},
+    "cm2_gt_384": {
+        "config_name": "cm2_gt",
+        "overrides": {"cm2.model.map_size": 384},
+        "updates": "ablation_updates",
+        "store": "cm2_gt_384",
+    },
+    "cm2_gt_no_p0": {
+        "config_name": "cm2_gt",
+        "overrides": {"cm2.model.use_start_heatmap": False},
+        "updates": "ablation_updates",
+        "store": "cm2_gt",
+    },
+    "cm2_gt_no_xi": {
+        "config_name": "cm2_gt",
+        "overrides": {"cm2.loss.lambda_traversed": 0.0},
+        "updates": "ablation_updates",
+        "store": "cm2_gt",
+    },
+    "cm2_gt_no_p0_no_xi": {
+        "config_name": "cm2_gt",
+        "overrides": {"cm2.model.use_start_heatmap": False, "cm2.loss.lambda_traversed": 0.0},
+        "updates": "ablation_updates",
+        "store": "cm2_gt",
+    },
+}
+# The store a training collects into: keyed by what the samples depend on (variant inputs, map size).
+STORE_SPECS: dict[str, dict[str, Any]] = {
+    "cm2": {"config_name": "cm2", "overrides": {}, "needs_segmenter": True},
+    "cm2_gt": {"config_name": "cm2_gt", "overrides": {}, "needs_segmenter": False},
+    "cm2_gt_384": {
+        "config_name": "cm2_gt",
+        "overrides": {"cm2.model.map_size": 384},
+        "needs_segmenter": False,
+    },
+}
+
+# Navigation evaluations: name -> (model, tau, instructions, splits, label, tables).
+NAV_EVALS: dict[str, dict[str, Any]] = {
+    "cm2": dict(
+        model="cm2", tau=0.5, shuffle=False, splits=SPLITS, label="CM2", groups=("table1", "stop_cm2")
+    ),
+    "cm2_gt": dict(
+        model="cm2_gt",
+        tau=0.5,
+        shuffle=False,
+        splits=SPLITS,
+        label="CM2-GT",
+        groups=("table1", "table4", "appendix"),
+    ),
+    "cm2_no_language": dict(
+        model="cm2",
+        tau=0.5,
+        shuffle=True,
+        splits=SPLITS,
+        label="CM2, shuffled instructions (no-language control)",
+        groups=("table1",),
+    ),
+    "cm2_tau1.0": dict(
+        model="cm2", tau=1.0, shuffle=False, splits=SPLITS, label="CM2, τ=1.0", groups=("stop_cm2",)
+    ),
+    "cm2_tau1.5": dict(
+        model="cm2", tau=1.5, shuffle=False, splits=SPLITS, label="CM2, τ=1.5", groups=("stop_cm2",)
+    ),
+    "cm2_gt_tau1.0": dict(
+        model="cm2_gt",
+        tau=1.0,
+        shuffle=False,
+        splits=("val_seen",),
+        label="CM2-GT, τ=1.0",
+        groups=("table4",),
+    ),
+    "cm2_gt_tau1.5": dict(
+        model="cm2_gt",
+        tau=1.5,
+        shuffle=False,
+        splits=("val_seen",),
+        label="CM2-GT, τ=1.5",
+        groups=("table4",),
+    ),
+    "cm2_gt_384": dict(
+        model="cm2_gt_384",
+        tau=0.5,
+        shuffle=False,
+        splits=("val_seen",),
+        label="CM2-GT-384, τ=0.5",
+        groups=("table4",),
+    ),
+    "cm2_gt_no_p0_no_xi": dict(
+        model="cm2_gt_no_p0_no_xi",
+        tau=0.5,
+        shuffle=False,
+        splits=("val_seen",),
+        label="CM2-GT, w/o P⁰, λξ=0",
+        groups=("appendix",),
+    ),
+    "cm2_gt_no_p0": dict(
+        model="cm2_gt_no_p0",
+        tau=0.5,
+        shuffle=False,
+        splits=("val_seen",),
+        label="CM2-GT, w/o P⁰",
+        groups=("appendix",),
+    ),
+    "cm2_gt_no_xi": dict(
+        model="cm2_gt_no_xi",
+        tau=0.5,
+        shuffle=False,
+        splits=("val_seen",),
+        label="CM2-GT, λξ=0",
+        groups=("appendix",),
+    ),
+}
+MAP_EVALS: dict[str, dict[str, Any]] = {
+    "map_cm2": dict(model="cm2", label="CM2", split="val_unseen"),
+    "map_cm2_no_map_attn": dict(model="cm2_no_map_attn", label="CM2-w/o-MapAttn", split="val_unseen"),
+}
+BASELINE_LABELS: dict[str, str] = {
+    "random": "Random (VLN-CE)",
+    "handcrafted": "Hand-crafted (VLN-CE)",
+    "oracle_shortest": "Oracle: shortest path to goal",
+    "oracle_reference": "Oracle: reference path (upper bound)",
+}
+
+
+def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None) -> dict[str, Variant]:
+    """Every variant of ``budget``, in an order where dependencies come first. ``dataset``: the generation
+    parameters of the dataset actually used (default: the budget's)."""
+    data = dict(dataset) if dataset is not None else budget.dataset.to_dict()
+    out: dict[str, Variant] = {}
+    for name, label in BASELINE_LABELS.items():
+        # Baselines always get the protocol's 500 steps (they are cheap): exact numbers for this dataset. A capped
+        # CM2 episode that runs out of steps fails, so the cap can only understate CM2 against them.
+        cfg = {"agent": name, "seed": seed, "dataset": data, "episodes": -1, "max_steps": MAX_EPISODE_STEPS}
+        out[name] = Variant(name, "baseline", cfg, label=label, groups=("table1",))
+    cfg = {"episodes_per_split": budget.eval_episodes_per_split, "dataset": data, "seed": seed}
+    out["eval_subset"] = Variant("eval_subset", "subset", cfg)
+    cfg = {
+        "frames": budget.seg_frames,
+        "updates": budget.seg_updates,
+        "downsample": budget.segmenter_downsample,
+        "dataset": data,
+        "seed": seed,
+    }
+    out["segmenter"] = Variant("segmenter", "segmenter", cfg)
+    for store, spec in STORE_SPECS.items():
+        cfg = {
+            "config_name": spec["config_name"],
+            "overrides": spec["overrides"],
+            "split": "train",
+            "episodes": budget.train_episodes,
+            "dataset": data,
+            "seed": seed,
+        }
+        deps = ("segmenter",) if spec["needs_segmenter"] else ()
+        out[f"store_{store}"] = Variant(f"store_{store}", "store", cfg, depends=deps)
+    for model, spec in MODEL_SPECS.items():
+        updates = int(getattr(budget, spec["updates"]))
+        cfg = {
+            "config_name": spec["config_name"],
+            "overrides": spec["overrides"],
+            "updates": updates,
+            "batch_size": budget.batch_size,
+            "samples": updates * budget.batch_size,
+            "checkpoints": budget.checkpoints,
+            "train_episodes": budget.train_episodes,
+            "seed": seed,
+        }
+        deps = (f"store_{spec['store']}",) + (("segmenter",) if spec["config_name"] == "cm2" else ())
+        out[f"model_{model}"] = Variant(f"model_{model}", "train", cfg, depends=deps)
+    for name, spec in NAV_EVALS.items():
+        cfg = {
+            "model": spec["model"],
+            "tau": spec["tau"],
+            "shuffle": spec["shuffle"],
+            "max_steps": budget.max_episode_steps,
+            "seed": seed,
+        }
+        out[name] = Variant(
+            name,
+            "nav_eval",
+            cfg,
+            depends=(f"model_{spec['model']}", "eval_subset"),
+            label=spec["label"],
+            splits=tuple(spec["splits"]),
+            groups=tuple(spec["groups"]),
+        )
+    for name, spec in MAP_EVALS.items():
+        cfg = {
+            "model": spec["model"],
+            "split": spec["split"],
+            "episodes": budget.map_eval_episodes,
+            "seed": seed,
+        }
+        out[name] = Variant(
+            name,
+            "map_eval",
+            cfg,
+            depends=(f"model_{spec['model']}", "segmenter", "eval_subset"),
+            label=spec["label"],
+            splits=(spec["split"],),
+            groups=("table3",),
+        )
+    cfg = {
+        "model": "cm2",
+        "episodes": budget.qualitative_episodes,
+        "max_steps": budget.max_episode_steps,
+        "seed": seed,
+    }
+    out["qualitative"] = Variant(
+        "qualitative", "qualitative", cfg, depends=("model_cm2", "eval_subset"), splits=("val_unseen",)
+    )
+    return out
+
+
+def closure(variants: dict[str, Variant], names: list[str]) -> list[str]:
+    """``names`` and everything they depend on, in plan order."""
+    wanted: set[str] = set()
+    stack = list(names)
+    while stack:
+        n = stack.pop()
+        if n not in variants:
+            raise KeyError(f"unknown variant {n!r}; known: {', '.join(variants)}")
+        if n not in wanted:
+            wanted.add(n)
+            stack.extend(variants[n].depends)
+    return [n for n in variants if n in wanted]

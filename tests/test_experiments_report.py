@@ -1,0 +1,287 @@
+"""The report writer on fake result JSONs (exact cells), the expectation checks, and the runner's resume."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from experiments import cm2_runs, report
+from experiments.common import atomic_write_json, config_hash
+from experiments.report import Results, fmt
+from experiments.variants import BUDGETS, closure, plan
+
+
+def _eps(successes: list[float], spl: float = 0.5, tl: float = 8.0) -> list[dict]:
+    return [
+        {
+            "episode_id": str(i + 1),
+            "metrics": {
+                "success": s,
+                "oracle_success": max(s, 0.0),
+                "safe_spl": s * spl,
+                "path_length": tl,
+                "navigation_error": 1.0 if s else 6.0,
+                "ndtw": 0.5,
+                "sdtw": 0.5 * s,
+                "steps_taken": 40,
+            },
+        }
+        for i, s in enumerate(successes)
+    ]
+
+
+def _nav(
+    name: str, kind: str, sr: float, spl: float, n: int = 100, splits=("val_seen", "val_unseen")
+) -> dict:
+    agg = {
+        "num_episodes": n,
+        "TL": 9.876,
+        "NE": 3.21,
+        "OS": min(1.0, sr + 0.1),
+        "SR": sr,
+        "SPL": spl,
+        "nDTW": 0.6,
+        "SDTW": 0.3,
+    }
+    return {
+        "name": name,
+        "kind": kind,
+        "status": "ok",
+        "config_hash": "h",
+        "splits": {s: {"aggregate": agg, "episodes": []} for s in splits},
+    }
+
+
+def fake_results() -> Results:
+    runs = {
+        "random": {
+            "name": "random",
+            "kind": "baseline",
+            "status": "ok",
+            "config_hash": "h",
+            "splits": {
+                s: {"aggregate": {}, "episodes": _eps([1.0, 0.0, 0.0, 0.0])}
+                for s in ("val_seen", "val_unseen")
+            },
+            "train_statistics": {
+                "action_probs": [0.015, 0.51, 0.24, 0.235],
+                "mean_path_length_m": 8.46,
+                "forward_steps": 34,
+            },
+        },
+        "handcrafted": _nav("handcrafted", "baseline", 0.02, 0.02),
+        "eval_subset": {
+            "name": "eval_subset",
+            "kind": "subset",
+            "status": "ok",
+            "config_hash": "h",
+            "splits": {"val_seen": {"episode_ids": ["1", "2"]}, "val_unseen": {"episode_ids": ["1", "2"]}},
+        },
+        "cm2": _nav("cm2", "nav_eval", 0.40, 0.30),
+        "cm2_gt": _nav("cm2_gt", "nav_eval", 0.55, 0.45),
+        "cm2_no_language": _nav("cm2_no_language", "nav_eval", 0.10, 0.08),
+        "cm2_tau1.5": _nav("cm2_tau1.5", "nav_eval", 0.35, 0.33),
+        "cm2_gt_tau1.5": _nav("cm2_gt_tau1.5", "nav_eval", 0.50, 0.47, splits=("val_seen",)),
+        "map_cm2": {
+            "name": "map_cm2",
+            "kind": "map_eval",
+            "status": "ok",
+            "split": "val_unseen",
+            "metrics": {"IoU": 0.283, "F1": 0.4224, "PCW": 0.765, "num_samples": 77},
+        },
+        "map_cm2_no_map_attn": {
+            "name": "map_cm2_no_map_attn",
+            "kind": "map_eval",
+            "status": "ok",
+            "split": "val_unseen",
+            "metrics": {"IoU": 0.30, "F1": 0.40, "PCW": 0.70, "num_samples": 77},
+        },
+        "cm2_gt_384": {"name": "cm2_gt_384", "kind": "nav_eval", "status": "failed", "error": "boom"},
+    }
+    labels = {
+        "random": "Random",
+        "handcrafted": "Hand-crafted",
+        "cm2": "CM2",
+        "cm2_gt": "CM2-GT",
+        "cm2_no_language": "NoLang",
+        "map_cm2": "CM2",
+        "map_cm2_no_map_attn": "CM2-w/o-MapAttn",
+        "cm2_tau1.5": "CM2, τ=1.5",
+        "cm2_gt_tau1.5": "CM2-GT, τ=1.5",
+    }
+    return Results(runs, labels)
+
+
+def _row(table: str, label: str) -> list[str]:
+    for line in table.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if cells[0] == label:
+            return cells
+    raise AssertionError(f"no row {label!r} in\n{table}")
+
+
+def test_fmt_cells() -> None:
+    assert fmt("SR", 0.4286) == "42.9" and fmt("TL", 12.049) == "12.05" and fmt("NE", 6.1) == "6.10"
+    assert fmt("SR", float("nan")) == "–" and fmt("SR", None) == "–" and fmt("PCW", 1.0) == "100.0"
+
+
+def test_table1_cells_subset_and_full() -> None:
+    res = fake_results()
+    t = report.table1(res, on_subset=True)
+    # Random on the subset {1, 2}: successes [1, 0] -> SR 50 %, SPL 25 %, TL 8.00, NE (1 + 6) / 2 = 3.50.
+    r = _row(t, "Random")
+    assert r[1] == "2 / 2"
+    assert r[2:9] == ["8.00", "3.50", "50.0", "50.0", "25.0", "50.0", "25.0"]
+    full = _row(report.table1(res, on_subset=False, paper=False), "Random")
+    assert full[1] == "4 / 4" and full[2:7] == ["8.00", "4.75", "25.0", "25.0", "12.5"]
+    cm2 = _row(t, "CM2")
+    assert cm2[1] == "100 / 100" and cm2[2:9] == ["9.88", "3.21", "50.0", "40.0", "30.0", "60.0", "30.0"]
+    paper = _row(t, "*CM2 (paper, VLN-CE)*")
+    assert paper[2:9] == ["*12.05*", "*6.10*", "*50.7*", "*42.9*", "*34.8*", "–", "–"]
+    assert paper[9:14] == ["*11.54*", "*7.02*", "*41.5*", "*34.3*", "*27.6*"]
+    gt = _row(t, "*CM2-GT (paper, VLN-CE)*")
+    assert gt[5] == "*52.8*" and gt[12] == "*37.0*"
+    assert _row(t, "oracle_reference")[2:] == ["–"] * 14  # not run
+
+
+def test_table3_and_table4_cells() -> None:
+    res = fake_results()
+    t3 = report.table3(res)
+    assert _row(t3, "CM2")[1:8] == ["28.3", "42.2", "76.5", "28.3", "42.2", "76.5", "77"]
+    assert _row(t3, "CM2-w/o-MapAttn")[1:7] == ["30.0", "40.0", "70.0", "21.2", "33.2", "71.1"]
+    t4 = report.split_table(res, ("cm2_gt_tau1.5", "cm2_gt", "cm2_gt_384"), "val_seen", report.PAPER_TABLE4)
+    assert _row(t4, "CM2-GT, τ=1.5")[1:7] == ["100", "9.88", "3.21", "60.0", "50.0", "47.0"]
+    assert _row(t4, "CM2-GT, τ=1.5")[9:14] == ["10.18", "5.01", "53.6", "49.5", "45.1"]
+    assert _row(t4, "cm2_gt_384")[2:9] == ["failed"] * 7
+
+
+def test_expectations_verdicts() -> None:
+    checks = {e["name"].split(" (")[0]: e for e in report.check_expectations(fake_results())}
+    assert checks["CM2-GT beats CM2"]["verdict"] == "held"
+    # CM2 SR 40 % vs hand-crafted 2 % and random 50 % (subset of 2): random not beaten -> not held.
+    assert checks["CM2 beats Random and Hand-crafted by a wide margin"]["verdict"].startswith("not held")
+    assert checks["Map attention raises IoU, F1 and PCW"]["verdict"] == "not held"  # IoU is lower
+    assert "IoU: CM2 − w/o-MapAttn = -1.7 pts" in checks["Map attention raises IoU, F1 and PCW"]["evidence"]
+    assert checks["The no-language control is clearly worse than CM2"]["verdict"] == "held"
+    assert checks["Larger τ trades SR for SPL"]["verdict"].startswith("held")
+    assert checks["Paper Table 4: CM2-GT-384 beats CM2-GT"]["verdict"] == "not run"
+
+
+def test_render_mentions_failures_and_comparability(tmp_path: Path) -> None:
+    budget = BUDGETS["small"]
+    text = report.render(fake_results(), budget, tmp_path, notes="hello notes")
+    assert "## Table 1 analogue" in text and "## Table 3 analogue" in text and "## Table 4 analogue" in text
+    assert "What is comparable and what is not" in text and "hello notes" in text
+    assert "`cm2_gt_384` failed: `boom`" in text
+    assert "STOP 0.015, FORWARD 0.510" in text
+
+
+def test_results_load_marks_stale(tmp_path: Path) -> None:
+    atomic_write_json(tmp_path / "a.json", {"name": "a", "status": "ok", "config_hash": "old"})
+    atomic_write_json(tmp_path / "b.json", {"name": "b", "status": "ok", "config_hash": "new"})
+    res = Results.load(tmp_path, {"a": "new", "b": "new"})
+    assert res.status("a") == "stale" and res.ok("a") is None and res.ok("b") is not None
+    assert not list(tmp_path.glob("*.tmp"))  # atomic writes leave no temp files
+
+
+# ----------------------------------------------------------------------------------------------- runner
+def test_resume_skips_finished_variants(tmp_path: Path) -> None:
+    from experiments.run import Runner
+
+    calls: list[str] = []
+    runner = Runner(BUDGETS["small"], tmp_path / "results", tmp_path / "work", data_root=tmp_path / "data")
+    runner.handlers["baseline"] = lambda v: calls.append(v.name) or {"splits": {}}
+    runner.run("random")
+    runner.run("random")
+    assert calls == ["random"]
+    stored = json.loads(runner.result_path("random").read_text())
+    assert stored["status"] == "ok" and stored["config_hash"] == runner.full_hash("random")
+    # A different config (seed) is a different hash: the cached result no longer counts.
+    other = Runner(
+        BUDGETS["small"], tmp_path / "results", tmp_path / "work", seed=1, data_root=tmp_path / "data"
+    )
+    other.handlers["baseline"] = lambda v: calls.append(v.name) or {"splits": {}}
+    assert other.cached("random") is None
+    other.run("random")
+    assert calls == ["random", "random"]
+    # --force reruns a cached variant; a failure is recorded and does not count as finished.
+    forced = Runner(
+        BUDGETS["small"],
+        tmp_path / "results",
+        tmp_path / "work",
+        seed=1,
+        force=["random"],
+        data_root=tmp_path / "data",
+    )
+
+    def boom(v):
+        raise RuntimeError("exploded")
+
+    forced.handlers["baseline"] = boom
+    with pytest.raises(RuntimeError):
+        forced.run("random")
+    assert json.loads(forced.result_path("random").read_text())["status"] == "failed"
+    assert forced.cached("random") is None
+
+
+def test_dependency_hashes_chain() -> None:
+    from experiments.run import Runner
+
+    a = Runner(BUDGETS["small"], Path("/nonexistent/r"), Path("/nonexistent/w"))
+    b = Runner(BUDGETS["full"], Path("/nonexistent/r"), Path("/nonexistent/w"))
+    assert a.full_hash("random") != b.full_hash("random")  # other dataset
+    assert a.full_hash("cm2") != b.full_hash("cm2")  # other model upstream
+    assert a.full_hash("cm2_tau1.0") != a.full_hash("cm2_tau1.5")
+    v = plan(BUDGETS["small"])
+    assert closure(v, ["cm2_no_language"]) == [
+        "eval_subset",
+        "segmenter",
+        "store_cm2",
+        "model_cm2",
+        "cm2_no_language",
+    ]
+    assert config_hash({"a": 1, "b": 2}) == config_hash({"b": 2, "a": 1})
+
+
+def test_budgets_sample_counts() -> None:
+    full = BUDGETS["full"]
+    assert full.cm2_updates * full.batch_size == 700_000
+    assert full.cm2_gt_updates * full.batch_size == 500_000
+    small = plan(BUDGETS["small"])
+    assert small["model_cm2"].config["samples"] == BUDGETS["small"].cm2_updates * BUDGETS["small"].batch_size
+
+
+# ----------------------------------------------------------------------------------------------- datasets
+def _episode(i: int, scene: int, traj: int) -> dict:
+    return {
+        "episode_id": i,
+        "trajectory_id": traj,
+        "scene_id": f"s/{scene}.glb",
+        "instruction": {"instruction_text": f"text {traj}", "instruction_tokens": [traj]},
+        "info": {},
+    }
+
+
+def test_select_spread_and_shuffle() -> None:
+    eps = [_episode(i, scene=i // 9, traj=i // 3) for i in range(27)]  # 3 scenes x 3 paths x 3 instructions
+    chosen = cm2_runs.select_spread(eps, 4)
+    assert [e["episode_id"] for e in chosen] == [0, 3, 9, 18]  # scenes 0, 0, 1, 2: round robin, one per path
+    assert len({e["trajectory_id"] for e in cm2_runs.select_spread(eps, 100)}) == 9
+    assert len(cm2_runs.select_spread(eps, -1)) == 27
+    shuffled = cm2_runs.shuffle_instructions(chosen, eps, seed=0)
+    for orig, new in zip(chosen, shuffled):
+        assert new["episode_id"] == orig["episode_id"] and new["trajectory_id"] == orig["trajectory_id"]
+        src = eps[new["info"]["instruction_from_episode"]]
+        assert src["trajectory_id"] != orig["trajectory_id"]
+        assert new["instruction"]["instruction_text"] == src["instruction"]["instruction_text"]
+
+
+def test_hydra_values_parse_back() -> None:
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    for value in ("/x/{split}/{split}.json.gz", "it's", 0.5, 384, True):
+        text = cm2_runs.overrides_list({"a.b": value})[0]
+        assert parser.parse_override(text).value() == value
