@@ -127,6 +127,21 @@ def dataset_episodes(config: DictConfig) -> list[Any]:
     return list(dataset.episodes)
 
 
+def leave_cores_to_workers(num_workers: int) -> int:
+    """Cap this process's torch threads so that it and ``num_workers`` env workers fit the CPU cores.
+
+    With more busy threads than cores, every parallel torch op waits for a descheduled OpenMP thread: on 2
+    cores with 2 workers the main process's mapping step went from 7 ms to 386 ms (collection 10.3 -> 2.2
+    samples/s). OMP_NUM_THREADS, when set, wins. Returns the thread count in use.
+    """
+    import torch
+
+    if "OMP_NUM_THREADS" not in os.environ:
+        spare = max(1, (os.cpu_count() or 1) - num_workers)
+        torch.set_num_threads(min(torch.get_num_threads(), spare))
+    return torch.get_num_threads()
+
+
 class CM2VectorEnvFactory(VectorEnvFactory):
     def construct_envs(
         self,
@@ -174,6 +189,7 @@ class CM2VectorEnvFactory(VectorEnvFactory):
                 ]
             configs.append(proc_config)
         ids = None if episode_ids is None else [str(e.episode_id) for e in episodes]
+        leave_cores_to_workers(num_environments)
         vector_env_cls = ThreadedVectorEnv if int(os.environ.get("HABITAT_ENV_DEBUG", 0)) else VectorEnv
         if vector_env_cls is ThreadedVectorEnv:
             logger.warn("HABITAT_ENV_DEBUG: threaded vector env")
