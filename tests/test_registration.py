@@ -24,7 +24,7 @@ def _run_habitat_baselines(args: list[str], cwd: Path) -> subprocess.CompletedPr
 
 
 def test_search_path_has_our_configs_and_habitats(tmp_path: Path) -> None:
-    out = _run_habitat_baselines(["--config-name=cm2_placeholder", "--info", "searchpath"], cwd=tmp_path)
+    out = _run_habitat_baselines(["--config-name=cm2", "--info", "searchpath"], cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]
     assert f"file://{REPO / 'config'}" in out.stdout
     assert "pkg://habitat.config" in out.stdout
@@ -32,7 +32,7 @@ def test_search_path_has_our_configs_and_habitats(tmp_path: Path) -> None:
 
 
 def test_our_config_composes_from_outside_the_repo(tmp_path: Path) -> None:
-    out = _run_habitat_baselines(["--config-name=cm2_placeholder", "--cfg", "job"], cwd=tmp_path)
+    out = _run_habitat_baselines(["--config-name=cm2", "--cfg", "job"], cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "trainer_name: cm2" in out.stdout
     assert "type: VLN-v0" in out.stdout
