@@ -108,7 +108,7 @@ def main() -> None:
         "cuda_device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
         "rows": rows,
     }
-    from habitat_extensions.datasets.io import atomic_write_bytes
+    from habitat_extensions.utils import atomic_write_bytes
 
     atomic_write_bytes(args.out, (json.dumps(result, indent=2) + "\n").encode())
     print(f"wrote {args.out}")

@@ -11,12 +11,9 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
-import os
 import resource
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Callable
@@ -28,6 +25,7 @@ from cm2_habitat.models.inference import prepare_for_inference
 from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES
 from habitat_extensions.semantics import NUM_CM2_CLASSES
 from habitat_extensions.text import EMBEDDED_TEXT_MODEL
+from habitat_extensions.utils import atomic_write_json
 
 INSTRUCTION_WORDS = 80  # a typical R2R instruction (~30 words) is ~40-80 word pieces
 
@@ -175,14 +173,6 @@ def bench_device(
     return rows
 
 
-def write_json_atomically(path: Path, payload: dict[str, object]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(handle, "w") as stream:
-        json.dump(payload, stream, indent=2)
-    os.replace(temporary, path)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -212,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{'module':36} {'parameters':>12} {'trainable':>12}")
     for name, count in parameters.items():
         print(f"{name:36} {count['total']:>12,} {count['trainable']:>12,}")
-    write_json_atomically(
+    atomic_write_json(
         args.out,
         {
             "torch": torch.__version__,

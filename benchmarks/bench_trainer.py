@@ -19,6 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from habitat_extensions.utils import atomic_write_json
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -178,9 +180,7 @@ def main() -> int:
         result.update(bench_eval(work, args.map_size, args.eval_steps))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp_out = out.with_name(f".{out.name}.tmp")
-    tmp_out.write_text(json.dumps(result, indent=1, sort_keys=True))
-    os.replace(tmp_out, out)
+    atomic_write_json(out, result, sort_keys=True)
     width = max(len(k) for k in result)
     print(
         "\n".join(

@@ -10,7 +10,6 @@ Usage: python benchmarks/bench_world.py [--steps 600] [--out benchmarks/results/
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import tempfile
@@ -19,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from habitat_extensions.utils import atomic_write_json
 
 SIZE = 256
 
@@ -215,9 +216,7 @@ def main() -> None:
         print(f"{k:<{width}}  {v:10.1f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    tmp.write_text(json.dumps({"results": results, "meta": meta}, indent=1))
-    os.replace(tmp, out)
+    atomic_write_json(out, {"results": results, "meta": meta})
     print(f"wrote {out}")
 
 

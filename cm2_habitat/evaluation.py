@@ -31,9 +31,10 @@ from omegaconf import OmegaConf
 from cm2_habitat.data.collect import split_config
 from cm2_habitat.envs import AGENT_STATE_KEY, construct_envs, dataset_episodes
 from cm2_habitat.policy import CM2Policy, episode_to_world_xyz
-from cm2_habitat.trainer import atomic_write_json, list_checkpoints, load_checkpoint_file
+from cm2_habitat.trainer import list_checkpoints, load_checkpoint_file
 from habitat_extensions.conventions import Action, MapGeometry, heading_from_yaw, yaw_from_quaternion_coeffs
 from habitat_extensions.semantics import CM2_CLASS_COLORS
+from habitat_extensions.utils import atomic_write_json
 
 # Reported name -> habitat measure uuid.
 METRICS = {
@@ -366,7 +367,7 @@ def evaluate_checkpoint(
             "split": split,
         }
     )
-    atomic_write_json(stats, stats_path)
+    atomic_write_json(stats_path, stats, sort_keys=True)
     step = int(extra.get("update", ckpt_id))
     for name in METRICS:
         if name in stats and math.isfinite(stats[name]):
@@ -444,7 +445,7 @@ def run_inference(config: Any, device: torch.device) -> str:
                 f.write(json.dumps({"episode_id": episode_id, "path": path}) + "\n")
 
         run_episodes(config, policy, cfg, todo, on_episode, record_states=True, desc=f"inference {inf.split}")
-    atomic_write_json({e: predictions[e] for e in wanted if e in predictions}, out_path)
+    atomic_write_json(out_path, {e: predictions[e] for e in wanted if e in predictions}, sort_keys=True)
     partial.unlink(missing_ok=True)
     logger.info(f"wrote {len(predictions)} episode paths to {out_path}")
     return str(out_path)

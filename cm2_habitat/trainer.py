@@ -27,24 +27,15 @@ from habitat_baselines.rl.ddppo.ddp_utils import get_distrib_size, init_distrib_
 from habitat_baselines.utils.common import get_checkpoint_id
 from omegaconf import OmegaConf
 
+from habitat_extensions.utils import atomic_path, atomic_write_text
+
 CHECKPOINT_KEYS = ("state_dict", "config", "extra_state")
 
 
 # ---- checkpoints -------------------------------------------------------------------------------------------
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def atomic_write_json(obj: Any, path: str | Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def load_checkpoint_file(path: str) -> dict:
@@ -104,9 +95,7 @@ def _truncate_jsonl(path: Path, max_update: int) -> None:
     keep = [
         line for line in path.read_text().splitlines() if line and json.loads(line)["update"] <= max_update
     ]
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text("".join(line + "\n" for line in keep))
-    os.replace(tmp, path)
+    atomic_write_text(path, "".join(line + "\n" for line in keep))
 
 
 class NonFiniteLossError(FloatingPointError):

@@ -303,7 +303,7 @@ class SceneMapProvider:
                 return scene_map
         scene_map = build_scene_map(sim, floor_height, self.cell_size, self.bands)
         if path is not None:
-            from habitat_extensions.datasets.io import atomic_write_bytes
+            from habitat_extensions.utils import atomic_write_bytes
 
             atomic_write_bytes(path, scene_map.to_bytes())
         self._remember(key, scene_map)

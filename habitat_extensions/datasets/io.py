@@ -10,6 +10,8 @@ import zlib
 from pathlib import Path
 from typing import Any, Optional, Union
 
+from habitat_extensions.utils import atomic_write_bytes
+
 PathLike = Union[str, "os.PathLike[str]"]
 
 
@@ -25,26 +27,6 @@ class DatasetError(ValueError):
         if episode_id is not None:
             where.append(f"episode {episode_id}")
         super().__init__(f"{': '.join(where)}: {message}" if where else message)
-
-
-def atomic_write_bytes(path: PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temp file in the same folder + ``os.replace``.
-
-    A reader (or a killed writer) never sees a partial file: the name appears only once the bytes are on disk.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 def json_gz_bytes(obj: Any, compresslevel: int = 6) -> bytes:

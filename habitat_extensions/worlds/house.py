@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -21,6 +19,7 @@ from typing import Any, Optional
 import numpy as np
 
 from habitat_extensions.semantics import MPCAT40_ID, MPCAT40_NAMES
+from habitat_extensions.utils import atomic_write_bytes
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -931,19 +930,6 @@ def house_mesh(house: House) -> dict[str, np.ndarray]:
 # -------------------------------------------------------------------------------------------------- I/O
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_scene(house: House, scenes_dir: str | Path) -> Path:
     """Write ``{scenes_dir}/{scene_id}/{scene_id}.glb`` and ``.json`` atomically; returns the .glb path.
 
@@ -974,8 +960,8 @@ def write_scene(house: House, scenes_dir: str | Path) -> Path:
     }
     glb = scene.export(file_type="glb")
     glb_path = out_dir / f"{house.scene_id}.glb"
-    _atomic_write(out_dir / f"{house.scene_id}.json", json.dumps(house.to_json(), indent=1).encode())
-    _atomic_write(glb_path, glb)
+    atomic_write_bytes(out_dir / f"{house.scene_id}.json", json.dumps(house.to_json(), indent=1).encode())
+    atomic_write_bytes(glb_path, glb)
     return glb_path
 
 
