@@ -12,15 +12,11 @@ import sys
 from pathlib import Path
 
 import pytest
+from tiny_config import TINY_MODEL
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
-    "cm2.model.map_size=64",
-    "cm2.model.feature_dim=16",
-    "cm2.model.num_heads=2",
-    "cm2.model.map_unet_widths=[4,8,8,16]",
-    "cm2.model.waypoint_unet_widths=[8,8,16,16]",
-    "cm2.model.trainable_bert_layers=0",
+    *TINY_MODEL,
     "cm2.train.batch_size=2",
     "cm2.segmenter.widths=[4,8,8,16]",
     "cm2.segmenter.input_downsample=4",

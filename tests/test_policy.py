@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from tiny_config import TINY_MODEL
 
 from cm2_habitat.evaluation import aggregate, leaderboard_path
 from cm2_habitat.policy import CM2Policy, episode_to_world_xyz
@@ -27,12 +28,7 @@ def policy() -> CM2Policy:
             compose(
                 "cm2",
                 overrides=[
-                    "cm2.model.map_size=64",
-                    "cm2.model.feature_dim=16",
-                    "cm2.model.num_heads=2",
-                    "cm2.model.map_unet_widths=[4,8,8,16]",
-                    "cm2.model.waypoint_unet_widths=[8,8,16,16]",
-                    "cm2.model.trainable_bert_layers=0",
+                    *TINY_MODEL,
                     "cm2.segmenter.use_gt_semantics=True",
                     "habitat.simulator.agents.main_agent.sim_sensors.depth_sensor.width=32",
                     "habitat.simulator.agents.main_agent.sim_sensors.depth_sensor.height=32",

@@ -14,6 +14,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
+from tiny_config import TINY_MODEL
 
 from cm2_habitat.data.synthetic import write_synthetic_store
 from cm2_habitat.registration import config_dir, register_all
@@ -23,12 +24,7 @@ register_all()
 
 TINY = [
     "cm2.stage=train",
-    "cm2.model.map_size=64",
-    "cm2.model.feature_dim=16",
-    "cm2.model.num_heads=2",
-    "cm2.model.map_unet_widths=[4,8,8,16]",
-    "cm2.model.waypoint_unet_widths=[8,8,16,16]",
-    "cm2.model.trainable_bert_layers=0",
+    *TINY_MODEL,
     "cm2.train.batch_size=2",
     "cm2.train.image_interval=0",
     "habitat_baselines.log_interval=1",
