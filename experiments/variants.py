@@ -357,6 +357,7 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
             "model": spec["model"],
             "split": spec["split"],
             "episodes": budget.map_eval_episodes,
+            "samples": budget.map_eval_samples,
             "seed": seed,
         }
         out[name] = Variant(
