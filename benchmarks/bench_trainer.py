@@ -25,26 +25,20 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _config(work: Path, map_size: int, overrides: list[str]):
-    from habitat.config.default import patch_config
-    from hydra import compose, initialize_config_dir
+    from cm2_habitat.registration import compose_config
 
-    from cm2_habitat.registration import config_dir, register_all
-
-    register_all()
-    with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
-        cfg = compose(
-            "cm2",
-            overrides=[
-                f"cm2.model.map_size={map_size}",
-                f"cm2.data.store_path={work / 'store'}",
-                f"habitat_baselines.checkpoint_folder={work / 'ckpt'}",
-                f"habitat_baselines.tensorboard_dir={work / 'tb'}",
-                f"cm2.eval.output_dir={work / 'eval'}",
-                "cm2.segmenter.use_gt_semantics=True",
-                *overrides,
-            ],
-        )
-    return patch_config(cfg)
+    return compose_config(
+        "cm2",
+        [
+            f"cm2.model.map_size={map_size}",
+            f"cm2.data.store_path={work / 'store'}",
+            f"habitat_baselines.checkpoint_folder={work / 'ckpt'}",
+            f"habitat_baselines.tensorboard_dir={work / 'tb'}",
+            f"cm2.eval.output_dir={work / 'eval'}",
+            "cm2.segmenter.use_gt_semantics=True",
+            *overrides,
+        ],
+    )
 
 
 def bench_collect(work: Path, map_size: int, episodes: int) -> dict:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 from pathlib import Path
+from typing import Any
 
 from habitat_extensions.registration import register_all as register_habitat_extensions
 
@@ -29,3 +30,13 @@ def register_all() -> None:
     register_habitat_extensions()
     for name in REGISTERING_MODULES:
         importlib.import_module(name)
+
+
+def compose_config(name: str, overrides: list[str] | tuple[str, ...] = ()) -> Any:
+    """A yaml of ``config/`` composed as ``habitat_baselines.run`` would (registrations, then habitat's patch)."""
+    from habitat.config.default import patch_config
+    from hydra import compose, initialize_config_dir
+
+    register_all()
+    with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
+        return patch_config(compose(name, overrides=list(overrides)))

@@ -8,12 +8,11 @@ import math
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from tiny_config import TINY_MODEL
 
 from cm2_habitat.evaluation import aggregate, leaderboard_path
 from cm2_habitat.policy import CM2Policy, episode_to_world_xyz
-from cm2_habitat.registration import config_dir, register_all
+from cm2_habitat.registration import compose_config, register_all
 from habitat_extensions.conventions import Action, quaternion_coeffs_from_yaw
 
 register_all()
@@ -21,20 +20,15 @@ register_all()
 
 @pytest.fixture(scope="module")
 def policy() -> CM2Policy:
-    from habitat.config.default import patch_config
-
-    with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
-        cfg = patch_config(
-            compose(
-                "cm2",
-                overrides=[
-                    *TINY_MODEL,
-                    "cm2.segmenter.use_gt_semantics=True",
-                    "habitat.simulator.agents.main_agent.sim_sensors.depth_sensor.width=32",
-                    "habitat.simulator.agents.main_agent.sim_sensors.depth_sensor.height=32",
-                ],
-            )
-        )
+    cfg = compose_config(
+        "cm2",
+        [
+            *TINY_MODEL,
+            "cm2.segmenter.use_gt_semantics=True",
+            "habitat.simulator.agents.main_agent.sim_sensors.depth_sensor.width=32",
+            "habitat.simulator.agents.main_agent.sim_sensors.depth_sensor.height=32",
+        ],
+    )
     torch.manual_seed(0)
     return CM2Policy.from_config(cfg, num_envs=2)
 

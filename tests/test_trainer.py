@@ -12,12 +12,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from tiny_config import TINY_MODEL
 
 from cm2_habitat.data.synthetic import write_synthetic_store
-from cm2_habitat.registration import config_dir, register_all
+from cm2_habitat.registration import compose_config, register_all
 from cm2_habitat.trainer import CM2Trainer, NonFiniteLossError, list_checkpoints, load_checkpoint_file
 
 register_all()
@@ -32,20 +31,16 @@ TINY = [
 
 
 def make_config(tmp: Path, *overrides: str):
-    from habitat.config.default import patch_config
-
-    with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
-        cfg = compose(
-            "cm2",
-            overrides=[
-                *TINY,
-                f"cm2.data.store_path={tmp / 'store'}",
-                f"habitat_baselines.checkpoint_folder={tmp / 'ckpt'}",
-                f"habitat_baselines.tensorboard_dir={tmp / 'tb'}",
-                *overrides,
-            ],
-        )
-    return patch_config(cfg)
+    return compose_config(
+        "cm2",
+        [
+            *TINY,
+            f"cm2.data.store_path={tmp / 'store'}",
+            f"habitat_baselines.checkpoint_folder={tmp / 'ckpt'}",
+            f"habitat_baselines.tensorboard_dir={tmp / 'tb'}",
+            *overrides,
+        ],
+    )
 
 
 def losses(tmp: Path) -> list[dict]:

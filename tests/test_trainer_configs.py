@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import pytest
-from habitat.config.default import patch_config
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from cm2_habitat.registration import config_dir, register_all
+from cm2_habitat.registration import compose_config, register_all
 
 register_all()
 
@@ -24,8 +22,7 @@ CONFIGS = [
 
 
 def _compose(name: str, overrides: tuple[str, ...] = ()):
-    with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
-        return patch_config(compose(name, overrides=list(overrides)))
+    return compose_config(name, overrides)
 
 
 @pytest.mark.parametrize("name", CONFIGS)
