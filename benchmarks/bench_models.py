@@ -22,6 +22,7 @@ import torch
 
 from cm2_habitat.models import CM2, CM2Loss, CM2ModelConfig, RGBSegmentationUNet
 from cm2_habitat.models.inference import prepare_for_inference
+from cm2_habitat.models.precision import autocast, bfloat16_is_fast, resolve_precision
 from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES
 from habitat_extensions.semantics import NUM_CM2_CLASSES
 from habitat_extensions.text import EMBEDDED_TEXT_MODEL
@@ -157,19 +158,23 @@ def bench_device(
                 model.to(memory_format=torch.channels_last)
             rows.append({"device": device.type, "batch": batch_size, "case": name, **measure(fn, device, n)})
             model.to(memory_format=torch.contiguous_format)
-        # What the policy runs: BatchNorm folded into the convolutions + channels_last, on a copy.
-        prepared = prepare_for_inference(copy.deepcopy(model))
-        case = "forward, encoded once, prepare_for_inference (policy)"
-        run_prepared = inference_runner(prepared, reused)
-        rows.append(
-            {"device": device.type, "batch": batch_size, "case": case, **measure(run_prepared, device, n)}
-        )
-        del prepared, run_prepared
+        # What the policy runs: BatchNorm folded into the convolutions + channels_last (+ bf16 weights with
+        # cm2.eval.precision=bfloat16, or auto on AMX CPUs / bf16 GPUs), on a copy.
+        for precision in ("float32", "bfloat16"):
+            prepared = prepare_for_inference(copy.deepcopy(model), precision)
+            case = f"forward, encoded once, prepare_for_inference {precision} (policy)"
+            run_prepared = inference_runner(prepared, reused)
+            rows.append(
+                {"device": device.type, "batch": batch_size, "case": case, **measure(run_prepared, device, n)}
+            )
+            del prepared, run_prepared
         model.train()
-        result = measure(train_step(batch, targets), device, max(1, n // 2), warmup=1)
-        rows.append(
-            {"device": device.type, "batch": batch_size, "case": "forward+backward (train)", **result}
-        )
+        for precision in ("float32", "bfloat16"):
+            dtype = resolve_precision(precision, device)
+            with autocast(dtype, device):
+                result = measure(train_step(batch, targets), device, max(1, n // 2), warmup=1)
+            case = f"forward+backward (train, {precision}{' autocast' if precision != 'float32' else ''})"
+            rows.append({"device": device.type, "batch": batch_size, "case": case, **result})
     return rows
 
 
@@ -194,10 +199,12 @@ def main(argv: list[str] | None = None) -> int:
     rows = [row for device in devices for row in bench_device(model, device, args.batch_sizes, args.repeats)]
     parameters = parameter_counts(model.cpu())
 
-    print(f"{'device':6} {'batch':>5}  {'case':45} {'ms':>10} {'peak MiB':>9}")
+    for device in devices:
+        print(f"{device.type}: cm2.eval.precision=auto -> {resolve_precision('auto', device)}")
+    print(f"{'device':6} {'batch':>5}  {'case':62} {'ms':>10} {'peak MiB':>9}")
     for row in rows:
         print(
-            f"{row['device']:6} {row['batch']:>5}  {row['case']:45} {row['ms']:>10.1f} {row['peak_mib']:>9.1f}"
+            f"{row['device']:6} {row['batch']:>5}  {row['case']:62} {row['ms']:>10.1f} {row['peak_mib']:>9.1f}"
         )
     print(f"\n{'module':36} {'parameters':>12} {'trainable':>12}")
     for name, count in parameters.items():
@@ -209,6 +216,8 @@ def main(argv: list[str] | None = None) -> int:
             "threads": args.threads,
             "text_encoder": args.text_encoder,
             "instruction_tokens": INSTRUCTION_WORDS,
+            "auto_precision": {d.type: str(resolve_precision("auto", d)) for d in devices},
+            "bfloat16_native": {d.type: bfloat16_is_fast(d) for d in devices},
             "config": {k: v for k, v in vars(model.config).items()},
             "timings": rows,
             "parameters": parameters,

@@ -94,6 +94,8 @@ class TrainConfig:
     image_interval: int = 500  # updates between example-map images in TensorBoard
     ddp_backend: str = "auto"  # auto: nccl on CUDA, gloo on CPU
     deterministic: bool = False
+    # CM2 and segmenter training: float32 | bfloat16 (autocast) | auto (bf16 on AMX CPUs / bf16 GPUs, else fp32).
+    precision: str = "auto"
 
 
 @dataclass
@@ -115,6 +117,9 @@ class EvalConfig:
     save_frames: bool = False  # per-step pictures (RGB, maps, waypoints, attention, top-down path)
     max_frame_episodes: int = 3
     poll_new_checkpoints: bool = False  # keep polling eval_ckpt_path_dir for new checkpoints (eval-all)
+    # Frozen networks (policy, leaderboard inference, the segmenter during collection): float32 | bfloat16 |
+    # auto (bf16 weights on AMX CPUs / bf16 GPUs, else fp32). float32 reproduces exact fp32 outputs.
+    precision: str = "auto"
 
 
 @dataclass

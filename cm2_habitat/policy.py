@@ -65,7 +65,7 @@ def load_segmenter(cm2_cfg: Any, device: torch.device) -> RGBSegmentationUNet:
         raise ValueError(
             f"segmenter checkpoint {path!r} (cm2.segmenter.checkpoint) is unusable: {err}"
         ) from err
-    return prepare_for_inference(net.to(device))
+    return prepare_for_inference(net.to(device), cm2_cfg.eval.precision, "cm2.eval.precision")
 
 
 def segment(
@@ -253,7 +253,8 @@ class CM2Policy(nn.Module, Policy):
             raise ValueError(
                 f"checkpoint {path!r} does not match the model of this config (cm2.model): {err}"
             ) from err
-        prepare_for_inference(self.model)  # BatchNorm folding + channels_last: the policy never trains
+        # BatchNorm folding + channels_last (+ bf16 where fast): the policy never trains.
+        prepare_for_inference(self.model, self.cfg.eval.precision, "cm2.eval.precision")
         return checkpoint
 
     def pause(self, keep: list[int]) -> None:
@@ -290,7 +291,7 @@ class CM2Policy(nn.Module, Policy):
         rows = torch.nonzero(reset).flatten()
         if len(rows):
             features, mask_b = self.model.encode_instruction(ids[rows], mask[rows])
-            self._features[rows], self._mask[rows] = features, mask_b
+            self._features[rows], self._mask[rows] = features.float(), mask_b  # bf16 under eval.precision
 
     def _obstacles(
         self, i: int, occupancy_u8: torch.Tensor, occupied_prob: torch.Tensor | None, pose: np.ndarray

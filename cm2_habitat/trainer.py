@@ -198,6 +198,7 @@ class CM2Trainer(BaseTrainer):
     def train_segmenter(self) -> None:
         from cm2_habitat.data.frames import FrameDataset
         from cm2_habitat.models import RGBSegmentationUNet
+        from cm2_habitat.models.precision import autocast, resolve_precision
 
         self._setup_device()
         self._seed()
@@ -205,12 +206,15 @@ class CM2Trainer(BaseTrainer):
         dataset = FrameDataset(seg.frames_path, use_depth=seg.use_depth, downsample=seg.input_downsample)
         net = RGBSegmentationUNet(use_depth=seg.use_depth, widths=tuple(seg.widths)).to(self.device)
         optimizer = torch.optim.Adam(net.parameters(), lr=seg.lr)
+        train_dtype = resolve_precision(self.cm2.train.precision, self.device, "cm2.train.precision")
         generator = torch.Generator().manual_seed(int(self.cm2.seed))
         with self._writer() as writer:
             for update in tqdm.trange(int(seg.num_updates), desc="segmenter", dynamic_ncols=True):
                 idx = torch.randint(len(dataset), (int(seg.batch_size),), generator=generator).tolist()
                 images, labels = dataset.batch(idx)
-                logits = net(images.to(self.device))
+                with autocast(train_dtype, self.device):
+                    logits = net(images.to(self.device))
+                logits = logits.float()
                 loss = torch.nn.functional.cross_entropy(logits, labels.to(self.device))
                 if not torch.isfinite(loss):
                     raise NonFiniteLossError(f"segmenter loss is {loss.item()} at update {update}")
@@ -250,6 +254,7 @@ class CM2Trainer(BaseTrainer):
 
         from cm2_habitat.data.dataset import CM2SampleDataset, ResumableBatchSampler, collate
         from cm2_habitat.models import ConfusionMatrix, PCWMeter, decode_waypoints
+        from cm2_habitat.models.precision import autocast, resolve_precision
         from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES
         from habitat_extensions.semantics import NUM_CM2_CLASSES
 
@@ -259,6 +264,8 @@ class CM2Trainer(BaseTrainer):
         if tc.deterministic:
             torch.use_deterministic_algorithms(True)
         model, criterion = self._build_model()
+        train_dtype = resolve_precision(tc.precision, self.device, "cm2.train.precision")
+        logger.info(f"training CM2 in {train_dtype} (cm2.train.precision={tc.precision!r})")
         geometry, variant = model.config.geometry, model.config.variant
         params = [p for p in model.parameters() if p.requires_grad]
         optimizer = torch.optim.Adam(params, lr=tc.lr, weight_decay=tc.weight_decay)
@@ -351,7 +358,9 @@ class CM2Trainer(BaseTrainer):
             batches = iter(loader)
             for update in range(start_update, num_updates):
                 batch = {k: v.to(self.device, non_blocking=True) for k, v in next(batches).items()}
-                outputs = ddp_model(batch)
+                with autocast(train_dtype, self.device):
+                    outputs = ddp_model(batch)
+                outputs = {k: v.float() for k, v in outputs.items()}  # losses and metrics in fp32
                 losses = criterion(outputs, batch)
                 loss = losses["loss"]
                 finite = torch.isfinite(loss).float()

@@ -181,6 +181,7 @@ TABLE1_ROWS = (
     "cm2",
     "cm2_gt",
     "cm2_no_language",
+    "cm2_gt_no_language",
     "oracle_shortest",
     "oracle_reference",
 )
@@ -318,6 +319,10 @@ def check_expectations(results: Results) -> list[dict[str, Any]]:
         "CM2 beats Random and Hand-crafted by a wide margin (>= 10 pts SR and SPL)",
         [("cm2", b, m, s, 0.10) for b in ("random", "handcrafted") for s in both for m in ("SR", "SPL")],
     )
+    nav_check(
+        "CM2-GT (the path predictor alone) beats Random and Hand-crafted by a wide margin (>= 10 pts SR and SPL)",
+        [("cm2_gt", b, m, s, 0.10) for b in ("random", "handcrafted") for s in both for m in ("SR", "SPL")],
+    )
     # Map attention: no sampling noise model for IoU over pixels; compare directly.
     a, b = results.ok("map_cm2"), results.ok("map_cm2_no_map_attn")
     if a and b:
@@ -342,6 +347,10 @@ def check_expectations(results: Results) -> list[dict[str, Any]]:
     nav_check(
         "The no-language control is clearly worse than CM2 (>= 5 pts SR)",
         [("cm2", "cm2_no_language", "SR", s, 0.05) for s in both],
+    )
+    nav_check(
+        "The no-language control is clearly worse than CM2-GT (>= 5 pts SR)",
+        [("cm2_gt", "cm2_gt_no_language", "SR", s, 0.05) for s in both],
     )
     sanity = [results.nav("oracle_reference", sp, on_subset=False) for sp in both]
     if all(a is not None for a in sanity):

@@ -69,6 +69,20 @@ SMALL_DEFAULT: tuple[str, ...] = (
     "qualitative",
 )
 
+# The medium budget's default run: CM2-GT trained on ~16K samples, its no-language control and tau rows, against
+# the baselines on a 10-episode subset per split (what fits ~1 h of 2 CPU cores with bf16 training).
+MEDIUM_DEFAULT: tuple[str, ...] = (
+    "random",
+    "handcrafted",
+    "oracle_shortest",
+    "oracle_reference",
+    "eval_subset",
+    "cm2_gt",
+    "cm2_gt_no_language",
+    "cm2_gt_tau1.0",
+    "cm2_gt_tau1.5",
+)
+
 BUDGETS: dict[str, Budget] = {
     # 2 shared CPU cores, well under an hour in all; CM2 training cut to a few thousand samples (see README).
     "small": Budget(
@@ -96,6 +110,34 @@ BUDGETS: dict[str, Budget] = {
             "RGB downsampled 2x for the segmenter. "
             "The CM2-GT-384 and appendix path-prediction variants are not in the default small run "
             "(`--only cm2_gt_384 cm2_gt_no_p0 cm2_gt_no_xi cm2_gt_no_p0_no_xi cm2_tau1.0 cm2_tau1.5` adds them)."
+        ),
+    ),
+    # 2 CPU cores, about an hour: enough training for CM2-GT to act on its predictions (20x the small budget's).
+    "medium": Budget(
+        name="medium",
+        dataset=GenerationParams(),
+        data_root="data",
+        eval_episodes_per_split=10,
+        seg_frames=600,
+        seg_updates=400,
+        train_episodes=120,
+        cm2_updates=2000,
+        cm2_gt_updates=2000,
+        ablation_updates=800,
+        batch_size=8,
+        map_eval_episodes=-1,
+        map_eval_samples=80,
+        num_environments=2,
+        segmenter_downsample=2,
+        max_episode_steps=150,
+        checkpoints=2,
+        default_variants=MEDIUM_DEFAULT,
+        notes=(
+            "CPU, 2 cores, bf16 autocast training (cm2.train.precision=auto on this AMX CPU): CM2-GT trained on "
+            "16,000 samples (2,000 updates x 8; paper: ~500K) drawn from 120 collected train episodes, 10 "
+            "evaluation episodes per split, episodes capped at 150 steps (paper: 500). CM2 (with the map "
+            "predictor), Table 3 and the appendix variants are not in the default medium run (`--only cm2 "
+            "cm2_no_language map_cm2 map_cm2_no_map_attn ...` adds them; about 25 min of training each)."
         ),
     ),
     # A wiring check of every variant kind in minutes (numbers are meaningless): `--budget smoke --out /tmp/x`.
@@ -221,6 +263,14 @@ NAV_EVALS: dict[str, dict[str, Any]] = {
         shuffle=True,
         splits=SPLITS,
         label="CM2, shuffled instructions (no-language control)",
+        groups=("table1",),
+    ),
+    "cm2_gt_no_language": dict(
+        model="cm2_gt",
+        tau=0.5,
+        shuffle=True,
+        splits=SPLITS,
+        label="CM2-GT, shuffled instructions (no-language control)",
         groups=("table1",),
     ),
     "cm2_tau1.0": dict(

@@ -17,6 +17,7 @@ from cm2_habitat.models import (
     MapPredictor,
     RGBSegmentationUNet,
 )
+from cm2_habitat.models.precision import autocast, resolve_precision
 from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES, NUM_WAYPOINTS
 from habitat_extensions.semantics import NUM_CM2_CLASSES
 from habitat_extensions.text import EMBEDDED_TEXT_MODEL, TextModelNotFoundError
@@ -226,8 +227,11 @@ def _learnable_targets(batch: dict[str, torch.Tensor], config: CM2ModelConfig) -
     }
 
 
-def test_overfitting_a_few_samples_reduces_the_loss_tenfold() -> None:
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_overfitting_a_few_samples_reduces_the_loss_tenfold(precision: str) -> None:
+    """Also under bf16 autocast, the trainer's mixed precision (outputs cast to fp32 for the loss)."""
     torch.manual_seed(0)
+    dtype = resolve_precision(precision, "cpu")
     # 32 x 32 maps (2 x 2 tokens, 4 x 4 heatmaps) and a frozen transformer encoded once keep this at ~10 s.
     config = dataclasses.replace(SMALL, trainable_bert_layers=0, map_size=32)
     model, criterion = CM2(config), CM2Loss()
@@ -242,7 +246,9 @@ def test_overfitting_a_few_samples_reduces_the_loss_tenfold() -> None:
     losses = []
     for _ in range(150):
         optimizer.zero_grad()
-        loss = criterion(model(batch), targets)["loss"]
+        with autocast(dtype, "cpu"):
+            outputs = model(batch)
+        loss = criterion({k: v.float() for k, v in outputs.items()}, targets)["loss"]
         loss.backward()
         optimizer.step()
         losses.append(loss.item())

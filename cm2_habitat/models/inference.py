@@ -1,4 +1,4 @@
-"""Inference-time speed-ups that leave a trained model's outputs unchanged (up to float rounding)."""
+"""Inference-time speed-ups that leave a trained model's outputs unchanged (up to float / bf16 rounding)."""
 
 from __future__ import annotations
 
@@ -6,6 +6,8 @@ import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 from torchvision.models.resnet import BasicBlock
+
+from cm2_habitat.models.precision import cast_for_inference, resolve_precision
 
 
 def _fold_sequential(sequential: nn.Sequential) -> int:
@@ -44,11 +46,16 @@ def fold_batch_norms(model: nn.Module) -> int:
     return folded
 
 
-def prepare_for_inference(model: nn.Module) -> nn.Module:
-    """eval() + BatchNorm folding + channels_last memory format (about 20-30% faster convolutions on CPU).
+def prepare_for_inference(model: nn.Module, precision: str = "float32", key: str = "precision") -> nn.Module:
+    """eval() + BatchNorm folding + channels_last memory format (about 20-30% faster convolutions on CPU), and
+    bfloat16 weights when ``precision`` resolves to bf16 (see :mod:`cm2_habitat.models.precision`; about 2x
+    faster again on an AMX CPU; outputs stay float32). ``key`` names the setting in errors.
 
     The model is modified in place and must not be trained afterwards.
     """
     model.eval()
     fold_batch_norms(model)
-    return model.to(memory_format=torch.channels_last)
+    model.to(memory_format=torch.channels_last)
+    parameter = next(model.parameters(), None)
+    device = parameter.device if parameter is not None else torch.device("cpu")
+    return cast_for_inference(model, resolve_precision(precision, device, key))
