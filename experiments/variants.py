@@ -69,8 +69,8 @@ SMALL_DEFAULT: tuple[str, ...] = (
     "qualitative",
 )
 
-# The medium budget's default run: CM2-GT trained on ~16K samples, its no-language control and tau rows, against
-# the baselines on a 10-episode subset per split (what fits ~1 h of 2 CPU cores with bf16 training).
+# The medium budget's default run: CM2-GT trained on 16K samples with its no-language control and tau rows, and
+# CM2 on 12K samples, against the baselines on a 10-episode subset per split (~2 h of 2 CPU cores, bf16 training).
 MEDIUM_DEFAULT: tuple[str, ...] = (
     "random",
     "handcrafted",
@@ -81,6 +81,7 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
     "cm2_gt_no_language",
     "cm2_gt_tau1.0",
     "cm2_gt_tau1.5",
+    "cm2",
 )
 
 BUDGETS: dict[str, Budget] = {
@@ -121,7 +122,7 @@ BUDGETS: dict[str, Budget] = {
         seg_frames=600,
         seg_updates=400,
         train_episodes=120,
-        cm2_updates=2000,
+        cm2_updates=1500,
         cm2_gt_updates=2000,
         ablation_updates=800,
         batch_size=8,
@@ -134,10 +135,10 @@ BUDGETS: dict[str, Budget] = {
         default_variants=MEDIUM_DEFAULT,
         notes=(
             "CPU, 2 cores, bf16 autocast training (cm2.train.precision=auto on this AMX CPU): CM2-GT trained on "
-            "16,000 samples (2,000 updates x 8; paper: ~500K) drawn from 120 collected train episodes, 10 "
-            "evaluation episodes per split, episodes capped at 150 steps (paper: 500). CM2 (with the map "
-            "predictor), Table 3 and the appendix variants are not in the default medium run (`--only cm2 "
-            "cm2_no_language map_cm2 map_cm2_no_map_attn ...` adds them; about 25 min of training each)."
+            "16,000 samples (2,000 updates x 8; paper: ~500K) and CM2 on 12,000 (1,500 x 8; paper: ~700K), "
+            "each from 120 collected train episodes; 10 evaluation episodes per split, episodes capped at 150 "
+            "steps (paper: 500). Table 3 (needs a second CM2 training) and the appendix variants are not in the "
+            "default medium run (`--only cm2_no_language map_cm2 map_cm2_no_map_attn ...` adds them)."
         ),
     ),
     # A wiring check of every variant kind in minutes (numbers are meaningless): `--budget smoke --out /tmp/x`.
