@@ -51,7 +51,13 @@ def distance_field(traversable: np.ndarray, goal_rc: tuple[float, float]) -> np.
         gr, gc = int(rows[gr, gc]), int(cols[gr, gc])
     phi = np.ones((h, w))
     phi[gr, gc] = -1.0
-    field = skfmm.distance(np.ma.MaskedArray(phi, ~traversable), dx=1.0)
+    try:
+        field = skfmm.distance(np.ma.MaskedArray(phi, ~traversable), dx=1.0)
+    except ValueError:
+        # skfmm finds no zero level set when the goal cell has no traversable 4-neighbour: only it is reachable.
+        out = np.full((h, w), UNREACHABLE)
+        out[gr, gc] = 0.0
+        return out
     out = np.ma.filled(field, UNREACHABLE).astype(np.float64)
     out[out < 0] = 0.0  # the goal cell itself (zero level sits half a cell away)
     return out

@@ -45,6 +45,23 @@ def test_distance_field_goes_around_a_wall() -> None:
     assert field[20, 5] >= 1e9  # inside the wall: unreachable
 
 
+def test_distance_field_of_a_walled_in_goal_cell() -> None:
+    """skfmm has no zero level set when the goal cell has no traversable neighbour; only the goal is reachable."""
+    free = np.ones((20, 20), dtype=bool)
+    free[4:7, 4:7] = False
+    free[5, 5] = True  # the goal cell, closed in on all sides
+    field = distance_field(free, (5.5, 5.5))
+    assert field[5, 5] == 0.0
+    assert (np.delete(field.flatten(), 5 * 20 + 5) >= 1e9).all()
+    # The planner then heads straight for it (goal up and to the left of the agent at the map centre).
+    occupied = np.zeros((DEFAULT_MAP.size, DEFAULT_MAP.size), dtype=bool)
+    c = DEFAULT_MAP.center
+    occupied[c - 40 : c - 37, c - 41 : c - 38] = True
+    occupied[c - 39, c - 40] = False
+    action = FMMPlanner(PlannerConfig(obstacle_inflation_m=0.0), DEFAULT_MAP).act(occupied, (c - 38.5, c - 39.5))
+    assert action == int(Action.TURN_LEFT)
+
+
 def _simulate(occupied: np.ndarray, goal_world_rc: np.ndarray, max_steps: int = 300) -> tuple[bool, int]:
     """Drive an agent on a fixed world grid (same resolution as the egocentric map) with the planner."""
     geometry = DEFAULT_MAP
