@@ -64,8 +64,10 @@ class WaypointController:
         occupied: np.ndarray,
         depth: np.ndarray | None = None,
         env_index: int = 0,
+        previous_action: int | None = None,
     ) -> ControllerOutput:
-        """occupied: (H, W) bool obstacles of the egocentric map (observed and/or predicted)."""
+        """occupied: (H, W) bool obstacles of the egocentric map (observed and/or predicted); previous_action:
+        this environment's last action (None at an episode's start), which keeps the agent from dithering."""
         if should_stop(waypoints_local_xz, confidence, self.tau, self.gamma):
             return ControllerOutput(int(Action.STOP), len(waypoints_local_xz) - 1, True)
         zeta = select_short_term_goal(waypoints_local_xz)
@@ -77,8 +79,16 @@ class WaypointController:
             ):  # PointNav's STOP means "short-term goal reached", not the episode's
                 action = int(Action.TURN_LEFT)
             return ControllerOutput(action, zeta, False)
-        row, col = self.geometry.local_to_cell(goal_xz[0], goal_xz[1])
-        action = self.planner.act(occupied, (float(row), float(col)))
+        # The short-term goal; once it is reached (or is as close as the map lets the agent get), the waypoints
+        # after it, so the agent keeps following the path instead of waiting for the next prediction.
+        waypoints = np.asarray(waypoints_local_xz, dtype=np.float64)
+        action = None
+        for index in range(zeta, len(waypoints)):
+            row, col = self.geometry.local_to_cell(waypoints[index, 0], waypoints[index, 1])
+            action = self.planner.act(occupied, (float(row), float(col)), previous_action)
+            if action is not None:
+                zeta = index
+                break
         if action is None:
             # Short-term goal reached but not the final one: face the next waypoint instead of waiting.
             nxt = np.asarray(waypoints_local_xz, dtype=np.float64)[min(zeta + 1, len(waypoints_local_xz) - 1)]
@@ -88,6 +98,11 @@ class WaypointController:
                 if abs(theta) < math.radians(7.5)
                 else (Action.TURN_LEFT if theta > 0 else Action.TURN_RIGHT)
             )
+            if previous_action is not None and {action, int(previous_action)} == {
+                int(Action.TURN_LEFT),
+                int(Action.TURN_RIGHT),
+            }:
+                action = int(previous_action)  # never undo the last turn (see FMMPlanner.act)
         return ControllerOutput(action, zeta, False)
 
 

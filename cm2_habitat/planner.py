@@ -24,7 +24,6 @@ UNREACHABLE = 1e9
 class PlannerConfig:
     obstacle_inflation_m: float = 0.15
     goal_radius_m: float = 0.3
-    num_directions: int = 72
     lookahead_cells: float = 10.0
 
 
@@ -81,6 +80,8 @@ class FMMPlanner:
         self.geometry = geometry
         self.step_cells = FORWARD_STEP_M / geometry.cell_size
         self.half_turn = math.radians(TURN_ANGLE_DEG) / 2.0
+        turns = round(360.0 / TURN_ANGLE_DEG)
+        self.headings = (np.arange(turns) - turns // 2) * math.radians(TURN_ANGLE_DEG)  # 0 = straight ahead
 
     def traversable(self, occupied: np.ndarray) -> np.ndarray:
         """Non-occupied cells after inflation; the agent's own footprint is always traversable."""
@@ -91,17 +92,46 @@ class FMMPlanner:
         free[c - r : c + r + 1, c - r : c + r + 1] = True
         return free
 
-    def act(self, occupied: np.ndarray, goal_rc: tuple[float, float]) -> int | None:
-        """The action towards ``goal_rc`` (continuous map (row, col)); None when the goal is already reached."""
+    def reachable_goal(self, traversable: np.ndarray, goal_rc: np.ndarray) -> np.ndarray:
+        """``goal_rc`` if the agent can reach it on ``traversable``, else the reachable cell (centre) nearest to it.
+
+        Predicted waypoints are coarse (0.4 m heatmap cells) and may fall inside furniture or behind a gap
+        narrower than the agent; heading for the nearest reachable place keeps the agent moving along the path.
+        """
+        c = self.geometry.center
+        from_agent = distance_field(traversable, (c + 0.5, c + 0.5))
+        reachable = from_agent < UNREACHABLE / 2
+        row, col = math.floor(goal_rc[0]), math.floor(goal_rc[1])
+        h, w = traversable.shape
+        if 0 <= row < h and 0 <= col < w and reachable[row, col]:
+            return goal_rc
+        rows, cols = np.nonzero(reachable)
+        nearest = np.argmin((rows + 0.5 - goal_rc[0]) ** 2 + (cols + 0.5 - goal_rc[1]) ** 2)
+        return np.array([rows[nearest] + 0.5, cols[nearest] + 0.5])
+
+    def act(
+        self, occupied: np.ndarray, goal_rc: tuple[float, float], previous_action: int | None = None
+    ) -> int | None:
+        """The action towards ``goal_rc`` (continuous map (row, col)); None when the goal is already reached, or
+        is unreachable and the agent already stands as close to it as it can get.
+
+        ``previous_action`` (this agent's last action) stops left-right dithering: a turn that would undo the
+        last one becomes a step forward where that is free, else the last turn again.
+        """
         centre = np.array([self.geometry.size / 2.0, self.geometry.size / 2.0])
         goal = np.asarray(goal_rc, dtype=np.float64)
         if np.linalg.norm(goal - centre) * self.geometry.cell_size <= self.config.goal_radius_m:
             return None
         traversable = self.traversable(occupied)
+        goal = self.reachable_goal(traversable, goal)
+        if np.linalg.norm(goal - centre) * self.geometry.cell_size <= self.config.goal_radius_m:
+            return None
         field = distance_field(traversable, tuple(goal))
-        # Candidate headings theta (counter-clockwise from "up", i.e. positive = to the agent's left), scored by
-        # the field bilinearly interpolated a little beyond one step (a 5-cell circle alone quantises badly).
-        thetas = np.linspace(-math.pi, math.pi, self.config.num_directions, endpoint=False)
+        # Candidate headings theta (counter-clockwise from "up", i.e. positive = to the agent's left): only those
+        # whole turns reach, scored by the field bilinearly interpolated a little beyond one step (a 5-cell
+        # circle alone quantises badly). A finer heading would be unreachable with 15-degree turns: the agent
+        # would turn towards it, see it on the other side and turn back, forever.
+        thetas = self.headings
         radius = max(self.step_cells, self.config.lookahead_cells)
         ends = centre[None] + radius * np.stack([-np.cos(thetas), -np.sin(thetas)], axis=1)
         # map_coordinates indexes cell centres at integers: shift by half a cell.
@@ -119,12 +149,18 @@ class FMMPlanner:
             # Among near-best directions prefer the one closest to the current heading (fewer turns).
             near = np.flatnonzero(values <= values.min() + 0.02 * radius)
             theta = float(thetas[near[np.argmin(np.abs(thetas[near]))]])
+        forward_free = _segment_free(traversable, centre, centre + self.step_cells * np.array([-1.0, 0.0]))
         if abs(theta) <= self.half_turn + 1e-6:
-            forward_end = centre + self.step_cells * np.array([-1.0, 0.0])
-            if _segment_free(traversable, centre, forward_end):
+            if forward_free:
                 return int(Action.MOVE_FORWARD)
             # Blocked straight ahead although the field descends there (discretisation): turn off the obstacle.
             left = values[np.argmin(np.abs(thetas - 2 * self.half_turn))]
             right = values[np.argmin(np.abs(thetas + 2 * self.half_turn))]
             theta = 1.0 if left <= right else -1.0
-        return int(Action.TURN_LEFT if theta > 0 else Action.TURN_RIGHT)
+        action = int(Action.TURN_LEFT if theta > 0 else Action.TURN_RIGHT)
+        turns = {int(Action.TURN_LEFT), int(Action.TURN_RIGHT)}
+        if previous_action is not None and {action, int(previous_action)} == turns:
+            # Two neighbouring headings each prefer the other (their scores differ by the map's rasterisation
+            # under rotation, or a step is free from one and not the other): turning back would loop forever.
+            return int(Action.MOVE_FORWARD) if forward_free else int(previous_action)
+        return action

@@ -363,7 +363,10 @@ class CM2Policy(nn.Module, Policy):
                 depth_i = self.mapper.projector.camera.metric_depth(
                     torch.as_tensor(depth_np[i, ..., 0])
                 ).numpy()
-            out = self.controller.act(local[i], confidence[i], obstacles, depth_i, env_index=i)
+            previous = None if self._last[i] is None else self._last[i][1]
+            out = self.controller.act(
+                local[i], confidence[i], obstacles, depth_i, env_index=i, previous_action=previous
+            )
             actions.append(out.action)
             zetas.append(out.goal_index)
             self._last[i] = (poses[i].copy(), out.action)

@@ -58,7 +58,9 @@ def test_distance_field_of_a_walled_in_goal_cell() -> None:
     c = DEFAULT_MAP.center
     occupied[c - 40 : c - 37, c - 41 : c - 38] = True
     occupied[c - 39, c - 40] = False
-    action = FMMPlanner(PlannerConfig(obstacle_inflation_m=0.0), DEFAULT_MAP).act(occupied, (c - 38.5, c - 39.5))
+    action = FMMPlanner(PlannerConfig(obstacle_inflation_m=0.0), DEFAULT_MAP).act(
+        occupied, (c - 38.5, c - 39.5)
+    )
     assert action == int(Action.TURN_LEFT)
 
 
@@ -69,6 +71,7 @@ def _simulate(occupied: np.ndarray, goal_world_rc: np.ndarray, max_steps: int = 
     pos = np.array([occupied.shape[0] / 2.0, occupied.shape[1] / 2.0])  # (row, col) in the world grid
     yaw = 0.0  # counter-clockwise; 0 faces up (decreasing row)
     step = FORWARD_STEP_M / geometry.cell_size
+    previous = None
     for t in range(max_steps):
         # Egocentric crop: rotate the world grid into the agent frame (nearest neighbour).
         rr, cc = np.meshgrid(np.arange(geometry.size) + 0.5, np.arange(geometry.size) + 0.5, indexing="ij")
@@ -84,7 +87,8 @@ def _simulate(occupied: np.ndarray, goal_world_rc: np.ndarray, max_steps: int = 
         goal_local = np.array(
             [d[0] * math.cos(yaw) + d[1] * math.sin(yaw), -d[0] * math.sin(yaw) + d[1] * math.cos(yaw)]
         )
-        action = planner.act(ego, tuple(goal_local + geometry.size / 2))
+        action = planner.act(ego, tuple(goal_local + geometry.size / 2), previous)
+        previous = action
         if action is None:
             return True, t
         if action == Action.MOVE_FORWARD:
@@ -131,3 +135,39 @@ def test_ddppo_local_policy_missing_checkpoint_is_a_clear_error(tmp_path) -> Non
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match=r"bad.pth"):
         DDPPOLocalPolicy(str(bad), num_envs=1)
+
+
+def test_planner_never_undoes_its_last_turn() -> None:
+    planner = FMMPlanner(PlannerConfig(obstacle_inflation_m=0.0), DEFAULT_MAP)
+    free = np.zeros((DEFAULT_MAP.size, DEFAULT_MAP.size), dtype=bool)
+    c = DEFAULT_MAP.center
+    goal = (c - 40.0, c + 20.0)  # 2 m ahead, 1 m to the right: a right turn
+    assert planner.act(free, goal) == int(Action.TURN_RIGHT)
+    # Right after a left turn, turning right would undo it: step forward where that is free ...
+    assert planner.act(free, goal, previous_action=int(Action.TURN_LEFT)) == int(Action.MOVE_FORWARD)
+    # ... and keep turning left where a wall blocks the step.
+    walled = free.copy()
+    walled[c - 6 : c - 3, c - 3 : c + 3] = True
+    assert planner.act(walled, goal, previous_action=int(Action.TURN_LEFT)) == int(Action.TURN_LEFT)
+    # A turn in the same direction as the last one is left alone.
+    assert planner.act(free, goal, previous_action=int(Action.TURN_RIGHT)) == int(Action.TURN_RIGHT)
+
+
+def test_an_unreachable_goal_is_replaced_by_the_nearest_reachable_cell() -> None:
+    planner = FMMPlanner(PlannerConfig(obstacle_inflation_m=0.0), DEFAULT_MAP)
+    c = DEFAULT_MAP.center
+    traversable = np.ones((DEFAULT_MAP.size, DEFAULT_MAP.size), dtype=bool)
+    traversable[c - 50 : c - 29, c - 10 : c + 11] = False  # a 1 m box 1.5-2.5 m ahead
+    goal = planner.reachable_goal(traversable, np.array([c - 36.5, c + 0.5]))  # inside, in its near half
+    np.testing.assert_allclose(goal, [c - 28.5, c + 0.5])  # the free cell just in front of it
+    free_goal = np.array([c - 60.5, c + 0.5])
+    assert planner.reachable_goal(traversable, free_goal) is free_goal
+
+
+def test_controller_moves_on_to_the_next_waypoint_once_the_short_term_goal_is_reached() -> None:
+    controller = WaypointController(planner=FMMPlanner(PlannerConfig(obstacle_inflation_m=0.0), DEFAULT_MAP))
+    occupied = np.zeros((DEFAULT_MAP.size, DEFAULT_MAP.size), dtype=bool)
+    # The closest waypoint is 0 (behind); the short-term goal 1 is 0.1 m ahead (reached), 2 is 2 m ahead.
+    waypoints = np.array([[0.0, 0.3], [0.0, -0.1], [0.0, -2.0], [0.0, -4.0]])
+    out = controller.act(waypoints, np.zeros(4), occupied)
+    assert (out.action, out.goal_index, out.stop) == (int(Action.MOVE_FORWARD), 2, False)
