@@ -182,6 +182,7 @@ TABLE1_ROWS = (
     "cm2_gt",
     "cm2_no_language",
     "cm2_gt_no_language",
+    "cm2_gt_gamma0",
     "oracle_shortest",
     "oracle_reference",
 )

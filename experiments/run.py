@@ -283,7 +283,13 @@ class Runner:
         )
 
     def _eval_overrides(
-        self, model: str, split: str, out_dir: Path, subset_kind: str, tau: float
+        self,
+        model: str,
+        split: str,
+        out_dir: Path,
+        subset_kind: str,
+        tau: float,
+        gamma: Optional[float] = None,
     ) -> dict[str, Any]:
         sub = self.dep("eval_subset")
         o = {
@@ -300,6 +306,8 @@ class Runner:
             "habitat_baselines.video_dir": str(out_dir / "videos"),
             "habitat.environment.max_episode_steps": self.budget.max_episode_steps,
         }
+        if gamma is not None:
+            o["cm2.controller.gamma"] = float(gamma)
         if MODEL_SPECS[model]["config_name"] == "cm2_gt":
             # Work-around: the CM2-GT policy still builds chi_hat for its (unused) map input and fails without a
             # segmenter; GT projected semantics satisfy it and do not change what CM2-GT sees (the GT map).
@@ -312,7 +320,7 @@ class Runner:
         splits: dict[str, Any] = {}
         for split in v.splits:
             out_dir = self.workdir(v.name) / split
-            o = self._eval_overrides(model, split, out_dir, kind, v.config["tau"])
+            o = self._eval_overrides(model, split, out_dir, kind, v.config["tau"], v.config.get("gamma"))
             wall = cm2_runs.run_stage(
                 MODEL_SPECS[model]["config_name"], o, self.work / "logs" / f"{v.name}_{split}.log"
             )

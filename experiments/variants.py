@@ -81,6 +81,7 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
     "cm2_gt_no_language",
     "cm2_gt_tau1.0",
     "cm2_gt_tau1.5",
+    "cm2_gt_gamma0",
     "cm2",
 )
 
@@ -274,6 +275,17 @@ NAV_EVALS: dict[str, dict[str, Any]] = {
         label="CM2-GT, shuffled instructions (no-language control)",
         groups=("table1",),
     ),
+    # Diagnostic, not the paper's setting: the stop rule without its confidence gate (STOP within tau of the
+    # last predicted waypoint), to separate "the path leads to the goal" from "the goal confidence reaches gamma".
+    "cm2_gt_gamma0": dict(
+        model="cm2_gt",
+        tau=0.5,
+        gamma=0.0,
+        shuffle=False,
+        splits=SPLITS,
+        label="CM2-GT, γ=0 (diagnostic: no confidence gate on STOP)",
+        groups=("table1",),
+    ),
     "cm2_tau1.0": dict(
         model="cm2", tau=1.0, shuffle=False, splits=SPLITS, label="CM2, τ=1.0", groups=("stop_cm2",)
     ),
@@ -394,6 +406,8 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
             "max_steps": budget.max_episode_steps,
             "seed": seed,
         }
+        if "gamma" in spec:  # only where it differs from the paper's 0.6 (keeps the other hashes unchanged)
+            cfg["gamma"] = spec["gamma"]
         out[name] = Variant(
             name,
             "nav_eval",
