@@ -28,6 +28,7 @@ behind thin obstacles as free and costs a ray walk per pixel).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -142,11 +143,11 @@ class CameraIntrinsics:
         rotation = sensor_rotation_matrix(self.orientation)
         return rays_cam @ rotation.T, np.asarray(self.position, dtype=np.float64)
 
-    def metric_depth(self, depth: torch.Tensor) -> torch.Tensor:
-        """Depth observations -> metres (un-normalises when ``normalize_depth``)."""
+    def metric_depth(self, depth: torch.Tensor, out: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Depth observations -> metres (un-normalises when ``normalize_depth``), into ``out`` if given."""
         if self.normalize_depth:
-            return self.min_depth + depth * (self.max_depth - self.min_depth)
-        return depth
+            return torch.mul(depth, self.max_depth - self.min_depth, out=out).add_(self.min_depth)
+        return depth if out is None else out.copy_(depth)
 
 
 @dataclass(frozen=True)
@@ -172,9 +173,9 @@ POINT_IGNORED, POINT_FLOOR, POINT_OBSTACLE = 0, 1, 2
 class ProjectedPoints(NamedTuple):
     """Depth pixels binned into the egocentric grid (N = H * W, row-major pixel order).
 
-    cell: (B, N) int64 flat indices into per-env padded (S+2)^2 grids (env offset included; the one-cell
-    border collects the points outside the map); code: (B, N) uint8 POINT_FLOOR / POINT_OBSTACLE /
-    POINT_IGNORED (invalid depth, outside the height bands). Reused for labels of the same frame.
+    cell: (B, N) int64 flat indices into each env's padded (S+2)^2 grid (the one-cell border collects the
+    points outside the map); code: (B, N) uint8 POINT_FLOOR / POINT_OBSTACLE / POINT_IGNORED (invalid depth,
+    outside the height bands). Reused for labels of the same frame.
     """
 
     cell: torch.Tensor
@@ -222,11 +223,28 @@ class SemanticProjection(NamedTuple):
     counts: torch.Tensor
 
 
+class _Workspace:
+    """Scratch tensors reused from step to step, one per (name, shape, dtype): on the CPU, writing into freshly
+    allocated memory (page faults, cold cache lines) costs more than the arithmetic of these per-step passes.
+    Never handed to callers."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self._buffers: dict[tuple[str, tuple[int, ...], torch.dtype], torch.Tensor] = {}
+
+    def get(self, name: str, shape: Sequence[int], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        key = (name, tuple(shape), dtype)
+        buffer = self._buffers.get(key)
+        if buffer is None:
+            buffer = self._buffers[key] = torch.empty(key[1], dtype=dtype, device=self.device)
+        return buffer
+
+
 def _max_code_grid(index: torch.Tensor, code: torch.Tensor, size: int) -> torch.Tensor:
     """Per-cell max point code (B, size, size) uint8 from padded indices (B, N) and point codes (B, N)."""
     batch, padded = index.shape[0], size + 2
-    grid = torch.zeros(batch * padded * padded, dtype=torch.uint8, device=index.device)
-    grid.scatter_reduce_(0, index.flatten(), code.flatten(), "amax")
+    grid = torch.zeros(batch, padded * padded, dtype=torch.uint8, device=index.device)
+    grid.scatter_reduce_(1, index, code, "amax")
     return grid.view(batch, padded, padded)[:, 1:-1, 1:-1]
 
 
@@ -236,7 +254,7 @@ def _counted_code_grid(
     """Like :func:`_max_code_grid` but a class needs ``min_*_points`` points in the cell (per-cell counts)."""
     batch, cells = index.shape[0], (size + 2) ** 2
     # Floor points count in plane 0, obstacle points in plane 1, ignored points in a dump bin.
-    offset = (code.long() - 1) * (batch * cells)
+    offset = (code.long() - 1) * (batch * cells) + torch.arange(batch, device=index.device)[:, None] * cells
     flat = torch.where(code > 0, index + offset, 2 * batch * cells).flatten()
     counts = torch.bincount(flat, minlength=2 * batch * cells + 1)[:-1].view(2, batch, size + 2, size + 2)
     counts = counts[:, :, 1:-1, 1:-1]
@@ -246,12 +264,21 @@ def _counted_code_grid(
     return grid
 
 
+def _next_f32(value: float, direction: int) -> float:
+    """The float32 neighbour of float32(value) towards +inf (direction 1) or -inf (-1), as a Python float."""
+    return float(np.nextafter(np.float32(value), np.float32(direction * np.inf)))
+
+
 def occupancy_ids_from_codes(codes: torch.Tensor) -> torch.Tensor:
     """Point codes (ignored 0, floor 1, obstacle 2) -> Occupancy ids (void 0, free 2, occupied 1), uint8."""
-    return torch.where(codes > 0, 3 - codes, 0).to(torch.uint8)
+    codes = codes.to(torch.uint8)
+    # Swap the two low bits (1 <-> 2, 0 stays): uint8 shifts are ~10x cheaper than a where on the CPU.
+    return ((codes << 1) | (codes >> 1)) & 3
 
 
-_CPU_CHUNK_PIXELS = 1 << 16
+# On the CPU frames are binned in pieces of this many pixels: their ~40 B/pixel of temporaries then stay in
+# the L2 cache (smaller pieces cost more in per-op overhead).
+_CPU_CHUNK_PIXELS = 1 << 15
 
 
 class GroundProjector:
@@ -289,13 +316,25 @@ class GroundProjector:
         self._col_bias = torch.tensor(origin[0] * inv + s / 2.0 + 1.0, **f32)
         self._row_bias = torch.tensor(origin[2] * inv + s / 2.0 + 1.0, **f32)
         self._y_bias = torch.tensor(origin[1], **f32)
+        # Closed float32 bounds of the kept depths (near, far) (open) and heights [floor_min, obstacle_max), so
+        # that each test is clamp(v) == v: two vectorised passes instead of two comparisons and a product.
+        self._depth_range = (
+            _next_f32(max(camera.min_depth, 1e-3), 1),
+            _next_f32(camera.max_depth * (1 - 1e-4), -1),
+        )
+        self._height_range = (float(np.float32(bands.floor_min)), _next_f32(bands.obstacle_max, -1))
+        self._work = _Workspace(self.device)
+        n, step = self._col_gain.shape[0], _CPU_CHUNK_PIXELS if self.device.type == "cpu" else None
+        pieces = [slice(p, p + step) for p in range(0, n, step)] if step else [slice(None)]
+        self._gains = [(px, (self._col_gain[px], self._row_gain[px], self._y_gain[px])) for px in pieces]
 
     def to(self, device: Device) -> GroundProjector:
         return GroundProjector(
             self.camera, self.geometry, self.bands, self.min_floor_points, self.min_obstacle_points, device
         )
 
-    def _metres(self, depth: torch.Tensor) -> torch.Tensor:
+    def _metres(self, depth: torch.Tensor, scratch: bool = False) -> torch.Tensor:
+        """Metric depth (B, N) float32, in a workspace buffer with ``scratch``."""
         if depth.dim() == 3:
             depth = depth.unsqueeze(1)
         if depth.dim() != 4 or depth.shape[1] != 1:
@@ -304,9 +343,13 @@ class GroundProjector:
             raise ValueError(
                 f"depth is {tuple(depth.shape[2:])} but the camera is {(self.camera.height, self.camera.width)}"
             )
-        metres = self.camera.metric_depth(depth.to(device=self.device, dtype=torch.float32).flatten(1))
-        # NaN/inf would poison the cell indices; 0 is "no hit" and is ignored. Checked first: rare and cheap.
-        if not bool(torch.isfinite(metres).all()):
+        depth = depth.to(device=self.device, dtype=torch.float32).flatten(1)
+        metres = self.camera.metric_depth(
+            depth, out=self._work.get("metres", depth.shape) if scratch else None
+        )
+        # NaN/inf would poison the cell indices; 0 is "no hit" and is ignored. Checked first, on the sum (any
+        # NaN/inf makes it non-finite): rare, and one vectorised pass where isfinite().all() takes ten.
+        if not bool(torch.isfinite(metres.sum())):
             metres = torch.nan_to_num(metres, nan=0.0, posinf=0.0, neginf=0.0)
         return metres
 
@@ -314,23 +357,47 @@ class GroundProjector:
         """Depth (B, 1, H, W) -> agent-frame points (B, N, 3) (x right, y up from the floor, z backward)."""
         return self._origin + self._metres(depth).unsqueeze(-1) * self._rays.T
 
+    def _pieces(self, batch: int) -> list[tuple[Any, slice, tuple[torch.Tensor, ...]]]:
+        """(env, pixels, per-pixel factors of those pixels) that cover a batch: ~32k-pixel pieces of one env on
+        the CPU (see ``_CPU_CHUNK_PIXELS``), else the whole batch at once."""
+        envs = range(batch) if self.device.type == "cpu" else [slice(None)]
+        return [(env, pixels, gains) for env in envs for pixels, gains in self._gains]
+
+    def _bin(
+        self, metres: torch.Tensor, gains: tuple[torch.Tensor, ...]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Padded-grid cell ids (int64) and point codes (uint8) of pixels at metric depths ``metres`` (..., n)
+        whose per-pixel factors are ``gains`` (col, row, y), in workspace buffers.
+
+        Float32 up to the two conversions: on the CPU float ops (comparisons written as 0/1 floats included) are
+        vectorised, bool and int64 ones 3-5x slower. Floored rows and cols and the ids are exact in float32.
+        """
+        s, work, shape = self.geometry.size, self._work, metres.shape
+        col = torch.addcmul(self._col_bias, metres, gains[0], out=work.get("col", shape))
+        row = torch.addcmul(self._row_bias, metres, gains[1], out=work.get("row", shape))
+        cell = col.clamp_(0.0, s + 1.0).floor_().add_(row.clamp_(0.0, s + 1.0).floor_(), alpha=s + 2)
+        y = torch.addcmul(self._y_bias, metres, gains[2], out=work.get("y", shape))
+        keep = torch.eq(torch.clamp(metres, *self._depth_range, out=row), metres, out=row)  # row is spent
+        keep *= torch.eq(
+            torch.clamp(y, *self._height_range, out=work.get("tmp", shape)), y, out=work.get("tmp", shape)
+        )
+        obstacle = torch.ge(y, self.bands.obstacle_min, out=y)
+        code = torch.addcmul(keep, keep, obstacle, out=keep)  # POINT_FLOOR + is-obstacle, or POINT_IGNORED
+        as_int = work.get("int", shape, torch.int32)  # float -> int32 -> int64/uint8 beats direct conversions
+        cell = work.get("cell", shape, torch.long).copy_(as_int.copy_(cell))
+        return cell, work.get("code", shape, torch.uint8).copy_(as_int.copy_(code))
+
     def points(self, depth: torch.Tensor) -> ProjectedPoints:
         """Depth observations (B, 1, H, W) (normalised or metres, per the camera) -> :class:`ProjectedPoints`.
 
         Pixels at or below ``min_depth`` (habitat-sim's "no hit" is 0) or at ``max_depth`` (clipped far
         readings) are ignored, as are points outside the height bands.
         """
-        metres = self._metres(depth)
-        s = self.geometry.size
-        col = torch.addcmul(self._col_bias, metres, self._col_gain).clamp_(0.0, s + 1.0).long()
-        row = torch.addcmul(self._row_bias, metres, self._row_gain).clamp_(0.0, s + 1.0).long()
-        env = torch.arange(metres.shape[0], device=self.device).unsqueeze(1) * ((s + 2) * (s + 2))
-        cell = row.mul_(s + 2).add_(col).add_(env)
-        y = torch.addcmul(self._y_bias, metres, self._y_gain)
-        b = self.bands
-        keep = (metres > max(self.camera.min_depth, 1e-3)) & (metres < self.camera.max_depth * (1 - 1e-4))
-        keep &= (y >= b.floor_min) & (y < b.obstacle_max)
-        code = (y >= b.obstacle_min).to(torch.uint8).add_(1).mul_(keep)
+        metres = self._metres(depth, scratch=True)
+        cell = torch.empty(metres.shape, dtype=torch.long, device=self.device)
+        code = torch.empty(metres.shape, dtype=torch.uint8, device=self.device)
+        for env, pixels, gains in self._pieces(metres.shape[0]):
+            cell[env, pixels], code[env, pixels] = self._bin(metres[env, pixels], gains)
         return ProjectedPoints(cell, code)
 
     def occupancy_from_points(self, points: ProjectedPoints) -> OccupancyProjection:
@@ -347,20 +414,18 @@ class GroundProjector:
     def project_occupancy(self, depth: torch.Tensor) -> OccupancyProjection:
         """Depth (B, 1, H, W) -> o_t of this frame (:class:`OccupancyProjection`).
 
-        On the CPU environments are projected in chunks of ~64k pixels: the per-pixel temporaries then stay
-        in the cache (25% faster for 8 x 256^2 than one pass over the batch).
+        With the default one-point thresholds each piece of pixels goes straight into the grid (no full-frame
+        int64 cell ids); otherwise via :meth:`points`.
         """
-        batch = depth.shape[0]
-        chunk = batch if self.device.type != "cpu" else max(1, _CPU_CHUNK_PIXELS // self._rays.shape[1])
-        if chunk >= batch:
+        if self.min_floor_points > 1 or self.min_obstacle_points > 1:
             return self.occupancy_from_points(self.points(depth))
-        s = self.geometry.size
-        ids = torch.empty(batch, s, s, dtype=torch.uint8, device=self.device)
-        for start in range(0, batch, chunk):
-            ids[start : start + chunk] = self.occupancy_from_points(
-                self.points(depth[start : start + chunk])
-            ).ids
-        return OccupancyProjection(ids)
+        metres = self._metres(depth, scratch=True)
+        padded = self.geometry.size + 2
+        grid = self._work.get("grid", (metres.shape[0], padded * padded), torch.uint8).zero_()
+        for env, pixels, gains in self._pieces(metres.shape[0]):
+            grid[env].scatter_reduce_(-1, *self._bin(metres[env, pixels], gains), "amax")
+        codes = grid.view(-1, padded, padded)[:, 1:-1, 1:-1]
+        return OccupancyProjection(occupancy_ids_from_codes(codes))
 
     def project_labels(
         self,
@@ -377,9 +442,8 @@ class GroundProjector:
         class other than ``free_class`` (the floor class, e.g. CM2's free-space) beats ``free_class`` --
         the top-down view shows objects over the floor, as the ground-truth maps do.
         """
-        s, batch = self.geometry.size, points.cell.shape[0]
+        s, batch, index = self.geometry.size, points.cell.shape[0], points.cell
         cells = (s + 2) ** 2
-        index = points.cell - torch.arange(batch, device=self.device).unsqueeze(1) * cells
         use = points.code > 0
         if not labels.is_floating_point():
             ids = labels.reshape(batch, -1).to(device=self.device, dtype=torch.long)
@@ -422,21 +486,47 @@ def occupancy_one_hot(ids: torch.Tensor) -> torch.Tensor:
     return torch.stack([ids == k for k in range(NUM_OCCUPANCY_CLASSES)], dim=1).float()
 
 
-def _affine_grid(theta: torch.Tensor, size: int) -> torch.Tensor:
-    """``F.affine_grid(theta, [B, 1, size, size], align_corners=False)`` by broadcasting (no bmm): 3x faster
-    on the CPU for these sizes."""
-    base = (torch.arange(size, device=theta.device, dtype=theta.dtype) * 2 + 1) / size - 1  # pixel centres
-    grid = torch.empty(theta.shape[0], size, size, 2, device=theta.device, dtype=theta.dtype)
-    for k in range(2):
-        along_x = theta[:, k, 0:1] * base + theta[:, k, 2:3]  # (B, size) over columns
-        along_y = theta[:, k, 1:2] * base  # (B, size) over rows
-        torch.add(along_x[:, None, :], along_y[:, :, None], out=grid[..., k])
-    return grid
+# The affine maps of the warps are a few dozen float32 operations on (B, 2, 3) numbers: numpy on the host does
+# them ~5x cheaper than as torch ops (same IEEE float32 rounding), except cos/sin, whose float32 roundings
+# differ between the two (torch's are kept).
+_F32 = np.float32
+
+
+def _cos_sin(yaw: torch.Tensor) -> np.ndarray:
+    """[cos, sin] (B, 2) float32 of yaws (B,), by torch on their device."""
+    return torch.stack([torch.cos(yaw), torch.sin(yaw)], dim=1).cpu().numpy()
+
+
+@functools.lru_cache(maxsize=16)
+def _pixel_centres(size: int) -> np.ndarray:
+    """grid_sample's normalised pixel centres (size,) float32 (align_corners=False)."""
+    return (np.arange(size, dtype=_F32) * _F32(2) + _F32(1)) / _F32(size) - _F32(1)
+
+
+def _affine_axes(theta: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The two terms of ``F.affine_grid(theta, [B, 1, size, size], align_corners=False)`` for theta (B, 2, 3)
+    float32: (B, 2, size) per column (x and y coordinates) and (B, 2, size) per row, so that
+    grid[b, i, j, k] = cols[b, k, j] + rows[b, k, i]."""
+    base = _pixel_centres(size)
+    return theta[:, :, 0:1] * base + theta[:, :, 2:3], theta[:, :, 1:2] * base
+
+
+def _grid_from_axes(
+    cols: np.ndarray, rows: np.ndarray, device: torch.device, out: Optional[torch.Tensor] = None
+) -> torch.Tensor:
+    """Sampling grid (B, h, w, 2) on ``device`` from :func:`_affine_axes` terms (B, 2, w) and (B, 2, h), by
+    broadcasting (no bmm: 3x faster than ``F.affine_grid`` on the CPU). Stored coordinate-planar (B, 2, h, w):
+    grid_sample takes any strides, and interleaving x and y would cost more than the sum itself."""
+    cols_t, rows_t = torch.from_numpy(cols).to(device), torch.from_numpy(rows).to(device)
+    return torch.add(cols_t[:, :, None, :], rows_t[:, :, :, None], out=out).permute(0, 2, 3, 1)
 
 
 # ----------------------------------------------------------------------------------------------------------
 # Global map
 # ----------------------------------------------------------------------------------------------------------
+_NEAREST = {"mode": "nearest", "padding_mode": "zeros", "align_corners": False}
+
+
 def _logit(p: float) -> float:
     return math.log(p / (1.0 - p))
 
@@ -453,7 +543,9 @@ class GlobalMap:
     Maps are anchored at the episode start: the agent starts at the centre cell facing up. A frame is
     registered by inverse-warping its egocentric grid (nearest neighbour, ``grid_sample``) onto a window of
     the global map around the agent that holds the egocentric square at any yaw; cells outside the global
-    map are dropped. Cost O(window^2) per frame whatever the global size.
+    map are dropped. Only the part of the window that can sample an observed egocentric cell is warped and
+    added (a frame sees a cone ahead, not the whole square): cost O(window^2) per frame at most, whatever the
+    global size.
     """
 
     def __init__(
@@ -489,6 +581,7 @@ class GlobalMap:
         self._quad_a = self.l_hit / o - self._quad_b * o
         # The egocentric square rotated by any yaw fits in a window of its diagonal (+2 cells for flooring).
         self.window = math.ceil(egocentric.extent_m * math.sqrt(2.0) / self.cell_size) + 2
+        self._work = _Workspace(self.device)
 
     def reset(self, env_ids: Optional[Sequence[int]] = None) -> None:
         """Clear the maps of ``env_ids`` (all when None), e.g. at the start of their next episode."""
@@ -497,53 +590,60 @@ class GlobalMap:
         if self.semantics is not None:
             self.semantics[index] = 0.0
 
-    def _window_warp(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sampling grid (B, W, W, 2) of the egocentric map for every cell of a window of the global map, and
-        the windows' top-left global cells (B, 2) (row, col).
+    def _window_theta(self, pose: torch.Tensor) -> tuple[np.ndarray, list[tuple[int, int]]]:
+        """Affine maps theta (B, 2, 3) float32 from a window of the global map to the egocentric map (both in
+        grid_sample's normalised coordinates), and the windows' top-left global cells (row, col) per env.
 
         A window cell at global (row, col) lies at episode-frame (x, z) = ((col - G/2) cell, (row - G/2) cell);
         conventions.world_to_local with the agent pose gives agent-local (lx, lz), which is egocentric
         normalised u = 2 lx / (S cell), v = 2 lz / (S cell): an affine map of the window's own normalised
         coordinates (a, b) = theta @ (a, b, 1).
         """
-        g, w, cell = self.size, self.window, self.cell_size
-        s_ego = self.egocentric.size
-        inv = 1.0 / cell
-        agent_col = torch.floor(pose[:, 0] * inv + g / 2.0).long()
-        agent_row = torch.floor(pose[:, 1] * inv + g / 2.0).long()
-        origin = torch.stack([agent_row, agent_col], dim=1) - w // 2  # (B, 2)
-        # Episode-frame centre of each window minus the agent position.
-        dx = (origin[:, 1].float() + w / 2.0 - g / 2.0) * cell - pose[:, 0]
-        dz = (origin[:, 0].float() + w / 2.0 - g / 2.0) * cell - pose[:, 1]
-        c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
-        ratio, scale = w / s_ego, 2.0 / (s_ego * cell)
-        theta = torch.stack(
-            [
-                torch.stack([ratio * c, -ratio * s, scale * (dx * c - dz * s)], dim=1),
-                torch.stack([ratio * s, ratio * c, scale * (dx * s + dz * c)], dim=1),
-            ],
-            dim=1,
-        )
-        return _affine_grid(theta, w), origin
+        g, w, cell, s_ego, f = self.size, self.window, self.cell_size, self.egocentric.size, _F32
+        ratio, scale = f(w / s_ego), f(2.0 / (s_ego * cell))
+        thetas, corners = [], []
+        for (x, z), (c, s) in zip(pose[:, :2].cpu().numpy(), _cos_sin(pose[:, 2])):
+            col, row = (int(np.floor(v * f(1.0 / cell) + f(g / 2.0))) - w // 2 for v in (x, z))
+            # Episode-frame centre of the window minus the agent position.
+            dx = (f(col) + f(w / 2.0) - f(g / 2.0)) * f(cell) - x
+            dz = (f(row) + f(w / 2.0) - f(g / 2.0)) * f(cell) - z
+            thetas.append(
+                [
+                    [ratio * c, -ratio * s, scale * (dx * c - dz * s)],
+                    [ratio * s, ratio * c, scale * (dx * s + dz * c)],
+                ]
+            )
+            corners.append((row, col))
+        return np.array(thetas, dtype=f).reshape(-1, 2, 3), corners
 
-    def _add_windows(
-        self, target: torch.Tensor, delta: torch.Tensor, origin: torch.Tensor, occupancy: bool = False
-    ) -> None:
-        """target[b, :, r0:r0+W, c0:c0+W] += delta[b] with the window clipped at the map border.
+    def _touched(
+        self, theta: np.ndarray, evidence: torch.Tensor
+    ) -> list[Optional[tuple[int, int, int, int]]]:
+        """Per env, the window cells [i0, i1) x [j0, j1) (rows, cols) whose nearest egocentric sample can be one
+        of the egocentric cells with ``evidence`` (B, S, S) (None: no evidence). Elsewhere a warp adds zeros.
 
-        With ``occupancy`` the touched cells are then clamped (observed <= 1, |log-odds| <= clamp).
+        The bounding box of the evidence, grown by one cell against rounding, is carried to the window by the
+        inverse of theta (on the host, float64); one more cell of margin on each side.
         """
-        g, w = self.size, delta.shape[-1]
-        for b, (r0, c0) in enumerate(origin.tolist()):
-            r1, c1 = max(r0, 0), max(c0, 0)
-            r2, c2 = min(r0 + w, g), min(c0 + w, g)
-            if r2 <= r1 or c2 <= c1:
+        s, w = self.egocentric.size, self.window
+        lines = torch.stack([evidence.amax(2), evidence.amax(1)], dim=1).cpu().numpy() > 0  # (B, 2, S)
+        boxes: list[Optional[tuple[int, int, int, int]]] = []
+        for (rows, cols), ((a, b, tu), (c, d, tv)) in zip(lines, theta.tolist()):
+            if not rows.any():
+                boxes.append(None)
                 continue
-            view = target[b, :, r1:r2, c1:c2]
-            view += delta[b, :, r1 - r0 : r2 - r0, c1 - c0 : c2 - c0]
-            if occupancy:
-                view[0].clamp_(max=1.0)
-                view[1].clamp_(-self.clamp, self.clamp)
+            # The grown box's corners in egocentric pixel coords (centres at integers) -> normalised - shift.
+            x0, x1 = cols.argmax() - 1.5, s - 1 - cols[::-1].argmax() + 1.5
+            y0, y1 = rows.argmax() - 1.5, s - 1 - rows[::-1].argmax() + 1.5
+            uv = [((2 * x + 1) / s - 1 - tu, (2 * y + 1) / s - 1 - tv) for x in (x0, x1) for y in (y0, y1)]
+            # Their window pixel coords, by theta's 2x2 part inverted.
+            det = a * d - b * c
+            js = [(((d * u - b * v) / det + 1) * w - 1) / 2 for u, v in uv]
+            is_ = [(((a * v - c * u) / det + 1) * w - 1) / 2 for u, v in uv]
+            i0, i1 = max(math.floor(min(is_)) - 1, 0), min(math.ceil(max(is_)) + 2, w)
+            j0, j1 = max(math.floor(min(js)) - 1, 0), min(math.ceil(max(js)) + 2, w)
+            boxes.append((i0, i1, j0, j1) if i1 > i0 and j1 > j0 else None)
+        return boxes
 
     def update(
         self,
@@ -562,23 +662,38 @@ class GlobalMap:
         ids = occupancy_ids.to(self.device)
         if ids.shape[-2:] != (self.egocentric.size, self.egocentric.size):
             raise ValueError(f"egocentric grids must be {self.egocentric.size}^2, got {tuple(ids.shape)}")
-        grid, origin = self._window_warp(pose)
-        # The per-cell increments [observed, log-odds] are made on the (smaller) egocentric grid, then warped.
-        w = ids.float()
-        increments = torch.empty(w.shape[0], 2, *w.shape[1:], device=self.device)  # (B, 2, S, S)
-        torch.gt(w, 0, out=increments[:, 0])
-        torch.mul(w, self._quad_b, out=increments[:, 1]).add_(self._quad_a).mul_(w)
-        delta = F.grid_sample(increments, grid, mode="nearest", padding_mode="zeros", align_corners=False)
-        self._add_windows(self.occupancy, delta, origin, occupancy=True)
+        if semantic_probs is not None and self.semantics is None:
+            raise ValueError("this GlobalMap was built with num_classes=0")
+        theta, corners = self._window_theta(pose)
+        cols, rows = _affine_axes(theta, self.window)
+        # The ids are warped (as floats), then turned into [observed, log-odds] increments per warped cell: on the
+        # part of the window that sees evidence only, smaller than the egocentric grid.
+        w = self._work.get("ids", ids.shape).copy_(ids)
+        evidence, seen_probs = w, None
         if semantic_probs is not None:
-            if self.semantics is None:
-                raise ValueError("this GlobalMap was built with num_classes=0")
             probs = semantic_probs.to(device=self.device, dtype=torch.float32)
-            seen = (probs[:, :1] < 1.0).float()  # void-only cells (unobserved) carry no evidence
-            warped = F.grid_sample(
-                probs * seen, grid, mode="nearest", padding_mode="zeros", align_corners=False
-            )
-            self._add_windows(self.semantics, warped, origin)
+            seen = probs[:, :1] < 1.0  # void-only cells (unobserved) carry no evidence
+            seen_probs, evidence = probs * seen, w + seen[:, 0]
+        g = self.size
+        for env, (box, (top, left)) in enumerate(zip(self._touched(theta, evidence), corners)):
+            if box is None:
+                continue
+            # The box's window rows and cols on the map (cells outside the global map are dropped).
+            i0, i1, j0, j1 = box
+            i0, i1, j0, j1 = max(i0, -top), min(i1, g - top), max(j0, -left), min(j1, g - left)
+            if i1 <= i0 or j1 <= j0:
+                continue
+            grid = _grid_from_axes(cols[env : env + 1, :, j0:j1], rows[env : env + 1, :, i0:i1], self.device)
+            on_map = (slice(top + i0, top + i1), slice(left + j0, left + j1))
+            sampled = F.grid_sample(w[env : env + 1, None], grid, **_NEAREST)[0, 0]
+            observed, logodds = self.occupancy[env, 0][on_map], self.occupancy[env, 1][on_map]
+            torch.maximum(observed, sampled.clamp(max=1.0), out=observed)  # both 0/1: the sum clamped at 1
+            increment = sampled.mul(self._quad_b).add_(self._quad_a).mul_(sampled)
+            logodds.add_(increment).clamp_(-self.clamp, self.clamp)
+            if seen_probs is not None:
+                self.semantics[env][(slice(None), *on_map)] += F.grid_sample(
+                    seen_probs[env : env + 1], grid, **_NEAREST
+                )[0]
 
     def _crop_grid(self, pose: torch.Tensor, size: int) -> torch.Tensor:
         """Sampling grid (B, size, size, 2) for grid_sample: egocentric cells of ``size`` at the poses.
@@ -587,17 +702,16 @@ class GlobalMap:
         local_to_world to the episode frame, then x_norm = 2 x / (G * cell) (likewise z).
         """
         pose = torch.as_tensor(pose, dtype=torch.float32, device=self.device).reshape(-1, 3)
-        c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
-        ratio = size / self.size
-        scale = 2.0 / (self.size * self.cell_size)
-        theta = torch.stack(
+        ratio, scale = _F32(size / self.size), _F32(2.0 / (self.size * self.cell_size))
+        theta = np.array(
             [
-                torch.stack([ratio * c, ratio * s, scale * pose[:, 0]], dim=1),
-                torch.stack([-ratio * s, ratio * c, scale * pose[:, 1]], dim=1),
+                [[ratio * c, ratio * s, scale * x], [-ratio * s, ratio * c, scale * z]]
+                for (x, z), (c, s) in zip(pose[:, :2].cpu().numpy(), _cos_sin(pose[:, 2]))
             ],
-            dim=1,
+            dtype=_F32,
         )
-        return _affine_grid(theta, size)
+        grid = self._work.get("crop_grid", (theta.shape[0], 2, size, size))
+        return _grid_from_axes(*_affine_axes(theta.reshape(-1, 2, 3), size), self.device, out=grid)
 
     def egocentric_crop(
         self, pose: torch.Tensor, size: int = DEFAULT_MAP.size, mode: str = "nearest"
@@ -612,9 +726,13 @@ class GlobalMap:
             self.occupancy, self._crop_grid(pose, size), mode=mode, padding_mode="zeros", align_corners=False
         )
         observed, logodds = sampled[:, 0], sampled[:, 1]
-        # OCCUPIED (1) where log-odds >= 0, FREE (2) below, VOID (0) where unobserved.
-        ids = (logodds < 0).to(torch.uint8).add_(1).mul_(observed >= 0.5)
-        return _CropOccupancy(ids, observed, logodds)
+        # OCCUPIED (1) where log-odds >= 0, FREE (2) below, VOID (0) where unobserved. Computed as 0/1 floats
+        # (vectorised on the CPU, unlike bool comparisons); float -> int32 -> uint8 beats float -> uint8.
+        work = self._work
+        seen = torch.ge(observed, 0.5, out=work.get("seen", observed.shape))
+        free = torch.lt(logodds, 0.0, out=work.get("free", observed.shape))
+        ids = work.get("int", observed.shape, torch.int32).copy_(torch.addcmul(seen, seen, free, out=free))
+        return _CropOccupancy(ids.to(torch.uint8), observed, logodds)
 
     def egocentric_semantic_crop(
         self,

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from habitat_extensions.conventions import DEFAULT_MAP, LARGE_MAP, Occupancy, local_to_world, world_to_local
 from habitat_extensions.mapping import (
@@ -332,3 +333,213 @@ def test_projection_then_global_map_end_to_end_batched():
     gsem.update(o_t.ids[:1], torch.zeros(1, 3), semantic_probs=probs)
     sem = gsem.egocentric_semantic_crop(torch.zeros(1, 3))
     assert sem.ids[0, 10, 20] == CM2_CLASS_ID["chair"] and int((sem.ids != 0).sum()) == 1
+
+
+# --------------------------------------------------------------------------------- reference implementation
+# The straightforward implementation the fast paths replaced (whole frames, whole warp windows, plain torch ops
+# with the same float32 formulas): the fast paths must give the same outputs bit for bit.
+F32 = torch.float32
+
+
+def reference_points(proj, depth):
+    """(cell (B, N) int64 per-env padded-grid ids, code (B, N) uint8) of a projector's depth frames."""
+    cam, s, bands = proj.camera, proj.geometry.size, proj.bands
+    metres = depth.to(F32).flatten(1)
+    if cam.normalize_depth:
+        metres = cam.min_depth + metres * (cam.max_depth - cam.min_depth)
+    metres = torch.nan_to_num(metres, nan=0.0, posinf=0.0, neginf=0.0)
+    rays, origin = cam.agent_rays()
+    inv = 1.0 / proj.geometry.cell_size
+    ray = torch.as_tensor(rays.T.copy(), dtype=F32)  # (3, N) agent-frame ray per unit z-depth
+    col = torch.addcmul(torch.tensor(origin[0] * inv + s / 2 + 1, dtype=F32), metres, ray[0] * inv)
+    row = torch.addcmul(torch.tensor(origin[2] * inv + s / 2 + 1, dtype=F32), metres, ray[2] * inv)
+    y = torch.addcmul(torch.tensor(origin[1], dtype=F32), metres, ray[1])
+    cell = row.clamp(0, s + 1).long() * (s + 2) + col.clamp(0, s + 1).long()
+    keep = (metres > max(cam.min_depth, 1e-3)) & (metres < cam.max_depth * (1 - 1e-4))
+    keep &= (y >= bands.floor_min) & (y < bands.obstacle_max)
+    code = torch.where(keep, torch.where(y >= bands.obstacle_min, 2, 1), 0).to(torch.uint8)
+    return cell, code
+
+
+def reference_occupancy(proj, depth):
+    """o_t ids (B, S, S): a cell is occupied with enough obstacle points, else free with enough floor points."""
+    s, (cell, code) = proj.geometry.size, reference_points(proj, depth)
+    one = proj.min_floor_points <= 1 and proj.min_obstacle_points <= 1
+    min_floor, min_obstacle = (1, 1) if one else (proj.min_floor_points, proj.min_obstacle_points)
+    ids = []
+    for c, k in zip(cell, code):
+        floor = torch.bincount(c[k == 1], minlength=(s + 2) ** 2).view(s + 2, s + 2)[1:-1, 1:-1]
+        obstacle = torch.bincount(c[k == 2], minlength=(s + 2) ** 2).view(s + 2, s + 2)[1:-1, 1:-1]
+        free = torch.where(floor >= min_floor, int(Occupancy.FREE), int(Occupancy.VOID))
+        ids.append(torch.where(obstacle >= min_obstacle, int(Occupancy.OCCUPIED), free))
+    return torch.stack(ids).to(torch.uint8)
+
+
+def reference_affine_grid(theta, size):
+    """F.affine_grid(theta, [B, 1, size, size], align_corners=False) as the implementation rounds it."""
+    base = (torch.arange(size, dtype=F32) * 2 + 1) / size - 1
+    grid = torch.empty(theta.shape[0], size, size, 2)
+    for k in range(2):
+        along_cols, along_rows = theta[:, k, 0:1] * base + theta[:, k, 2:3], theta[:, k, 1:2] * base
+        grid[..., k] = along_cols[:, None, :] + along_rows[:, :, None]
+    return grid
+
+
+class ReferenceGlobalMap:
+    """Every frame inverse-warps its whole egocentric square onto the window of its diagonal."""
+
+    def __init__(self, num_envs, size, p_hit=0.7, p_miss=0.4, clamp=10.0, num_classes=0, ego=DEFAULT_MAP):
+        self.size, self.cell, self.ego, self.clamp = size, ego.cell_size, ego, clamp
+        self.l_hit, self.l_miss = math.log(p_hit / (1 - p_hit)), math.log(p_miss / (1 - p_miss))
+        self.occupancy = torch.zeros(num_envs, 2, size, size)
+        self.semantics = torch.zeros(num_envs, num_classes, size, size) if num_classes else None
+        self.window = math.ceil(ego.extent_m * math.sqrt(2.0) / self.cell) + 2
+
+    def update(self, ids, pose, semantic_probs=None):
+        g, w, cell, s = self.size, self.window, self.cell, self.ego.size
+        agent_col = torch.floor(pose[:, 0] * (1.0 / cell) + g / 2.0).long()
+        agent_row = torch.floor(pose[:, 1] * (1.0 / cell) + g / 2.0).long()
+        origin = torch.stack([agent_row, agent_col], dim=1) - w // 2
+        dx = (origin[:, 1].float() + w / 2.0 - g / 2.0) * cell - pose[:, 0]
+        dz = (origin[:, 0].float() + w / 2.0 - g / 2.0) * cell - pose[:, 1]
+        c, sn = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
+        ratio, scale = w / s, 2.0 / (s * cell)
+        theta = torch.stack(
+            [
+                torch.stack([ratio * c, -ratio * sn, scale * (dx * c - dz * sn)], dim=1),
+                torch.stack([ratio * sn, ratio * c, scale * (dx * sn + dz * c)], dim=1),
+            ],
+            dim=1,
+        )
+        grid = reference_affine_grid(theta, w)
+        # The implementation's [observed, log-odds] increments: a quadratic through (0, 0), (1, l_hit), (2, l_miss).
+        quad_b = (self.l_miss / 2.0 - self.l_hit) / (2.0 - 1.0)
+        quad_a = self.l_hit - quad_b
+        x = ids.float()
+        increments = torch.stack([(x > 0).float(), (x * quad_b + quad_a) * x], dim=1)
+        delta = F.grid_sample(increments, grid, mode="nearest", padding_mode="zeros", align_corners=False)
+        warped = None
+        if semantic_probs is not None:
+            seen = (semantic_probs[:, :1] < 1.0).float()
+            warped = F.grid_sample(
+                semantic_probs * seen, grid, mode="nearest", padding_mode="zeros", align_corners=False
+            )
+        for b, (r0, c0) in enumerate(origin.tolist()):
+            r1, c1, r2, c2 = max(r0, 0), max(c0, 0), min(r0 + w, g), min(c0 + w, g)
+            if r2 <= r1 or c2 <= c1:
+                continue
+            view = self.occupancy[b, :, r1:r2, c1:c2]
+            view += delta[b, :, r1 - r0 : r2 - r0, c1 - c0 : c2 - c0]
+            view[0].clamp_(max=1.0)
+            view[1].clamp_(-self.clamp, self.clamp)
+            if warped is not None:
+                self.semantics[b, :, r1:r2, c1:c2] += warped[b, :, r1 - r0 : r2 - r0, c1 - c0 : c2 - c0]
+
+    def crop_grid(self, pose, size):
+        c, sn = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
+        ratio, scale = size / self.size, 2.0 / (self.size * self.cell)
+        theta = torch.stack(
+            [
+                torch.stack([ratio * c, ratio * sn, scale * pose[:, 0]], dim=1),
+                torch.stack([-ratio * sn, ratio * c, scale * pose[:, 1]], dim=1),
+            ],
+            dim=1,
+        )
+        return reference_affine_grid(theta, size)
+
+    def crop(self, pose, size, mode):
+        """(ids, observed, log-odds) of the occupancy seen from the poses."""
+        sampled = F.grid_sample(self.occupancy, self.crop_grid(pose, size), mode=mode, align_corners=False)
+        observed, logodds = sampled[:, 0], sampled[:, 1]
+        ids = torch.where(observed >= 0.5, torch.where(logodds < 0, 2, 1), 0).to(torch.uint8)
+        return ids, observed, logodds
+
+
+def reference_frames():
+    """Real-looking depth frames: rooms of walls at several distances, a ceiling, a pitched camera, noise,
+    invalid readings (NaN, inf, 0 = no hit), on cameras whose pixel counts do not divide into the CPU pieces."""
+    torch.manual_seed(0)
+    cases = []
+    for (width, height, hfov, pitch), walls in (
+        ((256, 256, 90, 0.0), (1.5, 3.0, 4.5)),
+        ((200, 180, 79, -0.3), (1.0, 2.5, 6.0)),
+        ((64, 48, 120, 0.2), (0.6, 2.0, None)),
+    ):
+        frames = [synthetic_depth(width, height, hfov, d, ceiling=2.6, pitch=pitch) for d in walls]
+        depth = torch.from_numpy(np.stack(frames))[:, None]
+        depth = torch.cat([depth, depth * (1 + 0.05 * torch.randn_like(depth))])
+        depth[0, 0, :2] = float("nan")
+        depth[1, 0, 3:5, : width // 2] = float("inf")
+        depth[2, 0, -3:] = 0.0
+        # Readings at and next to the kept-depth bounds (metres cameras: min 0 -> 1 mm, max 10 m), near level.
+        bounds = [1e-3, 10.0 * (1 - 1e-4)]
+        edges = [float(np.nextafter(np.float32(v), np.float32(t))) for v in bounds for t in (-np.inf, np.inf)]
+        depth[3, 0, height // 2, :8] = torch.tensor(bounds + edges + [0.5, 10.0], dtype=F32)
+        cases.append((width, height, hfov, pitch, depth))
+    return cases
+
+
+@pytest.mark.parametrize("min_points", [(1, 1), (3, 2)])
+def test_projection_matches_the_reference_implementation(min_points, monkeypatch):
+    import habitat_extensions.mapping as mapping
+
+    cases = [(case, mapping._CPU_CHUNK_PIXELS) for case in reference_frames()]
+    cases.append((cases[1][0], 1000))  # many CPU pieces, the last one partial
+    for k, ((width, height, hfov, pitch, depth), chunk) in enumerate(cases):
+        monkeypatch.setattr(mapping, "_CPU_CHUNK_PIXELS", chunk)
+        normalize, min_depth = k % 2 == 1, 0.5 * (k == 2)
+        cam = CameraIntrinsics(
+            width, height, hfov, orientation=(pitch, 0.0, 0.0), min_depth=min_depth,
+            max_depth=5.0 if normalize else 10.0, normalize_depth=normalize,
+        )  # fmt: skip
+        frames = (depth - min_depth) / (cam.max_depth - min_depth) if normalize else depth
+        proj = GroundProjector(cam, min_floor_points=min_points[0], min_obstacle_points=min_points[1])
+        cell, code = reference_points(proj, frames)
+        points = proj.points(frames)
+        assert torch.equal(points.cell, cell) and torch.equal(points.code, code)
+        expected = reference_occupancy(proj, frames)
+        assert expected.any() and torch.equal(proj.project_occupancy(frames).ids, expected)
+        assert torch.equal(proj.occupancy_from_points(points).ids, expected)
+        # Labels go through the same cells: per-cell counts of the labelled points.
+        labels = torch.randint(0, NUM_CM2_CLASSES, (frames.shape[0], height, width))
+        use = (code > 0) & (labels.flatten(1) > 0)
+        counts = torch.stack([torch.bincount(c[u], minlength=194 * 194) for c, u in zip(cell, use)])
+        sem = proj.project_labels(labels, NUM_CM2_CLASSES, points)
+        assert torch.equal(sem.counts, counts.view(-1, 194, 194)[:, 1:-1, 1:-1].float())
+
+
+def test_global_map_matches_the_reference_implementation():
+    """Random walks of 3 envs with jumps, turns at right angles and beyond the map border, an env without
+    evidence and one seeing its whole square: same maps, crops and semantics as the whole-window warp."""
+    rng = np.random.default_rng(0)
+    cam = CameraIntrinsics(96, 96, 90, max_depth=10.0, normalize_depth=False)
+    proj = GroundProjector(cam)
+    depth = torch.from_numpy(np.stack([synthetic_depth(96, 96, 90, d) for d in (1.5, 4.0, 2.5)]))[:, None]
+    size, classes = 300, 5
+    gmap = GlobalMap(3, size=size, p_hit=0.8, p_miss=0.3, clamp=4.0, num_classes=classes)
+    ref = ReferenceGlobalMap(3, size, p_hit=0.8, p_miss=0.3, clamp=4.0, num_classes=classes)
+    pose = torch.zeros(3, 3)
+    for step in range(16):
+        if step % 4 == 3:  # anywhere, also past the border, facing along an axis
+            pose = torch.tensor(rng.uniform(-9.0, 9.0, (3, 3)), dtype=F32)
+            pose[:, 2] = torch.tensor(rng.choice([0.0, math.pi / 2, -math.pi / 2, math.pi], 3), dtype=F32)
+        else:
+            pose = pose + torch.tensor(rng.normal(0.0, [0.2, 0.3, 0.4], (3, 3)), dtype=F32)
+        ids = proj.project_occupancy(depth * (1 + 0.05 * torch.rand_like(depth))).ids
+        ids[1] = 0
+        if step % 2:
+            ids[2] = torch.randint(0, 3, ids[2].shape, dtype=torch.uint8)
+        probs = torch.softmax(3 * torch.randn(3, classes, 192, 192), 1)
+        probs[:, :, :120] = 0.0
+        probs[:, 0, :120] = 1.0  # unobserved
+        gmap.update(ids, pose, semantic_probs=probs)
+        ref.update(ids, pose, semantic_probs=probs)
+        assert torch.equal(gmap.occupancy, ref.occupancy) and torch.equal(gmap.semantics, ref.semantics)
+        for crop_size, mode in ((192, "nearest"), (384, "bilinear")):
+            crop = gmap.egocentric_crop(pose, crop_size, mode)
+            ids_ref, observed, logodds = ref.crop(pose, crop_size, mode)
+            assert torch.equal(crop.ids, ids_ref)
+            assert torch.equal(crop.observed, observed) and torch.equal(crop.logodds, logodds)
+        sampled = F.grid_sample(ref.semantics, ref.crop_grid(pose, 192), mode="nearest", align_corners=False)
+        assert torch.equal(gmap.egocentric_semantic_crop(pose).counts, sampled.sum(1))
+    assert gmap.occupancy[0, 0].sum() > 1000 and gmap.occupancy[1, 0].sum() == 0
