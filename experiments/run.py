@@ -22,6 +22,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import sys
 import time
 import traceback
@@ -107,6 +108,14 @@ class Runner:
         for dep in v.depends:
             if self.cached(dep) is None:
                 raise RuntimeError(f"{name} needs {dep}, which has no finished result")
+        workdir = self.workdir(name)
+        if name in self.force and workdir.exists():
+            # The stages resume from what their work folder holds (checkpoints, per-episode eval records), so a
+            # forced rerun starts from an empty one; the old one is kept beside it until the next forced rerun.
+            previous = workdir.with_name(workdir.name + ".previous")
+            shutil.rmtree(previous, ignore_errors=True)
+            workdir.rename(previous)
+            logger.info(f"[force] {name}: moved {workdir} to {previous}")
         logger.info(f"[run] {name} ({v.kind})")
         t0 = time.perf_counter()
         record: dict[str, Any] = {
@@ -407,7 +416,13 @@ def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     )
     p.add_argument("--data-root", default=None, help="dataset root (default: the budget's, e.g. data)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--force", nargs="*", default=[], metavar="NAME", help="rerun these even if cached")
+    p.add_argument(
+        "--force",
+        nargs="*",
+        default=[],
+        metavar="NAME",
+        help="rerun these from scratch even if cached (their work folder is moved to <folder>.previous)",
+    )
     p.add_argument("--report-only", action="store_true", help="only re-render the report from cached runs")
     p.add_argument("--list", action="store_true", help="print the plan and exit")
     p.add_argument(

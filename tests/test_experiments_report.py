@@ -217,13 +217,19 @@ def test_resume_skips_finished_variants(tmp_path: Path) -> None:
     )
 
     def boom(v):
+        assert not forced.workdir(v.name).exists()  # a forced rerun does not resume from old outputs
         raise RuntimeError("exploded")
+
+    stale = forced.workdir("random")
+    stale.mkdir(parents=True)
+    (stale / "episodes.jsonl").write_text("old\n")
 
     forced.handlers["baseline"] = boom
     with pytest.raises(RuntimeError):
         forced.run("random")
     assert json.loads(forced.result_path("random").read_text())["status"] == "failed"
     assert forced.cached("random") is None
+    assert (stale.with_name(stale.name + ".previous") / "episodes.jsonl").read_text() == "old\n"
 
 
 def test_dependency_hashes_chain() -> None:
