@@ -8,7 +8,8 @@
 4. evaluation of the last checkpoint on val_unseen (``habitat_baselines.evaluate=True``);
 then prints the metrics table. Every step is resumable: rerunning skips what is done.
 The small budget (default model, 192 x 192 maps; 80 updates of 4 samples, 4 val_unseen episodes of at most
-100 steps) is sized for ~15 minutes on 2 idle CPU cores; it is a pipeline check, not a trained agent.
+100 steps) takes about 4 minutes on 2 idle CPU cores (measured 4.2 min from an empty folder); it is a pipeline
+check, not a trained agent.
 """
 
 from __future__ import annotations
