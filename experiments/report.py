@@ -58,8 +58,8 @@ free-form English with ~3K words). Episodes follow R2R-CE's protocol (5-15 m geo
 nodes, success = STOP within 3 m, 500-step budget, 0.25 m / 15° actions, 90° HFOV RGB-D), and the metrics are
 VLN-CE's definitions (nDTW with exact DTW). What carries over is the *shape* of the results -- orderings and
 gaps between variants; absolute values do not: the houses are smaller and more regular than MP3D scans, the
-instructions are more literal, and the `small` budget trains each model on a few thousand samples instead of
-the paper's ~700K (CM2) / ~500K (CM2-GT). The paper's numbers are printed beside ours only as a reference
+instructions are more literal, and the CPU budgets (`small`, `medium`) train each model on 800 to 16K samples
+instead of the paper's ~700K (CM2) / ~500K (CM2-GT). The paper's numbers are printed beside ours only as a reference
 point. Baseline rows need no training and are exact for this dataset; their rows on the evaluation subset
 use the very episodes the CM2 variants were evaluated on."""
 
