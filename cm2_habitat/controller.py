@@ -16,7 +16,7 @@ import torch
 
 from habitat_extensions.conventions import DEFAULT_MAP, Action, MapGeometry
 
-from .planner import FMMPlanner, PlannerConfig
+from .planner import FMMPlanner, PlannerConfig, undoes_last_turn
 
 
 def select_short_term_goal(waypoints_local_xz: np.ndarray) -> int:
@@ -82,14 +82,13 @@ class WaypointController:
         # The short-term goal; once it is reached (or is as close as the map lets the agent get), the waypoints
         # after it, so the agent keeps following the path instead of waiting for the next prediction.
         waypoints = np.asarray(waypoints_local_xz, dtype=np.float64)
-        action = None
-        for index in range(zeta, len(waypoints)):
-            row, col = self.geometry.local_to_cell(waypoints[index, 0], waypoints[index, 1])
-            action = self.planner.act(occupied, (float(row), float(col)), previous_action)
-            if action is not None:
-                zeta = index
-                break
-        if action is None:
+        rows, cols = self.geometry.local_to_cell(waypoints[zeta:, 0], waypoints[zeta:, 1])
+        action, offset = self.planner.act_on_path(
+            occupied, [(float(r), float(c)) for r, c in zip(rows, cols)], previous_action
+        )
+        if action is not None:
+            zeta += offset
+        else:
             # Short-term goal reached but not the final one: face the next waypoint instead of waiting.
             nxt = np.asarray(waypoints_local_xz, dtype=np.float64)[min(zeta + 1, len(waypoints_local_xz) - 1)]
             theta = math.atan2(-nxt[0], -nxt[1])  # counter-clockwise from forward (-z)
@@ -98,10 +97,7 @@ class WaypointController:
                 if abs(theta) < math.radians(7.5)
                 else (Action.TURN_LEFT if theta > 0 else Action.TURN_RIGHT)
             )
-            if previous_action is not None and {action, int(previous_action)} == {
-                int(Action.TURN_LEFT),
-                int(Action.TURN_RIGHT),
-            }:
+            if undoes_last_turn(action, previous_action):
                 action = int(previous_action)  # never undo the last turn (see FMMPlanner.act)
         return ControllerOutput(action, zeta, False)
 

@@ -9,6 +9,7 @@ VLN-CE action set (0.25 m forward, 15 degree turns).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,6 +63,12 @@ def distance_field(traversable: np.ndarray, goal_rc: tuple[float, float]) -> np.
     return out
 
 
+def undoes_last_turn(action: int, previous_action: int | None) -> bool:
+    """Whether ``action`` turns back the way ``previous_action`` just turned (left after right or vice versa)."""
+    turns = {int(Action.TURN_LEFT), int(Action.TURN_RIGHT)}
+    return previous_action is not None and {int(action), int(previous_action)} == turns
+
+
 def _segment_free(traversable: np.ndarray, start: np.ndarray, end: np.ndarray) -> bool:
     n = math.ceil(np.abs(end - start).max()) * 2 + 1
     pts = np.floor(start[None] + np.linspace(0.0, 1.0, n)[:, None] * (end - start)[None]).astype(int)
@@ -92,22 +99,28 @@ class FMMPlanner:
         free[c - r : c + r + 1, c - r : c + r + 1] = True
         return free
 
+    def _reachable(self, traversable: np.ndarray) -> np.ndarray:
+        """(H, W) bool: the cells the agent (map centre) can reach on ``traversable``."""
+        c = self.geometry.center
+        return distance_field(traversable, (c + 0.5, c + 0.5)) < UNREACHABLE / 2
+
+    @staticmethod
+    def _nearest_reachable(reachable: np.ndarray, goal_rc: np.ndarray) -> np.ndarray:
+        row, col = math.floor(goal_rc[0]), math.floor(goal_rc[1])
+        h, w = reachable.shape
+        if 0 <= row < h and 0 <= col < w and reachable[row, col]:
+            return goal_rc
+        rows, cols = np.nonzero(reachable)
+        nearest = np.argmin((rows + 0.5 - goal_rc[0]) ** 2 + (cols + 0.5 - goal_rc[1]) ** 2)
+        return np.array([rows[nearest] + 0.5, cols[nearest] + 0.5])
+
     def reachable_goal(self, traversable: np.ndarray, goal_rc: np.ndarray) -> np.ndarray:
         """``goal_rc`` if the agent can reach it on ``traversable``, else the reachable cell (centre) nearest to it.
 
         Predicted waypoints are coarse (0.4 m heatmap cells) and may fall inside furniture or behind a gap
         narrower than the agent; heading for the nearest reachable place keeps the agent moving along the path.
         """
-        c = self.geometry.center
-        from_agent = distance_field(traversable, (c + 0.5, c + 0.5))
-        reachable = from_agent < UNREACHABLE / 2
-        row, col = math.floor(goal_rc[0]), math.floor(goal_rc[1])
-        h, w = traversable.shape
-        if 0 <= row < h and 0 <= col < w and reachable[row, col]:
-            return goal_rc
-        rows, cols = np.nonzero(reachable)
-        nearest = np.argmin((rows + 0.5 - goal_rc[0]) ** 2 + (cols + 0.5 - goal_rc[1]) ** 2)
-        return np.array([rows[nearest] + 0.5, cols[nearest] + 0.5])
+        return self._nearest_reachable(self._reachable(traversable), goal_rc)
 
     def act(
         self, occupied: np.ndarray, goal_rc: tuple[float, float], previous_action: int | None = None
@@ -118,14 +131,35 @@ class FMMPlanner:
         ``previous_action`` (this agent's last action) stops left-right dithering: a turn that would undo the
         last one becomes a step forward where that is free, else the last turn again.
         """
+        return self.act_on_path(occupied, [goal_rc], previous_action)[0]
+
+    def act_on_path(
+        self,
+        occupied: np.ndarray,
+        goals_rc: Sequence[tuple[float, float]],
+        previous_action: int | None = None,
+    ) -> tuple[int | None, int]:
+        """:meth:`act` towards the first of ``goals_rc`` not yet reached (nor as close as the map allows), and
+        its index; (None, last index) when every one is. The obstacle map and the agent's reachable cells are
+        built once for all of them."""
         centre = np.array([self.geometry.size / 2.0, self.geometry.size / 2.0])
-        goal = np.asarray(goal_rc, dtype=np.float64)
-        if np.linalg.norm(goal - centre) * self.geometry.cell_size <= self.config.goal_radius_m:
-            return None
-        traversable = self.traversable(occupied)
-        goal = self.reachable_goal(traversable, goal)
-        if np.linalg.norm(goal - centre) * self.geometry.cell_size <= self.config.goal_radius_m:
-            return None
+        traversable = reachable = None
+        for index, goal_rc in enumerate(goals_rc):
+            goal = np.asarray(goal_rc, dtype=np.float64)
+            if np.linalg.norm(goal - centre) * self.geometry.cell_size <= self.config.goal_radius_m:
+                continue
+            if traversable is None:
+                traversable = self.traversable(occupied)
+                reachable = self._reachable(traversable)
+            goal = self._nearest_reachable(reachable, goal)
+            if np.linalg.norm(goal - centre) * self.geometry.cell_size <= self.config.goal_radius_m:
+                continue
+            return self._descend(traversable, goal, previous_action), index
+        return None, len(goals_rc) - 1
+
+    def _descend(self, traversable: np.ndarray, goal: np.ndarray, previous_action: int | None) -> int:
+        """The action that descends the goal's distance field on ``traversable`` (goal reachable, not reached)."""
+        centre = np.array([self.geometry.size / 2.0, self.geometry.size / 2.0])
         field = distance_field(traversable, tuple(goal))
         # Candidate headings theta (counter-clockwise from "up", i.e. positive = to the agent's left): only those
         # whole turns reach, scored by the field bilinearly interpolated a little beyond one step (a 5-cell
@@ -158,8 +192,7 @@ class FMMPlanner:
             right = values[np.argmin(np.abs(thetas + 2 * self.half_turn))]
             theta = 1.0 if left <= right else -1.0
         action = int(Action.TURN_LEFT if theta > 0 else Action.TURN_RIGHT)
-        turns = {int(Action.TURN_LEFT), int(Action.TURN_RIGHT)}
-        if previous_action is not None and {action, int(previous_action)} == turns:
+        if undoes_last_turn(action, previous_action):
             # Two neighbouring headings each prefer the other (their scores differ by the map's rasterisation
             # under rotation, or a step is free from one and not the other): turning back would loop forever.
             return int(Action.MOVE_FORWARD) if forward_free else int(previous_action)
