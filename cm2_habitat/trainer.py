@@ -54,6 +54,18 @@ def load_checkpoint_file(path: str) -> dict:
     return checkpoint
 
 
+def model_from_checkpoint(path: str) -> Any:
+    """The eval-mode :class:`~cm2_habitat.models.CM2` of a checkpoint, built with the checkpoint's own
+    ``cm2.model`` settings (for offline analysis: map metrics, figures)."""
+    from cm2_habitat.configs import model_config
+    from cm2_habitat.models import CM2
+
+    checkpoint = load_checkpoint_file(path)
+    model = CM2(model_config(OmegaConf.create(checkpoint["config"]["cm2"])))
+    model.load_state_dict(checkpoint["state_dict"])
+    return model.eval()
+
+
 def list_checkpoints(folder: str) -> list[str]:
     """``ckpt.<id>.pth`` files of a folder, by id (habitat-baselines naming)."""
     if not os.path.isdir(folder):

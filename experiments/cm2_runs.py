@@ -239,20 +239,14 @@ def map_metrics(
     """Table 3: semantic IoU / F1 (27 classes, means over present classes) and PCW of a trained CM2 model on
     the samples of a collected validation store."""
     import torch
-    from omegaconf import OmegaConf
 
-    from cm2_habitat.configs import model_config
     from cm2_habitat.data.dataset import CM2SampleDataset, collate
-    from cm2_habitat.models import CM2, ConfusionMatrix, PCWMeter, decode_waypoints
-    from cm2_habitat.trainer import load_checkpoint_file
+    from cm2_habitat.models import ConfusionMatrix, PCWMeter, decode_waypoints
+    from cm2_habitat.trainer import model_from_checkpoint
     from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES
     from habitat_extensions.semantics import NUM_CM2_CLASSES
 
-    ckpt = load_checkpoint_file(str(checkpoint_path))
-    cm2_cfg = OmegaConf.create(ckpt["config"]["cm2"])
-    model = CM2(model_config(cm2_cfg))
-    model.load_state_dict(ckpt["state_dict"])
-    model.eval()
+    model = model_from_checkpoint(str(checkpoint_path))
     geometry = model.config.geometry
     dataset = CM2SampleDataset(str(store_path), geometry, model.config.variant)
     sem, occ = ConfusionMatrix(NUM_CM2_CLASSES), ConfusionMatrix(NUM_OCCUPANCY_CLASSES)

@@ -102,20 +102,14 @@ def attention_figures(
     """For validation samples whose instruction names an object class: GT map + GT waypoints, predicted map +
     predicted waypoints, and the path module's cross-modal attention of that word over the map (Sec. 4.3)."""
     import torch
-    from omegaconf import OmegaConf
 
-    from cm2_habitat.configs import model_config
     from cm2_habitat.data.dataset import CM2SampleDataset, collate
-    from cm2_habitat.models import CM2, decode_waypoints
-    from cm2_habitat.trainer import load_checkpoint_file
+    from cm2_habitat.models import decode_waypoints
+    from cm2_habitat.trainer import model_from_checkpoint
     from habitat_extensions.semantics import CM2_CLASS_COLORS, CM2_CLASS_NAMES
     from habitat_extensions.text import load_tokenizer
 
-    ckpt = load_checkpoint_file(str(checkpoint_path))
-    cfg = OmegaConf.create(ckpt["config"]["cm2"])
-    model = CM2(model_config(cfg))
-    model.load_state_dict(ckpt["state_dict"])
-    model.eval()
+    model = model_from_checkpoint(str(checkpoint_path))
     geometry = model.config.geometry
     tokenizer = load_tokenizer(model.config.text_encoder_name_or_path)
     dataset = CM2SampleDataset(str(store_path), geometry, model.config.variant)

@@ -17,7 +17,13 @@ from tiny_config import TINY_MODEL
 
 from cm2_habitat.data.synthetic import write_synthetic_store
 from cm2_habitat.registration import compose_config, register_all
-from cm2_habitat.trainer import CM2Trainer, NonFiniteLossError, list_checkpoints, load_checkpoint_file
+from cm2_habitat.trainer import (
+    CM2Trainer,
+    NonFiniteLossError,
+    list_checkpoints,
+    load_checkpoint_file,
+    model_from_checkpoint,
+)
 
 register_all()
 
@@ -106,6 +112,18 @@ def test_nonfinite_loss_saves_state_then_stops(tmp_path: Path, store: Path, monk
     saved = list_checkpoints(str(tmp_path / "ckpt"))
     assert len(saved) == 1
     assert load_checkpoint_file(saved[0])["extra_state"]["update"] == 2
+
+
+def test_model_from_checkpoint_uses_the_checkpoint_settings_and_weights(tmp_path: Path, store: Path) -> None:
+    _with_store(tmp_path, store)
+    config = make_config(tmp_path, "habitat_baselines.num_updates=1")
+    CM2Trainer(config).train()
+    path = list_checkpoints(str(tmp_path / "ckpt"))[-1]
+    model = model_from_checkpoint(path)
+    assert not model.training
+    assert model.config.map_size == config.cm2.model.map_size != 192  # the tiny model, not the default
+    saved = load_checkpoint_file(path)["state_dict"]
+    assert all(torch.equal(v, saved[k]) for k, v in model.state_dict().items())
 
 
 def test_bad_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
