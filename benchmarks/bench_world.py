@@ -1,7 +1,8 @@
 """Benchmark of the embedded world: stepping + rendering, geodesics, house generation.
 
 Measures steps/s with RGB + depth + semantic at 256x256 (a) on the raw simulator, (b) through habitat.Env
-(VLN-v0 task with distance_to_goal / success / spl), (c) in a habitat VectorEnv of 2 worker processes;
+(VLN-v0 task with distance_to_goal / success / spl), (c) in a habitat VectorEnv of 2 worker processes
+(cm2_habitat.envs.CM2Env, the wrapper the trainer and evaluation use);
 geodesic queries/s with a cached and an uncached goal; houses generated + written per second.
 
 Usage: python benchmarks/bench_world.py [--steps 600] [--out benchmarks/results/world.json]
@@ -75,30 +76,12 @@ def _dataset(glb: str, n: int = 8) -> Any:
 
 
 def _make_rl_env(config: Any, glb: str) -> Any:
-    """VectorEnv worker factory: registers the simulator in the worker (registrations are not inherited)."""
-    import habitat
-
+    """VectorEnv worker factory: the project's own RLEnv wrapper; registers the simulator in the worker
+    (registrations are not inherited)."""
     import habitat_extensions.simulator  # noqa: F401
+    from cm2_habitat.envs import CM2Env
 
-    class _BenchRLEnv(habitat.RLEnv):
-        # What habitat's VectorEnv asks its workers for (a gym wrapper provides these otherwise).
-        @property
-        def original_action_space(self) -> Any:
-            return self.action_space
-
-        def get_reward_range(self) -> tuple[float, float]:
-            return (0.0, 0.0)
-
-        def get_reward(self, observations: Any) -> float:
-            return 0.0
-
-        def get_done(self, observations: Any) -> bool:
-            return self.habitat_env.episode_over
-
-        def get_info(self, observations: Any) -> dict:
-            return {}
-
-    return _BenchRLEnv(config=config, dataset=_dataset(glb))
+    return CM2Env(config=config, dataset=_dataset(glb))
 
 
 _ACTIONS = np.array([1, 1, 1, 2, 1, 1, 3])
