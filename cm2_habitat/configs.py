@@ -45,6 +45,8 @@ class LossConfig:
     lambda_waypoint: float = 1.0
     lambda_map: float = 1.0
     lambda_traversed: float = 1.0
+    # L_m summed over map pixels (the paper's, which balances it against L_wp's sum over heatmap cells) | mean.
+    map_reduction: str = "sum"
 
 
 @dataclass
@@ -179,4 +181,5 @@ def loss_config(cfg) -> "object":
         lambda_waypoint=cfg.loss.lambda_waypoint,
         lambda_map=cfg.loss.lambda_map,
         lambda_traversed=cfg.loss.lambda_traversed,
+        map_reduction=cfg.loss.map_reduction,
     )

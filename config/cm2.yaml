@@ -91,6 +91,7 @@ cm2:
     lambda_waypoint: 1.0
     lambda_map: 1.0
     lambda_traversed: 1.0
+    map_reduction: sum  # L_m summed over map pixels, as the paper's equation
   controller:
     tau: 0.5
     gamma: 0.6

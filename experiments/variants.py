@@ -70,7 +70,8 @@ SMALL_DEFAULT: tuple[str, ...] = (
 )
 
 # The medium budget's default run: CM2-GT trained on 16K samples with its no-language control and tau rows, and
-# CM2 on 12K samples, against the baselines on a 10-episode subset per split (~2 h of 2 CPU cores, bf16 training).
+# CM2 on 12K samples with its no-language control, and Table 3 (CM2 vs CM2-w/o-MapAttn, the second CM2 training),
+# against the baselines on a 10-episode subset per split (~3 h of 2 CPU cores, bf16 training).
 MEDIUM_DEFAULT: tuple[str, ...] = (
     "random",
     "handcrafted",
@@ -83,6 +84,9 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
     "cm2_gt_tau1.5",
     "cm2_gt_gamma0",
     "cm2",
+    "cm2_no_language",
+    "map_cm2",
+    "map_cm2_no_map_attn",
 )
 
 BUDGETS: dict[str, Budget] = {
@@ -138,8 +142,8 @@ BUDGETS: dict[str, Budget] = {
             "CPU, 2 cores, bf16 autocast training (cm2.train.precision=auto on this AMX CPU): CM2-GT trained on "
             "16,000 samples (2,000 updates x 8; paper: ~500K) and CM2 on 12,000 (1,500 x 8; paper: ~700K), "
             "each from 120 collected train episodes; 10 evaluation episodes per split, episodes capped at 150 "
-            "steps (paper: 500). Table 3 (needs a second CM2 training) and the appendix variants are not in the "
-            "default medium run (`--only cm2_no_language map_cm2 map_cm2_no_map_attn ...` adds them)."
+            "steps (paper: 500). The CM2-GT-384 and appendix variants are not in the default medium run "
+            "(`--only cm2_gt_384 cm2_gt_no_p0 cm2_gt_no_xi cm2_gt_no_p0_no_xi` adds them)."
         ),
     ),
     # A wiring check of every variant kind in minutes (numbers are meaningless): `--budget smoke --out /tmp/x`.
@@ -202,10 +206,16 @@ class Variant:
 
 # Models: the config name of the trainer's yaml and the overrides that make the variant.
 MODEL_SPECS: dict[str, dict[str, Any]] = {
-    "cm2": {"config_name": "cm2", "overrides": {}, "updates": "cm2_updates", "store": "cm2"},
+    # map_reduction is the default; it is named so these hashes differ from runs trained with a per-pixel L_m.
+    "cm2": {
+        "config_name": "cm2",
+        "overrides": {"cm2.loss.map_reduction": "sum"},
+        "updates": "cm2_updates",
+        "store": "cm2",
+    },
     "cm2_no_map_attn": {
         "config_name": "cm2",
-        "overrides": {"cm2.model.use_map_attention": False},
+        "overrides": {"cm2.model.use_map_attention": False, "cm2.loss.map_reduction": "sum"},
         "updates": "cm2_updates",
         "store": "cm2",  # the same training data as CM2 (as config/cm2_no_map_attn.yaml)
     },

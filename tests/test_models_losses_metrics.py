@@ -54,14 +54,32 @@ def test_losses_equal_hand_computed_values() -> None:
         "loss_semantic": semantic,
         "loss_waypoint": waypoint,
         "loss_traversed": traversed,
-        "loss": occupancy + semantic + waypoint + traversed,
+        # L_m sums over the map's pixels (paper): 2 occupancy pixels, 1 semantic pixel.
+        "loss": 2 * occupancy + semantic + waypoint + traversed,
     }
     assert {k: round(v.item(), 5) for k, v in losses.items()} == {k: round(v, 5) for k, v in expected.items()}
 
     weighted = CM2Loss(CM2LossConfig(lambda_waypoint=2.0, lambda_map=0.5, lambda_traversed=0.0))(
         outputs, targets
     )
-    assert weighted["loss"].item() == pytest.approx(2.0 * waypoint + 0.5 * (occupancy + semantic), rel=1e-6)
+    assert weighted["loss"].item() == pytest.approx(2.0 * waypoint + 0.5 * (2 * occupancy + semantic), rel=1e-6)
+
+    per_pixel = CM2Loss(CM2LossConfig(map_reduction="mean"))(outputs, targets)
+    assert per_pixel["loss"].item() == pytest.approx(occupancy + semantic + waypoint + traversed, rel=1e-6)
+    assert per_pixel["loss_occupancy"].item() == pytest.approx(occupancy, rel=1e-6)
+
+
+def test_map_loss_sum_is_per_map_and_averaged_over_the_batch() -> None:
+    outputs, targets = _tiny_outputs_and_targets()
+    doubled_outputs = {k: torch.cat([v, v]) for k, v in outputs.items()}
+    doubled_targets = {k: torch.cat([v, v]) for k, v in targets.items()}
+    one, two = CM2Loss()(outputs, targets), CM2Loss()(doubled_outputs, doubled_targets)
+    assert two["loss"].item() == pytest.approx(one["loss"].item(), rel=1e-6)
+
+
+def test_unknown_map_reduction_is_an_error_naming_the_key() -> None:
+    with pytest.raises(ValueError, match="cm2.loss.map_reduction"):
+        CM2LossConfig(map_reduction="median")
 
 
 def test_loss_options_class_weights_and_ignore_index() -> None:
@@ -70,9 +88,20 @@ def test_loss_options_class_weights_and_ignore_index() -> None:
     weighted = CM2Loss(CM2LossConfig(occupancy_class_weights=(1.0, 3.0, 1.0)))(outputs, targets)
     # Weighted mean: (3 * (log_sum - 1) + 1 * log_sum) / (3 + 1).
     assert weighted["loss_occupancy"].item() == pytest.approx((3 * (log_sum - 1) + log_sum) / 4, rel=1e-6)
+    # The pixel sum weighs each pixel by its class weight: 3 (log_sum - 1) + log_sum, plus the semantic pixel.
+    semantic = math.log(math.exp(2.0) + 1.0)
+    map_only = CM2LossConfig(occupancy_class_weights=(1.0, 3.0, 1.0), lambda_waypoint=0.0)
+    assert CM2Loss(map_only)(outputs, targets)["loss"].item() == pytest.approx(
+        3 * (log_sum - 1) + log_sum + semantic, rel=1e-6
+    )
     targets["occupancy_target"] = torch.tensor([[[1, 255]]])
-    ignored = CM2Loss(CM2LossConfig(ignore_index=255))(outputs, targets)
+    ignored = CM2Loss(CM2LossConfig(ignore_index=255, lambda_waypoint=0.0))(outputs, targets)
     assert ignored["loss_occupancy"].item() == pytest.approx(log_sum - 1, rel=1e-6)
+    assert ignored["loss"].item() == pytest.approx(log_sum - 1 + semantic, rel=1e-6)
+    both = CM2LossConfig(occupancy_class_weights=(1.0, 3.0, 1.0), ignore_index=255, lambda_waypoint=0.0)
+    weighted_ignored = CM2Loss(both)(outputs, targets)
+    assert weighted_ignored["loss_occupancy"].item() == pytest.approx(log_sum - 1, rel=1e-6)
+    assert weighted_ignored["loss"].item() == pytest.approx(3 * (log_sum - 1) + semantic, rel=1e-6)
 
 
 def test_cm2_gt_outputs_have_zero_map_loss() -> None:
