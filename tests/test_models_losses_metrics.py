@@ -62,7 +62,9 @@ def test_losses_equal_hand_computed_values() -> None:
     weighted = CM2Loss(CM2LossConfig(lambda_waypoint=2.0, lambda_map=0.5, lambda_traversed=0.0))(
         outputs, targets
     )
-    assert weighted["loss"].item() == pytest.approx(2.0 * waypoint + 0.5 * (2 * occupancy + semantic), rel=1e-6)
+    assert weighted["loss"].item() == pytest.approx(
+        2.0 * waypoint + 0.5 * (2 * occupancy + semantic), rel=1e-6
+    )
 
     per_pixel = CM2Loss(CM2LossConfig(map_reduction="mean"))(outputs, targets)
     assert per_pixel["loss"].item() == pytest.approx(occupancy + semantic + waypoint + traversed, rel=1e-6)
@@ -78,7 +80,7 @@ def test_map_loss_sum_is_per_map_and_averaged_over_the_batch() -> None:
 
 
 def test_unknown_map_reduction_is_an_error_naming_the_key() -> None:
-    with pytest.raises(ValueError, match="cm2.loss.map_reduction"):
+    with pytest.raises(ValueError, match=r"cm2\.loss\.map_reduction"):
         CM2LossConfig(map_reduction="median")
 
 

@@ -8,7 +8,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-
 MAP_REDUCTIONS: tuple[str, ...] = ("sum", "mean")
 
 
@@ -84,7 +83,9 @@ class CM2Loss(nn.Module):
         )
         valid = target != self.config.ignore_index
         # The weighted mean divides by the weights of the counted pixels (F.cross_entropy's "mean").
-        denominator = weight[target.masked_fill(~valid, 0)][valid].sum() if weight is not None else valid.sum()
+        denominator = (
+            weight[target.masked_fill(~valid, 0)][valid].sum() if weight is not None else valid.sum()
+        )
         total = per_pixel.sum()
         return total / denominator.clamp(min=1e-12), total / target.shape[0]
 
