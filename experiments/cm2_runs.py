@@ -237,7 +237,8 @@ def map_metrics(
     store_path: Path, checkpoint_path: Path, batch_size: int = 4, max_samples: int = -1
 ) -> dict[str, Any]:
     """Table 3: semantic IoU / F1 (27 classes, means over present classes) and PCW of a trained CM2 model on
-    the samples of a collected validation store."""
+    the samples of a collected validation store. A CM2-GT model reads the store's GT maps and has PCW only
+    (its map metrics are None)."""
     import torch
 
     from cm2_habitat.data.dataset import CM2SampleDataset, collate
@@ -259,19 +260,22 @@ def map_metrics(
         for start in range(0, len(order), batch_size):
             batch = collate([dataset[i] for i in order[start : start + batch_size]])
             out = model(batch)
-            sem.update(out["semantic_logits"], batch["semantic_target"])
-            occ.update(out["occupancy_logits"], batch["occupancy_target"])
+            if "semantic_logits" in out:
+                sem.update(out["semantic_logits"], batch["semantic_target"])
+                occ.update(out["occupancy_logits"], batch["occupancy_target"])
             decoded = decode_waypoints(out["waypoint_heatmaps"], geometry)
             pcw.update(decoded.heatmap_rc, batch["waypoint_rc"], batch["waypoint_visible"])
-    s, o, p = sem.compute(), occ.compute(), pcw.compute()
+    p = pcw.compute()
     per_wp = p.get("pcw_per_waypoint")
+    has_map = model.config.variant == "cm2"
+    s, o = (sem.compute(), occ.compute()) if has_map else ({}, {})
     return {
-        "IoU": float(s["mean_iou"]),
-        "F1": float(s["mean_f1"]),
+        "IoU": float(s["mean_iou"]) if has_map else None,
+        "F1": float(s["mean_f1"]) if has_map else None,
         "PCW": float(p["pcw"]),
-        "occupancy_IoU": float(o["mean_iou"]),
-        "occupancy_F1": float(o["mean_f1"]),
-        "per_class_F1": [float(v) for v in s["f1"]],
+        "occupancy_IoU": float(o["mean_iou"]) if has_map else None,
+        "occupancy_F1": float(o["mean_f1"]) if has_map else None,
+        "per_class_F1": [float(v) for v in s["f1"]] if has_map else None,
         "per_waypoint_PCW": [float(v) for v in per_wp] if per_wp is not None else None,
         "num_samples": len(order),
     }

@@ -231,6 +231,35 @@ def table3(results: Results) -> str:
     return md_table(header, body)
 
 
+APPENDIX_PCW_ROWS: tuple[str, ...] = (
+    "map_cm2_gt_no_p0_no_xi",
+    "map_cm2_gt_no_p0",
+    "map_cm2_gt_no_xi",
+    "map_cm2_gt",
+)
+
+
+def pcw_table(results: Results, rows: Sequence[str] = APPENDIX_PCW_ROWS) -> str:
+    """Waypoint accuracy of path predictors: PCW over all visible waypoints and for the goal (the last)."""
+    header = ["", "PCW (%)", "goal PCW (%)", "samples", "split"]
+    body = []
+    for name in rows:
+        r = results.ok(name)
+        m = r["metrics"] if r else {}
+        missing = "failed" if results.status(name) == "failed" else "–"
+        per_wp = m.get("per_waypoint_PCW") or [None]
+        body.append(
+            [
+                results.label(name),
+                fmt("PCW", m.get("PCW")) if r else missing,
+                fmt("PCW", per_wp[-1]) if r else missing,
+                str(m.get("num_samples", "–")),
+                (r or {}).get("split", "–"),
+            ]
+        )
+    return md_table(header, body)
+
+
 def split_table(
     results: Results, rows: Sequence[str], split: str, paper: dict[str, tuple[float, ...]]
 ) -> str:
@@ -333,6 +362,29 @@ def check_expectations(results: Results) -> list[dict[str, Any]]:
     else:
         verdict, ev = "not run", []
     out.append({"name": "Map attention raises IoU, F1 and PCW", "verdict": verdict, "evidence": ev})
+    full = results.ok("map_cm2_gt")
+    ablations = [(n, results.ok(n)) for n in APPENDIX_PCW_ROWS[:-1]]
+    ev = [
+        f"PCW: {results.label('map_cm2_gt')} − {results.label(n)} = "
+        f"{100 * (full['metrics']['PCW'] - r['metrics']['PCW']):+.1f} pts"
+        for n, r in ablations
+        if full and r
+    ]
+    if not ev:
+        verdict = "not run"
+    else:
+        verdict = (
+            "held"
+            if all(full["metrics"]["PCW"] > r["metrics"]["PCW"] for _, r in ablations if r)
+            else "not held"
+        )
+    out.append(
+        {
+            "name": "Appendix: P⁰ and λξ help waypoint prediction (PCW val_seen, CM2-GT > each ablation)",
+            "verdict": verdict,
+            "evidence": ev,
+        }
+    )
     nav_check(
         "Larger τ trades SR for SPL (CM2-GT val_seen; CM2 both splits): SR(0.5) >= SR(1.5), SPL(1.5) >= SPL(0.5)",
         [
@@ -509,6 +561,11 @@ def render(
             "val_seen",
             PAPER_APPENDIX_AUX,
         ),
+        "",
+        "Waypoint accuracy of the same models on the samples of the Val-Seen subset's reference paths (GT maps; "
+        "PCW: waypoints within 1.92 m of the ground truth; the paper reports navigation metrics only):",
+        "",
+        pcw_table(results),
         "",
         "Stop threshold for CM2 (no GT map), both splits:",
         "",

@@ -376,9 +376,8 @@ class Runner:
         store = self._val_store(split)
         ckpt = Path(self.dep(f"model_{v.config['model']}")["checkpoint"])
         metrics = cm2_runs.map_metrics(store, ckpt, max_samples=int(v.config["samples"]))
-        logger.info(
-            f"  {v.name} {split}: IoU {metrics['IoU']:.3f} F1 {metrics['F1']:.3f} PCW {metrics['PCW']:.3f}"
-        )
+        shown = " ".join(f"{k} {metrics[k]:.3f}" for k in ("IoU", "F1", "PCW") if metrics[k] is not None)
+        logger.info(f"  {v.name} {split}: {shown}")
         extra: dict[str, Any] = {}
         if v.config["model"] == "cm2":
             from experiments import figures

@@ -31,10 +31,11 @@ class Budget:
     seg_updates: int
     train_episodes: int  # train episodes collected for CM2 / CM2-GT (-1: all)
     cm2_updates: int
-    cm2_gt_updates: int
-    ablation_updates: int  # CM2-GT-384 and the appendix CM2-GT variants
+    cm2_gt_updates: int  # CM2-GT and its variants (384, appendix ablations): compared at equal samples
     batch_size: int
-    map_eval_episodes: int  # val_unseen episodes whose samples give Table 3's IoU / F1 / PCW
+    map_eval_episodes: (
+        int  # subset episodes whose samples give Table 3's IoU / F1 / PCW (and the appendix PCW)
+    )
     map_eval_samples: int  # evenly spaced samples of those (-1: all)
     num_environments: int
     max_episode_steps: int = 500  # the paper's (and VLN-CE's) step budget
@@ -101,7 +102,6 @@ BUDGETS: dict[str, Budget] = {
         train_episodes=8,
         cm2_updates=100,
         cm2_gt_updates=100,
-        ablation_updates=60,
         batch_size=8,
         map_eval_episodes=-1,  # every episode of the evaluation subset
         map_eval_samples=40,
@@ -129,7 +129,6 @@ BUDGETS: dict[str, Budget] = {
         train_episodes=120,
         cm2_updates=1500,
         cm2_gt_updates=2000,
-        ablation_updates=800,
         batch_size=8,
         map_eval_episodes=-1,
         map_eval_samples=80,
@@ -157,7 +156,6 @@ BUDGETS: dict[str, Budget] = {
         train_episodes=2,
         cm2_updates=2,
         cm2_gt_updates=2,
-        ablation_updates=2,
         batch_size=2,
         map_eval_episodes=-1,
         map_eval_samples=8,
@@ -179,7 +177,6 @@ BUDGETS: dict[str, Budget] = {
         train_episodes=-1,
         cm2_updates=87_500,  # x 8 = 700K samples
         cm2_gt_updates=62_500,  # x 8 = 500K samples
-        ablation_updates=62_500,
         batch_size=8,
         map_eval_episodes=-1,
         map_eval_samples=-1,
@@ -223,25 +220,25 @@ MODEL_SPECS: dict[str, dict[str, Any]] = {
     "cm2_gt_384": {
         "config_name": "cm2_gt",
         "overrides": {"cm2.model.map_size": 384},
-        "updates": "ablation_updates",
+        "updates": "cm2_gt_updates",
         "store": "cm2_gt_384",
     },
     "cm2_gt_no_p0": {
         "config_name": "cm2_gt",
         "overrides": {"cm2.model.use_start_heatmap": False},
-        "updates": "ablation_updates",
+        "updates": "cm2_gt_updates",
         "store": "cm2_gt",
     },
     "cm2_gt_no_xi": {
         "config_name": "cm2_gt",
         "overrides": {"cm2.loss.lambda_traversed": 0.0},
-        "updates": "ablation_updates",
+        "updates": "cm2_gt_updates",
         "store": "cm2_gt",
     },
     "cm2_gt_no_p0_no_xi": {
         "config_name": "cm2_gt",
         "overrides": {"cm2.model.use_start_heatmap": False, "cm2.loss.lambda_traversed": 0.0},
-        "updates": "ablation_updates",
+        "updates": "cm2_gt_updates",
         "store": "cm2_gt",
     },
 }
@@ -354,6 +351,13 @@ NAV_EVALS: dict[str, dict[str, Any]] = {
 MAP_EVALS: dict[str, dict[str, Any]] = {
     "map_cm2": dict(model="cm2", label="CM2", split="val_unseen"),
     "map_cm2_no_map_attn": dict(model="cm2_no_map_attn", label="CM2-w/o-MapAttn", split="val_unseen"),
+    # Waypoint accuracy (PCW) of the appendix's path-prediction ablations, on GT maps of the val_seen subset.
+    "map_cm2_gt": dict(model="cm2_gt", label="CM2-GT", split="val_seen"),
+    "map_cm2_gt_no_p0": dict(model="cm2_gt_no_p0", label="CM2-GT, w/o P⁰", split="val_seen"),
+    "map_cm2_gt_no_xi": dict(model="cm2_gt_no_xi", label="CM2-GT, λξ=0", split="val_seen"),
+    "map_cm2_gt_no_p0_no_xi": dict(
+        model="cm2_gt_no_p0_no_xi", label="CM2-GT, w/o P⁰, λξ=0", split="val_seen"
+    ),
 }
 BASELINE_LABELS: dict[str, str] = {
     "random": "Random (VLN-CE)",

@@ -99,6 +99,26 @@ def fake_results() -> Results:
             "metrics": {"IoU": 0.30, "F1": 0.40, "PCW": 0.70, "num_samples": 77},
         },
         "cm2_gt_384": {"name": "cm2_gt_384", "kind": "nav_eval", "status": "failed", "error": "boom"},
+        **{
+            name: {
+                "name": name,
+                "kind": "map_eval",
+                "status": "ok",
+                "split": "val_seen",
+                "metrics": {
+                    "IoU": None,
+                    "F1": None,
+                    "PCW": pcw,
+                    "per_waypoint_PCW": [1.0, goal],
+                    "num_samples": 80,
+                },
+            }
+            for name, pcw, goal in (
+                ("map_cm2_gt", 0.61, 0.5),
+                ("map_cm2_gt_no_p0", 0.55, 0.25),
+                ("map_cm2_gt_no_xi", 0.62, 0.375),
+            )
+        },
     }
     labels = {
         "random": "Random",
@@ -110,6 +130,9 @@ def fake_results() -> Results:
         "map_cm2_no_map_attn": "CM2-w/o-MapAttn",
         "cm2_tau1.5": "CM2, τ=1.5",
         "cm2_gt_tau1.5": "CM2-GT, τ=1.5",
+        "map_cm2_gt": "CM2-GT",
+        "map_cm2_gt_no_p0": "w/o P0",
+        "map_cm2_gt_no_xi": "no xi",
     }
     return Results(runs, labels)
 
@@ -155,6 +178,22 @@ def test_table3_and_table4_cells() -> None:
     assert _row(t4, "CM2-GT, τ=1.5")[1:7] == ["100", "9.88", "3.21", "60.0", "50.0", "47.0"]
     assert _row(t4, "CM2-GT, τ=1.5")[9:14] == ["10.18", "5.01", "53.6", "49.5", "45.1"]
     assert _row(t4, "cm2_gt_384")[2:9] == ["failed"] * 7
+
+
+def test_appendix_pcw_table_and_check() -> None:
+    res = fake_results()
+    table = report.pcw_table(res)
+    assert _row(table, "CM2-GT")[1:] == ["61.0", "50.0", "80", "val_seen"]
+    assert _row(table, "w/o P0")[1:3] == ["55.0", "25.0"]
+    assert _row(table, "map_cm2_gt_no_p0_no_xi")[1:] == ["–", "–", "–", "–"]  # not run
+    checks = {e["name"].split(" (")[0]: e for e in report.check_expectations(res)}
+    pcw = checks["Appendix: P⁰ and λξ help waypoint prediction"]
+    # CM2-GT 61 % beats w/o P0 (55 %) but not lambda_xi = 0 (62 %).
+    assert pcw["verdict"] == "not held"
+    assert pcw["evidence"] == ["PCW: CM2-GT − w/o P0 = +6.0 pts", "PCW: CM2-GT − no xi = -1.0 pts"]
+    del res.runs["map_cm2_gt_no_xi"]
+    checks = {e["name"].split(" (")[0]: e for e in report.check_expectations(res)}
+    assert checks["Appendix: P⁰ and λξ help waypoint prediction"]["verdict"] == "held"
 
 
 def test_expectations_verdicts() -> None:
