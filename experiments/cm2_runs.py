@@ -233,6 +233,9 @@ def learning_curves(tb_dir: Path, batch_size: int) -> dict[str, list[list[float]
     return curves
 
 
+GOAL_NEAR_M = 1.0  # "near the goal": the last ~4 forward steps of a reference path
+
+
 def map_metrics(
     store_path: Path, checkpoint_path: Path, batch_size: int = 4, max_samples: int = -1
 ) -> dict[str, Any]:
@@ -241,8 +244,9 @@ def map_metrics(
     (its map metrics are None)."""
     import torch
 
+    from cm2_habitat.configs import ControllerConfig
     from cm2_habitat.data.dataset import CM2SampleDataset, collate
-    from cm2_habitat.models import ConfusionMatrix, PCWMeter, decode_waypoints
+    from cm2_habitat.models import ConfusionMatrix, GoalConfidenceMeter, PCWMeter, decode_waypoints
     from cm2_habitat.trainer import model_from_checkpoint
     from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES
     from habitat_extensions.semantics import NUM_CM2_CLASSES
@@ -252,6 +256,7 @@ def map_metrics(
     dataset = CM2SampleDataset(str(store_path), geometry, model.config.variant)
     sem, occ = ConfusionMatrix(NUM_CM2_CLASSES), ConfusionMatrix(NUM_OCCUPANCY_CLASSES)
     pcw = PCWMeter(model.config.num_waypoints, geometry)
+    goal = GoalConfidenceMeter(ControllerConfig.gamma, GOAL_NEAR_M, geometry)
     # Evenly spaced samples when capped (a CPU forward pass of the whole model costs seconds).
     order = list(range(len(dataset)))
     if 0 < max_samples < len(order):
@@ -265,6 +270,7 @@ def map_metrics(
                 occ.update(out["occupancy_logits"], batch["occupancy_target"])
             decoded = decode_waypoints(out["waypoint_heatmaps"], geometry)
             pcw.update(decoded.heatmap_rc, batch["waypoint_rc"], batch["waypoint_visible"])
+            goal.update(decoded.confidence, batch["waypoint_rc"], batch["waypoint_visible"])
     p = pcw.compute()
     per_wp = p.get("pcw_per_waypoint")
     has_map = model.config.variant == "cm2"
@@ -278,6 +284,8 @@ def map_metrics(
         "per_class_F1": [float(v) for v in s["f1"]] if has_map else None,
         "per_waypoint_PCW": [float(v) for v in per_wp] if per_wp is not None else None,
         "num_samples": len(order),
+        # The stop rule's input where stopping is due: goal confidence within 1 m of the goal (vs gamma).
+        "goal_confidence_near_goal": goal.compute(),
     }
 
 

@@ -240,19 +240,35 @@ APPENDIX_PCW_ROWS: tuple[str, ...] = (
 
 
 def pcw_table(results: Results, rows: Sequence[str] = APPENDIX_PCW_ROWS) -> str:
-    """Waypoint accuracy of path predictors: PCW over all visible waypoints and for the goal (the last)."""
-    header = ["", "PCW (%)", "goal PCW (%)", "samples", "split"]
+    """Waypoint accuracy of path predictors (PCW over visible waypoints, and for the goal, the last) and the
+    goal confidence the stop rule reads, on samples within 1 m of the goal: mean, max, share above gamma."""
+    header = [
+        "",
+        "PCW (%)",
+        "goal PCW (%)",
+        "goal conf. ≤1 m: mean",
+        "max",
+        "> γ (%)",
+        "n ≤1 m",
+        "samples",
+        "split",
+    ]
     body = []
     for name in rows:
         r = results.ok(name)
         m = r["metrics"] if r else {}
         missing = "failed" if results.status(name) == "failed" else "–"
         per_wp = m.get("per_waypoint_PCW") or [None]
+        goal = m.get("goal_confidence_near_goal") or {}
+        conf = [fmt("confidence", goal.get("mean")), fmt("confidence", goal.get("max"))]
+        conf.append(fmt("PCW", goal.get("above_gamma")))
         body.append(
             [
                 results.label(name),
                 fmt("PCW", m.get("PCW")) if r else missing,
                 fmt("PCW", per_wp[-1]) if r else missing,
+                *(conf if r else [missing] * 3),
+                str(goal.get("count", "–")),
                 str(m.get("num_samples", "–")),
                 (r or {}).get("split", "–"),
             ]
@@ -540,6 +556,11 @@ def render(
         "within 1.92 m of the ground truth (visible waypoints).",
         "",
         table3(results),
+        "",
+        "Waypoints and goal confidence of the same models (the goal confidence is what the stop rule compares "
+        "with γ = 0.6, here on samples within 1 m of the goal, where stopping is due):",
+        "",
+        pcw_table(results, ("map_cm2_no_map_attn", "map_cm2")),
         "",
     ]
     L += [

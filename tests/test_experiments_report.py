@@ -111,6 +111,12 @@ def fake_results() -> Results:
                     "PCW": pcw,
                     "per_waypoint_PCW": [1.0, goal],
                     "num_samples": 80,
+                    "goal_confidence_near_goal": {
+                        "count": 9,
+                        "mean": 0.264,
+                        "max": 0.455,
+                        "above_gamma": 0.0,
+                    },
                 },
             }
             for name, pcw, goal in (
@@ -183,9 +189,11 @@ def test_table3_and_table4_cells() -> None:
 def test_appendix_pcw_table_and_check() -> None:
     res = fake_results()
     table = report.pcw_table(res)
-    assert _row(table, "CM2-GT")[1:] == ["61.0", "50.0", "80", "val_seen"]
+    assert _row(table, "CM2-GT")[1:] == ["61.0", "50.0", "0.26", "0.46", "0.0", "9", "80", "val_seen"]
     assert _row(table, "w/o P0")[1:3] == ["55.0", "25.0"]
-    assert _row(table, "map_cm2_gt_no_p0_no_xi")[1:] == ["–", "–", "–", "–"]  # not run
+    assert _row(table, "map_cm2_gt_no_p0_no_xi")[1:] == ["–"] * 8  # not run
+    # Runs from before the goal-confidence statistics: their cells are empty, the rest is shown.
+    assert _row(report.pcw_table(res, ("map_cm2",)), "CM2")[1:4] == ["76.5", "–", "–"]
     checks = {e["name"].split(" (")[0]: e for e in report.check_expectations(res)}
     pcw = checks["Appendix: P⁰ and λξ help waypoint prediction"]
     # CM2-GT 61 % beats w/o P0 (55 %) but not lambda_xi = 0 (62 %).

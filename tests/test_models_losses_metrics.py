@@ -207,3 +207,23 @@ def test_pcw_threshold_is_4_8_heatmap_cells() -> None:
     result = meter.compute()
     assert result["pcw_per_waypoint"].tolist() == [1.0, 0.0, 1.0]
     assert result["pcw"].item() == pytest.approx(3 / 5)
+
+
+def test_goal_confidence_counts_visible_goals_within_the_radius() -> None:
+    from cm2_habitat.models import GoalConfidenceMeter
+
+    meter = GoalConfidenceMeter(gamma=0.6, radius_m=1.0, geometry=DEFAULT_MAP)
+    # Heatmap cells are 0.4 m and the agent sits at (12, 12): goals 0.4 m, 0.8 m, 2.0 m away, and a near
+    # goal that is not visible. Only the last waypoint (the goal) is read.
+    target_rc = torch.tensor(
+        [[[0.0, 0.0], [12.0, 13.0]], [[0.0, 0.0], [14.0, 12.0]], [[0.0, 0.0], [12.0, 17.0]]]
+    )
+    target_rc = torch.cat([target_rc, torch.tensor([[[0.0, 0.0], [12.0, 12.0]]])])
+    confidence = torch.tensor([[0.0, 0.7], [0.0, 0.3], [0.0, 0.9], [0.0, 0.95]])
+    visible = torch.tensor([[1.0, 1.0], [1.0, 1.0], [1.0, 1.0], [1.0, 0.0]])
+    meter.update(confidence, target_rc, visible)
+    stats = meter.compute()
+    assert stats["count"] == 2
+    assert stats["mean"] == pytest.approx(0.5) and stats["max"] == pytest.approx(0.7)
+    assert stats["above_gamma"] == pytest.approx(0.5)
+    assert math.isnan(GoalConfidenceMeter(gamma=0.6).compute()["mean"])

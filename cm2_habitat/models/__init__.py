@@ -5,7 +5,14 @@ from .cm2 import CM2, CM2ModelConfig
 from .losses import CM2Loss, CM2LossConfig
 from .map_encoder import MAP_ENCODER_STRIDE, MapEncoder
 from .map_predictor import MapPredictor
-from .metrics import ConfusionMatrix, DecodedWaypoints, PCWMeter, decode_waypoints, waypoints_correct
+from .metrics import (
+    ConfusionMatrix,
+    DecodedWaypoints,
+    GoalConfidenceMeter,
+    PCWMeter,
+    decode_waypoints,
+    waypoints_correct,
+)
 from .segmentation import RGBSegmentationUNet
 from .text_encoder import InstructionEncoder
 from .unet import ConvBlock, UNet
@@ -22,6 +29,7 @@ __all__ = [
     "CrossModalAttention",
     "CrossModalLayer",
     "DecodedWaypoints",
+    "GoalConfidenceMeter",
     "InstructionEncoder",
     "MapEncoder",
     "MapPositionalEmbedding",

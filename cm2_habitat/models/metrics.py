@@ -144,3 +144,35 @@ class PCWMeter:
             "pcw": self.correct.sum() / self.total.sum().clamp_min(1),
             "pcw_per_waypoint": self.correct / self.total.clamp_min(1),
         }
+
+
+class GoalConfidenceMeter:
+    """The predicted goal's confidence (the last heatmap's peak, which the controller compares with gamma)
+    on samples whose ground-truth goal is visible and within ``radius_m`` of the agent: where a model that
+    has learnt where the path ends should be confident enough to stop.
+
+    ``update(confidence, target_rc, visible)``: (B, k) confidences, (B, k, 2) ground-truth heatmap
+    coordinates, (B, k) visibility; only the last waypoint (the goal) is read. ``compute()``: {"count",
+    "mean", "max", "above_gamma" (fraction of counted samples with confidence > gamma)}; NaN when none counted.
+    """
+
+    def __init__(self, gamma: float, radius_m: float = 1.0, geometry: MapGeometry = DEFAULT_MAP) -> None:
+        self.gamma, self.radius_m, self.geometry = gamma, radius_m, geometry
+        self.values: list[float] = []
+
+    def update(self, confidence: torch.Tensor, target_rc: torch.Tensor, visible: torch.Tensor) -> None:
+        goal_rc = target_rc[:, -1].detach().double().cpu().numpy() * self.geometry.heatmap_downsample
+        x, z = self.geometry.cell_to_local(goal_rc[:, 0], goal_rc[:, 1])
+        near = (visible[:, -1].detach().cpu().numpy() > 0) & (np.hypot(x, z) <= self.radius_m)
+        self.values.extend(confidence[:, -1].detach().float().cpu().numpy()[near].tolist())
+
+    def compute(self) -> dict[str, float]:
+        if not self.values:
+            return {"count": 0, "mean": float("nan"), "max": float("nan"), "above_gamma": float("nan")}
+        v = np.asarray(self.values)
+        return {
+            "count": int(v.size),
+            "mean": float(v.mean()),
+            "max": float(v.max()),
+            "above_gamma": float((v > self.gamma).mean()),
+        }
