@@ -71,8 +71,9 @@ SMALL_DEFAULT: tuple[str, ...] = (
 )
 
 # The medium budget's default run: CM2-GT trained on 16K samples with its no-language control and tau rows, and
-# CM2 on 12K samples with its no-language control, and Table 3 (CM2 vs CM2-w/o-MapAttn, the second CM2 training),
-# against the baselines on a 10-episode subset per split (~3 h of 2 CPU cores, bf16 training).
+# CM2 on 12K samples with its no-language control, Table 3 (CM2 vs CM2-w/o-MapAttn, the second CM2 training) and the
+# appendix's path-prediction ablations (three more CM2-GT trainings), against the baselines on a 10-episode subset
+# per split (~3.5 h of 2 CPU cores, bf16 training).
 MEDIUM_DEFAULT: tuple[str, ...] = (
     "random",
     "handcrafted",
@@ -88,6 +89,13 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
     "cm2_no_language",
     "map_cm2",
     "map_cm2_no_map_attn",
+    "cm2_gt_no_p0",
+    "cm2_gt_no_xi",
+    "cm2_gt_no_p0_no_xi",
+    "map_cm2_gt",
+    "map_cm2_gt_no_p0",
+    "map_cm2_gt_no_xi",
+    "map_cm2_gt_no_p0_no_xi",
 )
 
 BUDGETS: dict[str, Budget] = {
@@ -141,8 +149,7 @@ BUDGETS: dict[str, Budget] = {
             "CPU, 2 cores, bf16 autocast training (cm2.train.precision=auto on this AMX CPU): CM2-GT trained on "
             "16,000 samples (2,000 updates x 8; paper: ~500K) and CM2 on 12,000 (1,500 x 8; paper: ~700K), "
             "each from 120 collected train episodes; 10 evaluation episodes per split, episodes capped at 150 "
-            "steps (paper: 500). The CM2-GT-384 and appendix variants are not in the default medium run "
-            "(`--only cm2_gt_384 cm2_gt_no_p0 cm2_gt_no_xi cm2_gt_no_p0_no_xi` adds them)."
+            "steps (paper: 500). CM2-GT-384 is not in the default medium run (`--only cm2_gt_384` adds it)."
         ),
     ),
     # A wiring check of every variant kind in minutes (numbers are meaningless): `--budget smoke --out /tmp/x`.
