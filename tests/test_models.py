@@ -228,8 +228,10 @@ def _learnable_targets(batch: dict[str, torch.Tensor], config: CM2ModelConfig) -
 
 
 @pytest.mark.parametrize("precision", ["float32", "bfloat16"])
-def test_overfitting_a_few_samples_reduces_the_loss_tenfold(precision: str) -> None:
-    """Also under bf16 autocast, the trainer's mixed precision (outputs cast to fp32 for the loss)."""
+def test_overfitting_a_few_samples_drives_every_loss_term_down(precision: str) -> None:
+    """Every head learns from the one joint loss (L_m summed over pixels as in the paper): the waypoint,
+    occupancy and traversed terms fall tenfold in 150 steps, the 27-class semantic term at least halves.
+    Also under bf16 autocast, the trainer's mixed precision (outputs cast to fp32 for the loss)."""
     torch.manual_seed(0)
     dtype = resolve_precision(precision, "cpu")
     # 32 x 32 maps (2 x 2 tokens, 4 x 4 heatmaps) and a frozen transformer encoded once keep this at ~10 s.
@@ -243,16 +245,20 @@ def test_overfitting_a_few_samples_reduces_the_loss_tenfold(precision: str) -> N
         )
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=3e-3)
     model.train()
-    losses = []
+    losses: list[dict[str, float]] = []
     for _ in range(150):
         optimizer.zero_grad()
         with autocast(dtype, "cpu"):
             outputs = model(batch)
-        loss = criterion({k: v.float() for k, v in outputs.items()}, targets)["loss"]
-        loss.backward()
+        terms = criterion({k: v.float() for k, v in outputs.items()}, targets)
+        terms["loss"].backward()
         optimizer.step()
-        losses.append(loss.item())
-    assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
+        losses.append({k: v.item() for k, v in terms.items()})
+    first, last = losses[0], losses[-1]
+    for term in ("loss_waypoint", "loss_occupancy", "loss_traversed"):
+        assert last[term] < first[term] / 10, (term, first, last)
+    assert last["loss_semantic"] < first["loss_semantic"] / 2, (first, last)
+    assert last["loss"] < first["loss"] / 2, (first, last)
 
 
 def test_map_encoder_token_grid() -> None:
