@@ -52,11 +52,13 @@ def learning_curves_png(curves: dict[str, dict[str, list[list[float]]]], path: P
     if not panels:
         return None
     plt = _plt()
+    # One colour per model in every panel (map-loss panels have only the CM2 models).
+    colours = {model: f"C{i % 10}" for i, model in enumerate(curves)}
     fig, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.2), squeeze=False)
     for ax, (title, found, log) in zip(axes[0], panels):
         for model, pts in found.items():
             a = np.asarray(pts, dtype=np.float64)
-            ax.plot(a[:, 0], a[:, 1], label=model, lw=1.2)
+            ax.plot(a[:, 0], a[:, 1], label=model, lw=1.2, color=colours[model])
         if log:
             ax.set_yscale("log")
         ax.set_title(title, fontsize=10)

@@ -338,3 +338,24 @@ def test_hydra_values_parse_back() -> None:
     for value in ("/x/{split}/{split}.json.gz", "it's", 0.5, 384, True):
         text = cm2_runs.overrides_list({"a.b": value})[0]
         assert parser.parse_override(text).value() == value
+
+
+def test_learning_curves_keep_one_colour_per_model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from experiments import figures
+
+    drawn = {}
+
+    def keep(fig: object) -> bytes:
+        drawn["fig"] = fig
+        return b"png"
+
+    monkeypatch.setattr(figures, "_figure_bytes", keep)
+    curves = {
+        "cm2_gt": {"train/loss": [[8, 30.0], [16, 20.0]]},  # no map loss: absent from the semantic panel
+        "cm2": {"train/loss": [[8, 9e4], [16, 8e4]], "train/loss_semantic": [[8, 3.0], [16, 2.5]]},
+    }
+    assert figures.learning_curves_png(curves, tmp_path / "curves.png") == str(tmp_path / "curves.png")
+    total, semantic = drawn["fig"].axes
+    colour = {line.get_label(): line.get_color() for line in total.get_lines()}
+    assert len(set(colour.values())) == 2
+    assert [(line.get_label(), line.get_color()) for line in semantic.get_lines()] == [("cm2", colour["cm2"])]
