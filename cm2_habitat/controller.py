@@ -90,7 +90,7 @@ class WaypointController:
             zeta += offset
         else:
             # Short-term goal reached but not the final one: face the next waypoint instead of waiting.
-            nxt = np.asarray(waypoints_local_xz, dtype=np.float64)[min(zeta + 1, len(waypoints_local_xz) - 1)]
+            nxt = waypoints[min(zeta + 1, len(waypoints) - 1)]
             theta = math.atan2(-nxt[0], -nxt[1])  # counter-clockwise from forward (-z)
             action = int(
                 Action.MOVE_FORWARD

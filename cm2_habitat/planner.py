@@ -143,16 +143,20 @@ class FMMPlanner:
         its index; (None, last index) when every one is. The obstacle map and the agent's reachable cells are
         built once for all of them."""
         centre = np.array([self.geometry.size / 2.0, self.geometry.size / 2.0])
+
+        def reached(goal: np.ndarray) -> bool:
+            return np.linalg.norm(goal - centre) * self.geometry.cell_size <= self.config.goal_radius_m
+
         traversable = reachable = None
         for index, goal_rc in enumerate(goals_rc):
             goal = np.asarray(goal_rc, dtype=np.float64)
-            if np.linalg.norm(goal - centre) * self.geometry.cell_size <= self.config.goal_radius_m:
+            if reached(goal):
                 continue
             if traversable is None:
                 traversable = self.traversable(occupied)
                 reachable = self._reachable(traversable)
             goal = self._nearest_reachable(reachable, goal)
-            if np.linalg.norm(goal - centre) * self.geometry.cell_size <= self.config.goal_radius_m:
+            if reached(goal):
                 continue
             return self._descend(traversable, goal, previous_action), index
         return None, len(goals_rc) - 1

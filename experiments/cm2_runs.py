@@ -233,9 +233,6 @@ def learning_curves(tb_dir: Path, batch_size: int) -> dict[str, list[list[float]
     return curves
 
 
-GOAL_NEAR_M = 1.0  # "near the goal": the last ~4 forward steps of a reference path
-
-
 def map_metrics(
     store_path: Path, checkpoint_path: Path, batch_size: int = 4, max_samples: int = -1
 ) -> dict[str, Any]:
@@ -256,8 +253,9 @@ def map_metrics(
     dataset = CM2SampleDataset(str(store_path), geometry, model.config.variant)
     sem, occ = ConfusionMatrix(NUM_CM2_CLASSES), ConfusionMatrix(NUM_OCCUPANCY_CLASSES)
     pcw = PCWMeter(model.config.num_waypoints, geometry)
-    goal = GoalConfidenceMeter(ControllerConfig.gamma, GOAL_NEAR_M, geometry)
+    goal = GoalConfidenceMeter(ControllerConfig.gamma, geometry=geometry)
     # Evenly spaced samples when capped (a CPU forward pass of the whole model costs seconds).
+    has_map = model.config.variant == "cm2"  # CM2-GT reads the GT map: no map predictions to score
     order = list(range(len(dataset)))
     if 0 < max_samples < len(order):
         order = sorted({round(float(x)) for x in np.linspace(0, len(order) - 1, max_samples)})
@@ -265,7 +263,7 @@ def map_metrics(
         for start in range(0, len(order), batch_size):
             batch = collate([dataset[i] for i in order[start : start + batch_size]])
             out = model(batch)
-            if "semantic_logits" in out:
+            if has_map:
                 sem.update(out["semantic_logits"], batch["semantic_target"])
                 occ.update(out["occupancy_logits"], batch["occupancy_target"])
             decoded = decode_waypoints(out["waypoint_heatmaps"], geometry)
@@ -273,7 +271,6 @@ def map_metrics(
             goal.update(decoded.confidence, batch["waypoint_rc"], batch["waypoint_visible"])
     p = pcw.compute()
     per_wp = p.get("pcw_per_waypoint")
-    has_map = model.config.variant == "cm2"
     s, o = (sem.compute(), occ.compute()) if has_map else ({}, {})
     return {
         "IoU": float(s["mean_iou"]) if has_map else None,

@@ -379,21 +379,13 @@ def check_expectations(results: Results) -> list[dict[str, Any]]:
         verdict, ev = "not run", []
     out.append({"name": "Map attention raises IoU, F1 and PCW", "verdict": verdict, "evidence": ev})
     full = results.ok("map_cm2_gt")
-    ablations = [(n, results.ok(n)) for n in APPENDIX_PCW_ROWS[:-1]]
+    ran = [(n, r) for n in APPENDIX_PCW_ROWS[:-1] if full and (r := results.ok(n))]
+    gaps = {n: full["metrics"]["PCW"] - r["metrics"]["PCW"] for n, r in ran}
     ev = [
-        f"PCW: {results.label('map_cm2_gt')} − {results.label(n)} = "
-        f"{100 * (full['metrics']['PCW'] - r['metrics']['PCW']):+.1f} pts"
-        for n, r in ablations
-        if full and r
+        f"PCW: {results.label('map_cm2_gt')} − {results.label(n)} = {100 * d:+.1f} pts"
+        for n, d in gaps.items()
     ]
-    if not ev:
-        verdict = "not run"
-    else:
-        verdict = (
-            "held"
-            if all(full["metrics"]["PCW"] > r["metrics"]["PCW"] for _, r in ablations if r)
-            else "not held"
-        )
+    verdict = "not run" if not gaps else ("held" if all(d > 0 for d in gaps.values()) else "not held")
     out.append(
         {
             "name": "Appendix: P⁰ and λξ help waypoint prediction (PCW val_seen, CM2-GT > each ablation)",

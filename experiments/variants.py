@@ -33,9 +33,8 @@ class Budget:
     cm2_updates: int
     cm2_gt_updates: int  # CM2-GT and its variants (384, appendix ablations): compared at equal samples
     batch_size: int
-    map_eval_episodes: (
-        int  # subset episodes whose samples give Table 3's IoU / F1 / PCW (and the appendix PCW)
-    )
+    # Subset episodes whose samples give Table 3's IoU / F1 / PCW (and the appendix PCW).
+    map_eval_episodes: int
     map_eval_samples: int  # evenly spaced samples of those (-1: all)
     num_environments: int
     max_episode_steps: int = 500  # the paper's (and VLN-CE's) step budget

@@ -105,8 +105,8 @@ class CM2Loss(nn.Module):
         }
         loss_occupancy, _ = map_losses.get("occupancy", (zero, zero))
         loss_semantic, _ = map_losses.get("semantic", (zero, zero))
-        reduced = 1 if config.map_reduction == "sum" else 0
-        map_term = sum((pair[reduced] for pair in map_losses.values()), zero)
+        by_sum = config.map_reduction == "sum"
+        map_term = sum((summed if by_sum else mean for mean, summed in map_losses.values()), zero)
         squared_error = (heatmaps - targets["waypoint_heatmaps"]).pow(2).sum(dim=(2, 3))  # (B, k)
         loss_waypoint = (targets["waypoint_visible"] * squared_error).sum(dim=1).mean()
         loss_traversed = (

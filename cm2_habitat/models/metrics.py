@@ -146,6 +146,9 @@ class PCWMeter:
         }
 
 
+GOAL_NEAR_M = 1.0  # "near the goal": the last ~4 forward steps of a reference path
+
+
 class GoalConfidenceMeter:
     """The predicted goal's confidence (the last heatmap's peak, which the controller compares with gamma)
     on samples whose ground-truth goal is visible and within ``radius_m`` of the agent: where a model that
@@ -156,7 +159,9 @@ class GoalConfidenceMeter:
     "mean", "max", "above_gamma" (fraction of counted samples with confidence > gamma)}; NaN when none counted.
     """
 
-    def __init__(self, gamma: float, radius_m: float = 1.0, geometry: MapGeometry = DEFAULT_MAP) -> None:
+    def __init__(
+        self, gamma: float, radius_m: float = GOAL_NEAR_M, geometry: MapGeometry = DEFAULT_MAP
+    ) -> None:
         self.gamma, self.radius_m, self.geometry = gamma, radius_m, geometry
         self.values: list[float] = []
 
