@@ -261,7 +261,7 @@ class Runner:
             **self._model_overrides(model),
             "cm2.stage": "cm2",
             "cm2.data.split": "train",
-            "cm2.data.num_episodes": self.budget.train_episodes,
+            "cm2.data.num_episodes": int(v.config["train_episodes"]),
             "cm2.data.store_path": store,
             "habitat_baselines.num_updates": updates,
             "cm2.train.batch_size": batch,

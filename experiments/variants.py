@@ -32,6 +32,10 @@ class Budget:
     train_episodes: int  # train episodes collected for CM2 / CM2-GT (-1: all)
     cm2_updates: int
     cm2_gt_updates: int  # CM2-GT and its variants (384, appendix ablations): compared at equal samples
+    # The data-scaling run: CM2-GT again on more train episodes and more updates, to see whether what the budget
+    # lacks (no STOP, a blurred goal heatmap) is a matter of data.
+    scaled_train_episodes: int
+    cm2_gt_scaled_updates: int
     batch_size: int
     # Subset episodes whose samples give Table 3's IoU / F1 / PCW (and the appendix PCW).
     map_eval_episodes: int
@@ -95,6 +99,14 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
     "map_cm2_gt_no_p0",
     "map_cm2_gt_no_xi",
     "map_cm2_gt_no_p0_no_xi",
+    # The data-scaling run.
+    "cm2_gt_scaled",
+    "cm2_gt_scaled_no_language",
+    "cm2_gt_scaled_tau1.0",
+    "cm2_gt_scaled_tau1.5",
+    "map_cm2_gt_unseen",
+    "map_cm2_gt_scaled",
+    "map_cm2_gt_scaled_unseen",
 )
 
 BUDGETS: dict[str, Budget] = {
@@ -109,6 +121,8 @@ BUDGETS: dict[str, Budget] = {
         train_episodes=8,
         cm2_updates=100,
         cm2_gt_updates=100,
+        scaled_train_episodes=40,
+        cm2_gt_scaled_updates=400,
         batch_size=8,
         map_eval_episodes=-1,  # every episode of the evaluation subset
         map_eval_samples=40,
@@ -136,6 +150,8 @@ BUDGETS: dict[str, Budget] = {
         train_episodes=120,
         cm2_updates=1500,
         cm2_gt_updates=2000,
+        scaled_train_episodes=600,  # 5x the episodes (~37K samples)
+        cm2_gt_scaled_updates=8000,  # 4x the samples: 64K
         batch_size=8,
         map_eval_episodes=-1,
         map_eval_samples=80,
@@ -162,6 +178,8 @@ BUDGETS: dict[str, Budget] = {
         train_episodes=2,
         cm2_updates=2,
         cm2_gt_updates=2,
+        scaled_train_episodes=3,
+        cm2_gt_scaled_updates=3,
         batch_size=2,
         map_eval_episodes=-1,
         map_eval_samples=8,
@@ -183,6 +201,8 @@ BUDGETS: dict[str, Budget] = {
         train_episodes=-1,
         cm2_updates=87_500,  # x 8 = 700K samples
         cm2_gt_updates=62_500,  # x 8 = 500K samples
+        scaled_train_episodes=-1,  # the paper's scale already: the scaled run would repeat CM2-GT
+        cm2_gt_scaled_updates=62_500,
         batch_size=8,
         map_eval_episodes=-1,
         map_eval_samples=-1,
@@ -229,6 +249,12 @@ MODEL_SPECS: dict[str, dict[str, Any]] = {
         "updates": "cm2_gt_updates",
         "store": "cm2_gt_384",
     },
+    "cm2_gt_scaled": {
+        "config_name": "cm2_gt",
+        "overrides": {},
+        "updates": "cm2_gt_scaled_updates",
+        "store": "cm2_gt_scaled",
+    },
     "cm2_gt_no_p0": {
         "config_name": "cm2_gt",
         "overrides": {"cm2.model.use_start_heatmap": False},
@@ -248,10 +274,18 @@ MODEL_SPECS: dict[str, dict[str, Any]] = {
         "store": "cm2_gt",
     },
 }
-# The store a training collects into: keyed by what the samples depend on (variant inputs, map size).
+# The store a training collects into: keyed by what the samples depend on (variant inputs, map size, episodes:
+# the budget field naming how many train episodes, train_episodes unless given).
 STORE_SPECS: dict[str, dict[str, Any]] = {
     "cm2": {"config_name": "cm2", "overrides": {}, "needs_segmenter": True},
     "cm2_gt": {"config_name": "cm2_gt", "overrides": {}, "needs_segmenter": False},
+    # A superset of the cm2_gt store: episodes are taken in id order.
+    "cm2_gt_scaled": {
+        "config_name": "cm2_gt",
+        "overrides": {},
+        "needs_segmenter": False,
+        "episodes": "scaled_train_episodes",
+    },
     "cm2_gt_384": {
         "config_name": "cm2_gt",
         "overrides": {"cm2.model.map_size": 384},
@@ -329,6 +363,39 @@ NAV_EVALS: dict[str, dict[str, Any]] = {
         label="CM2-GT-384, τ=0.5",
         groups=("table4",),
     ),
+    # The data-scaling run (Budget.scaled_train_episodes / cm2_gt_scaled_updates), with its tau rows and control.
+    "cm2_gt_scaled": dict(
+        model="cm2_gt_scaled",
+        tau=0.5,
+        shuffle=False,
+        splits=SPLITS,
+        label="CM2-GT, scaled data",
+        groups=("table1", "scaling"),
+    ),
+    "cm2_gt_scaled_no_language": dict(
+        model="cm2_gt_scaled",
+        tau=0.5,
+        shuffle=True,
+        splits=SPLITS,
+        label="CM2-GT, scaled data, shuffled instructions",
+        groups=("table1", "scaling"),
+    ),
+    "cm2_gt_scaled_tau1.0": dict(
+        model="cm2_gt_scaled",
+        tau=1.0,
+        shuffle=False,
+        splits=("val_seen",),
+        label="CM2-GT, scaled data, τ=1.0",
+        groups=("scaling",),
+    ),
+    "cm2_gt_scaled_tau1.5": dict(
+        model="cm2_gt_scaled",
+        tau=1.5,
+        shuffle=False,
+        splits=("val_seen",),
+        label="CM2-GT, scaled data, τ=1.5",
+        groups=("scaling",),
+    ),
     "cm2_gt_no_p0_no_xi": dict(
         model="cm2_gt_no_p0_no_xi",
         tau=0.5,
@@ -364,6 +431,10 @@ MAP_EVALS: dict[str, dict[str, Any]] = {
     "map_cm2_gt_no_p0_no_xi": dict(
         model="cm2_gt_no_p0_no_xi", label="CM2-GT, w/o P⁰, λξ=0", split="val_seen"
     ),
+    # The data-scaling comparison on both splits (the goal confidence's seen / unseen gap).
+    "map_cm2_gt_unseen": dict(model="cm2_gt", label="CM2-GT", split="val_unseen"),
+    "map_cm2_gt_scaled": dict(model="cm2_gt_scaled", label="CM2-GT, scaled data", split="val_seen"),
+    "map_cm2_gt_scaled_unseen": dict(model="cm2_gt_scaled", label="CM2-GT, scaled data", split="val_unseen"),
 }
 BASELINE_LABELS: dict[str, str] = {
     "random": "Random (VLN-CE)",
@@ -393,12 +464,15 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
         "seed": seed,
     }
     out["segmenter"] = Variant("segmenter", "segmenter", cfg)
+    store_episodes = {
+        store: int(getattr(budget, spec.get("episodes", "train_episodes"))) for store, spec in STORE_SPECS.items()
+    }
     for store, spec in STORE_SPECS.items():
         cfg = {
             "config_name": spec["config_name"],
             "overrides": spec["overrides"],
             "split": "train",
-            "episodes": budget.train_episodes,
+            "episodes": store_episodes[store],
             "dataset": data,
             "seed": seed,
         }
@@ -413,7 +487,7 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
             "batch_size": budget.batch_size,
             "samples": updates * budget.batch_size,
             "checkpoints": budget.checkpoints,
-            "train_episodes": budget.train_episodes,
+            "train_episodes": store_episodes[spec["store"]],
             "seed": seed,
         }
         deps = (f"store_{spec['store']}",) + (("segmenter",) if spec["config_name"] == "cm2" else ())
