@@ -58,7 +58,7 @@ free-form English with ~3K words). Episodes follow R2R-CE's protocol (5-15 m geo
 nodes, success = STOP within 3 m, 500-step budget, 0.25 m / 15° actions, 90° HFOV RGB-D), and the metrics are
 VLN-CE's definitions (nDTW with exact DTW). What carries over is the *shape* of the results -- orderings and
 gaps between variants; absolute values do not: the houses are smaller and more regular than MP3D scans, the
-instructions are more literal, and the CPU budgets (`small`, `medium`) train each model on 800 to 16K samples
+instructions are more literal, and the CPU budgets (`small`, `medium`) train each model on 800 to 64K samples
 instead of the paper's ~700K (CM2) / ~500K (CM2-GT). The paper's numbers are printed beside ours only as a reference
 point. Baseline rows need no training and are exact for this dataset; their rows on the evaluation subset
 use the very episodes the CM2 variants were evaluated on."""
@@ -293,6 +293,57 @@ def split_table(
     return md_table(header, body)
 
 
+SCALING_PCW_ROWS: tuple[str, ...] = (
+    "map_cm2_gt",
+    "map_cm2_gt_unseen",
+    "map_cm2_gt_scaled",
+    "map_cm2_gt_scaled_unseen",
+)
+# The scaled model's tau rows beside the paper's CM2-GT rows of Table 4 (the same protocol).
+PAPER_TABLE4_SCALED: dict[str, tuple[float, ...]] = {
+    "cm2_gt_scaled_tau1.5": PAPER_TABLE4["cm2_gt_tau1.5"],
+    "cm2_gt_scaled_tau1.0": PAPER_TABLE4["cm2_gt_tau1.0"],
+    "cm2_gt_scaled": PAPER_TABLE4["cm2_gt"],
+}
+
+
+def scaling_section(results: Results, budget: Any) -> list[str]:
+    """The data-scaling run (not in the paper): CM2-GT retrained on more episodes and samples."""
+    episodes = getattr(budget, "scaled_train_episodes", None)
+    updates = getattr(budget, "cm2_gt_scaled_updates", None)
+    if episodes is None or updates is None:
+        return []
+    batch = budget.batch_size
+    return [
+        "## Data scaling (beyond the paper) — CM2-GT on more train episodes and samples",
+        "",
+        f"CM2-GT trained again from scratch, like CM2-GT but on {episodes} collected train episodes (CM2-GT: "
+        f"{budget.train_episodes}) for {updates:,} updates × {batch} = {updates * batch:,} samples (CM2-GT: "
+        f"{budget.cm2_gt_updates * batch:,}); same seed, evaluation subset and controller (τ = 0.5, γ = 0.6 unless "
+        "named).",
+        "",
+        table1(
+            results,
+            rows=("cm2_gt", "cm2_gt_scaled", "cm2_gt_no_language", "cm2_gt_scaled_no_language"),
+            paper=False,
+        ),
+        "",
+        "Stop threshold τ (Val-Seen), beside the paper's CM2-GT rows of Table 4:",
+        "",
+        split_table(
+            results,
+            ("cm2_gt_scaled_tau1.5", "cm2_gt_scaled_tau1.0", "cm2_gt_scaled"),
+            "val_seen",
+            PAPER_TABLE4_SCALED,
+        ),
+        "",
+        "Waypoints and goal confidence on the samples of the subset's reference paths, both splits (GT maps):",
+        "",
+        pcw_table(results, SCALING_PCW_ROWS),
+        "",
+    ]
+
+
 def stop_table(results: Results) -> str:
     rows = ("cm2_tau1.5", "cm2_tau1.0", "cm2")
     header = ["", *[f"{m} {SPLIT_TITLES[s]}" for s in ("val_seen", "val_unseen") for m in PAPER_METRICS]]
@@ -435,6 +486,30 @@ def check_expectations(results: Results) -> list[dict[str, Any]]:
                 "evidence": [],
             }
         )
+    nav_check(
+        "Data scaling: CM2-GT on scaled data beats CM2-GT (SR, SPL)",
+        [("cm2_gt_scaled", "cm2_gt", m, s, 0.0) for s in both for m in ("SR", "SPL")],
+    )
+    nav_check(
+        "Data scaling: CM2-GT on scaled data beats Random and Hand-crafted by a wide margin (>= 10 pts SR and SPL)",
+        [
+            ("cm2_gt_scaled", b, m, s, 0.10)
+            for b in ("random", "handcrafted")
+            for s in both
+            for m in ("SR", "SPL")
+        ],
+    )
+    nav_check(
+        "Data scaling: larger τ trades SR for SPL (CM2-GT on scaled data, val_seen)",
+        [
+            ("cm2_gt_scaled", "cm2_gt_scaled_tau1.5", "SR", "val_seen", -1e-9),
+            ("cm2_gt_scaled_tau1.5", "cm2_gt_scaled", "SPL", "val_seen", -1e-9),
+        ],
+    )
+    nav_check(
+        "Data scaling: the no-language control is clearly worse than CM2-GT on scaled data (>= 5 pts SR)",
+        [("cm2_gt_scaled", "cm2_gt_scaled_no_language", "SR", s, 0.05) for s in both],
+    )
     nav_check(
         "Paper Table 4: CM2-GT-384 beats CM2-GT (SR, val_seen)",
         [("cm2_gt_384", "cm2_gt", "SR", "val_seen", 0.0)],
@@ -585,6 +660,7 @@ def render(
         stop_table(results),
         "",
     ]
+    L += scaling_section(results, budget)
     L += [
         "## Expectations",
         "",
@@ -646,7 +722,11 @@ def summary(results: Results) -> dict[str, Any]:
         for n, r in results.runs.items()
         if r.get("kind") in ("baseline", "nav_eval")
     }
-    maps = {n: results.ok(n)["metrics"] for n in ("map_cm2", "map_cm2_no_map_attn") if results.ok(n)}
+    maps = {
+        n: results.ok(n)["metrics"]
+        for n, r in results.runs.items()
+        if r.get("kind") == "map_eval" and results.ok(n)
+    }
     return {
         "navigation": nav,
         "map": maps,

@@ -164,7 +164,8 @@ BUDGETS: dict[str, Budget] = {
             "CPU, 2 cores, bf16 autocast training (cm2.train.precision=auto on this AMX CPU): CM2-GT trained on "
             "16,000 samples (2,000 updates x 8; paper: ~500K) and CM2 on 12,000 (1,500 x 8; paper: ~700K), "
             "each from 120 collected train episodes; 10 evaluation episodes per split, episodes capped at 150 "
-            "steps (paper: 500). CM2-GT-384 is not in the default medium run (`--only cm2_gt_384` adds it)."
+            "steps (paper: 500). The data-scaling run trains CM2-GT again on 600 train episodes for 64,000 samples "
+            "(8,000 x 8). CM2-GT-384 is not in the default medium run (`--only cm2_gt_384` adds it)."
         ),
     ),
     # A wiring check of every variant kind in minutes (numbers are meaningless): `--budget smoke --out /tmp/x`.
@@ -465,7 +466,8 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
     }
     out["segmenter"] = Variant("segmenter", "segmenter", cfg)
     store_episodes = {
-        store: int(getattr(budget, spec.get("episodes", "train_episodes"))) for store, spec in STORE_SPECS.items()
+        store: int(getattr(budget, spec.get("episodes", "train_episodes")))
+        for store, spec in STORE_SPECS.items()
     }
     for store, spec in STORE_SPECS.items():
         cfg = {

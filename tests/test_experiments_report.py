@@ -359,3 +359,49 @@ def test_learning_curves_keep_one_colour_per_model(tmp_path: Path, monkeypatch: 
     colour = {line.get_label(): line.get_color() for line in total.get_lines()}
     assert len(set(colour.values())) == 2
     assert [(line.get_label(), line.get_color()) for line in semantic.get_lines()] == [("cm2", colour["cm2"])]
+
+
+def test_scaling_section_and_checks() -> None:
+    res = fake_results()
+    res.runs["cm2_gt_scaled"] = _nav("cm2_gt_scaled", "nav_eval", 0.30, 0.20)
+    res.runs["cm2_gt_scaled_tau1.5"] = _nav(
+        "cm2_gt_scaled_tau1.5", "nav_eval", 0.20, 0.25, splits=("val_seen",)
+    )
+    res.runs["cm2_gt_scaled_no_language"] = _nav("cm2_gt_scaled_no_language", "nav_eval", 0.28, 0.20)
+    res.labels.update(
+        {
+            "cm2_gt_scaled": "GT scaled",
+            "cm2_gt_scaled_tau1.5": "GT scaled, τ=1.5",
+            "map_cm2_gt_scaled": "GT scaled",
+        }
+    )
+    res.runs["map_cm2_gt_scaled"] = {
+        **res.runs["map_cm2_gt"],
+        "name": "map_cm2_gt_scaled",
+        "metrics": {
+            **res.runs["map_cm2_gt"]["metrics"],
+            "PCW": 0.7,
+            "goal_confidence_near_goal": {"count": 11, "mean": 0.55, "max": 0.81, "above_gamma": 0.4545},
+        },
+    }
+    budget = BUDGETS["medium"]
+    text = "\n".join(report.scaling_section(res, budget))
+    assert "on 600 collected train episodes (CM2-GT: 120) for 8,000 updates × 8 = 64,000 samples" in text
+    assert "(CM2-GT: 16,000)" in text
+    assert _row(text, "GT scaled")[1:7] == ["100 / 100", "9.88", "3.21", "40.0", "30.0", "20.0"]
+    # The tau table carries the paper's CM2-GT rows of Table 4.
+    assert _row(text, "GT scaled, τ=1.5")[9:14] == ["10.18", "5.01", "53.6", "49.5", "45.1"]
+    pcw = [line for line in text.splitlines() if line.startswith("| GT scaled |") and "val_seen" in line]
+    assert [c.strip() for c in pcw[0].strip("|").split("|")][1:] == [
+        "70.0", "50.0", "0.55", "0.81", "45.5", "11", "80", "val_seen",
+    ]  # fmt: skip
+    checks = {e["name"].split(" (")[0]: e for e in report.check_expectations(res)}
+    # Scaled SR 30 % < CM2-GT 55 % by 25 pts, beyond the noise of 100 episodes per side.
+    assert checks["Data scaling: CM2-GT on scaled data beats CM2-GT"]["verdict"] == "not held"
+    assert checks["Data scaling: larger τ trades SR for SPL"]["verdict"].startswith("held")
+    # 30 % vs 28 %: not the 5-point margin, and within noise.
+    assert (
+        checks["Data scaling: the no-language control is clearly worse than CM2-GT on scaled data"]["verdict"]
+        == "not held (within noise)"
+    )
+    assert "## Data scaling" in report.render(res, budget, Path("."))
