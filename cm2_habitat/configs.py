@@ -111,6 +111,8 @@ class ControllerConfig:
     # Cells predicted occupied with probability above this are obstacles for the planner too.
     predicted_occupied_threshold: float = 0.7
     use_predicted_occupancy: bool = True
+    # The authors' public code: a goal below gamma is not a short-term goal (default: the paper's rule).
+    skip_unconfident_goal: bool = False
 
 
 @dataclass

@@ -51,8 +51,12 @@ class WaypointController:
         planner: FMMPlanner | None = None,
         geometry: MapGeometry = DEFAULT_MAP,
         local_policy: DDPPOLocalPolicy | None = None,
+        skip_unconfident_goal: bool = False,
     ) -> None:
         self.tau, self.gamma = tau, gamma
+        # The authors' public code (not the paper's text): a goal whose confidence is below gamma is not a
+        # short-term goal candidate, so the agent waits near the second-to-last waypoint instead of walking on.
+        self.skip_unconfident_goal = skip_unconfident_goal
         self.geometry = geometry
         self.planner = planner or FMMPlanner(PlannerConfig(), geometry)
         self.local_policy = local_policy
@@ -70,8 +74,11 @@ class WaypointController:
         this environment's last action (None at an episode's start), which keeps the agent from dithering."""
         if should_stop(waypoints_local_xz, confidence, self.tau, self.gamma):
             return ControllerOutput(int(Action.STOP), len(waypoints_local_xz) - 1, True)
-        zeta = select_short_term_goal(waypoints_local_xz)
-        goal_xz = np.asarray(waypoints_local_xz, dtype=np.float64)[zeta]
+        waypoints = np.asarray(waypoints_local_xz, dtype=np.float64)
+        if self.skip_unconfident_goal and float(np.asarray(confidence)[-1]) <= self.gamma:
+            waypoints = waypoints[:-1]
+        zeta = select_short_term_goal(waypoints)
+        goal_xz = waypoints[zeta]
         if self.local_policy is not None and depth is not None:
             action = self.local_policy.act(env_index, depth, goal_xz)
             if action == int(
@@ -81,7 +88,6 @@ class WaypointController:
             return ControllerOutput(action, zeta, False)
         # The short-term goal; once it is reached (or is as close as the map lets the agent get), the waypoints
         # after it, so the agent keeps following the path instead of waiting for the next prediction.
-        waypoints = np.asarray(waypoints_local_xz, dtype=np.float64)
         rows, cols = self.geometry.local_to_cell(waypoints[zeta:, 0], waypoints[zeta:, 1])
         action, offset = self.planner.act_on_path(
             occupied, [(float(r), float(c)) for r, c in zip(rows, cols)], previous_action

@@ -214,7 +214,14 @@ class CM2Policy(nn.Module, Policy):
             PlannerConfig(obstacle_inflation_m=c.obstacle_inflation_m, goal_radius_m=c.waypoint_reached_m),
             self.geometry,
         )
-        self.controller = WaypointController(c.tau, c.gamma, planner, self.geometry, local_policy)
+        self.controller = WaypointController(
+            c.tau,
+            c.gamma,
+            planner,
+            self.geometry,
+            local_policy,
+            skip_unconfident_goal=c.skip_unconfident_goal,
+        )
         self.local_policy = local_policy
         self._features: torch.Tensor | None = None
         self._mask: torch.Tensor | None = None

@@ -171,3 +171,22 @@ def test_controller_moves_on_to_the_next_waypoint_once_the_short_term_goal_is_re
     waypoints = np.array([[0.0, 0.3], [0.0, -0.1], [0.0, -2.0], [0.0, -4.0]])
     out = controller.act(waypoints, np.zeros(4), occupied)
     assert (out.action, out.goal_index, out.stop) == (int(Action.MOVE_FORWARD), 2, False)
+
+
+def test_an_unconfident_goal_is_no_short_term_goal_when_asked() -> None:
+    """The authors' public code: below gamma the goal is dropped from the candidates (off by default)."""
+    planner = FMMPlanner(PlannerConfig(obstacle_inflation_m=0.0), DEFAULT_MAP)
+    occupied = np.zeros((DEFAULT_MAP.size, DEFAULT_MAP.size), dtype=bool)
+    # Closest is the second-to-last waypoint (1.1 m to the left); the goal is 2 m to the right.
+    waypoints = np.array([[0.0, 3.0], [0.0, 2.0], [-1.0, 0.5], [2.0, 0.0]])
+    unconfident, confident = np.array([1.0, 1.0, 1.0, 0.3]), np.array([1.0, 1.0, 1.0, 0.9])
+    out = WaypointController(planner=planner).act(waypoints, unconfident, occupied)
+    assert (out.goal_index, out.action) == (3, int(Action.TURN_RIGHT))  # the paper's rule: on to the goal
+    skipping = WaypointController(planner=planner, skip_unconfident_goal=True)
+    out = skipping.act(waypoints, unconfident, occupied)
+    assert (out.goal_index, out.action) == (2, int(Action.TURN_LEFT))  # back to the last confident waypoint
+    out = skipping.act(waypoints, confident, occupied)
+    assert (out.goal_index, out.action) == (
+        3,
+        int(Action.TURN_RIGHT),
+    )  # a confident goal is a candidate again
