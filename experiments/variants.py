@@ -107,6 +107,7 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
     "map_cm2_gt_unseen",
     "map_cm2_gt_scaled",
     "map_cm2_gt_scaled_unseen",
+    "qualitative",
 )
 
 BUDGETS: dict[str, Budget] = {
