@@ -74,9 +74,9 @@ SMALL_DEFAULT: tuple[str, ...] = (
 )
 
 # The medium budget's default run: CM2-GT trained on 16K samples with its no-language control and tau rows, and
-# CM2 on 12K samples with its no-language control, Table 3 (CM2 vs CM2-w/o-MapAttn, the second CM2 training) and the
-# appendix's path-prediction ablations (three more CM2-GT trainings), against the baselines on a 10-episode subset
-# per split (~3.5 h of 2 CPU cores, bf16 training).
+# CM2 on 12K samples with its no-language control, Table 3 (CM2 vs CM2-w/o-MapAttn, the second CM2 training), the
+# appendix's path-prediction ablations (three more CM2-GT trainings), CM2-GT-384 and the data-scaling run, against
+# the baselines on a 10-episode subset per split (~5 h of 2 CPU cores, bf16 training).
 MEDIUM_DEFAULT: tuple[str, ...] = (
     "random",
     "handcrafted",
@@ -107,6 +107,7 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
     "map_cm2_gt_unseen",
     "map_cm2_gt_scaled",
     "map_cm2_gt_scaled_unseen",
+    "cm2_gt_384",
     "qualitative",
 )
 
@@ -165,8 +166,8 @@ BUDGETS: dict[str, Budget] = {
             "CPU, 2 cores, bf16 autocast training (cm2.train.precision=auto on this AMX CPU): CM2-GT trained on "
             "16,000 samples (2,000 updates x 8; paper: ~500K) and CM2 on 12,000 (1,500 x 8; paper: ~700K), "
             "each from 120 collected train episodes; 10 evaluation episodes per split, episodes capped at 150 "
-            "steps (paper: 500). The data-scaling run trains CM2-GT again on 600 train episodes for 64,000 samples "
-            "(8,000 x 8). CM2-GT-384 is not in the default medium run (`--only cm2_gt_384` adds it)."
+            "steps (paper: 500). CM2-GT-384 is trained like CM2-GT (16,000 samples) on 384 x 384 maps. The "
+            "data-scaling run trains CM2-GT again on 600 train episodes for 64,000 samples (8,000 x 8)."
         ),
     ),
     # A wiring check of every variant kind in minutes (numbers are meaningless): `--budget smoke --out /tmp/x`.
