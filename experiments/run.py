@@ -39,6 +39,10 @@ RESULT_VERSION = 1  # bump when a result's meaning changes: every cached run is 
 logger = logging.getLogger("experiments")
 
 
+# Result keys that hold paths of a variant's outputs inside its work folder.
+OUTPUT_PATH_KEYS: tuple[str, ...] = ("checkpoint", "store_path")
+
+
 class Runner:
     """Runs variants of one budget with caching; ``run(variant)`` returns its result dict."""
 
@@ -145,10 +149,21 @@ class Runner:
         return record
 
     def dep(self, name: str) -> dict[str, Any]:
+        """A finished dependency's result, its output paths resolved in this runner's work folder."""
         hit = self.cached(name)
         if hit is None:
             raise RuntimeError(f"dependency {name} has no finished result")
-        return hit
+        return {k: self._in_workdir(name, v) if k in OUTPUT_PATH_KEYS else v for k, v in hit.items()}
+
+    def _in_workdir(self, name: str, stored: str) -> str:
+        """``stored`` as written by the run that produced it; when that work folder has moved (another checkout,
+        a renamed data root), the same file under this runner's work folder for ``name``."""
+        path = Path(stored)
+        folder = self.workdir(name)
+        if path.exists() or folder.name not in path.parts:
+            return stored
+        moved = folder.joinpath(*path.parts[path.parts.index(folder.name) + 1 :])
+        return str(moved) if moved.exists() else stored
 
     # ---- dataset -------------------------------------------------------------------------------------------
     def _existing_params(self) -> Optional[dict[str, Any]]:

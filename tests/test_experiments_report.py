@@ -279,6 +279,23 @@ def test_resume_skips_finished_variants(tmp_path: Path) -> None:
     assert (stale.with_name(stale.name + ".previous") / "episodes.jsonl").read_text() == "old\n"
 
 
+def test_dependencies_resolve_in_a_moved_work_folder(tmp_path: Path) -> None:
+    from experiments.run import Runner
+
+    old = Runner(BUDGETS["small"], tmp_path / "results", tmp_path / "old_work", data_root=tmp_path / "data")
+    ckpt = old.workdir("segmenter") / "checkpoints" / "segmenter.pth"
+    old.handlers["segmenter"] = lambda v: {"checkpoint": str(ckpt)}
+    old.run("segmenter")
+    assert old.dep("segmenter")["checkpoint"] == str(ckpt)  # missing everywhere: left as stored
+    # The work folder moved (another checkout): the same file under the new one.
+    new = Runner(BUDGETS["small"], tmp_path / "results", tmp_path / "new_work", data_root=tmp_path / "data")
+    moved = new.workdir("segmenter") / "checkpoints" / "segmenter.pth"
+    moved.parent.mkdir(parents=True)
+    moved.write_bytes(b"w")
+    assert new.dep("segmenter")["checkpoint"] == str(moved)
+    assert json.loads(new.result_path("segmenter").read_text())["checkpoint"] == str(ckpt)  # not rewritten
+
+
 def test_dependency_hashes_chain() -> None:
     from experiments.run import Runner
 
