@@ -39,10 +39,6 @@ RESULT_VERSION = 1  # bump when a result's meaning changes: every cached run is 
 logger = logging.getLogger("experiments")
 
 
-# Result keys that hold paths of a variant's outputs inside its work folder.
-OUTPUT_PATH_KEYS: tuple[str, ...] = ("checkpoint", "store_path")
-
-
 class Runner:
     """Runs variants of one budget with caching; ``run(variant)`` returns its result dict."""
 
@@ -153,17 +149,21 @@ class Runner:
         hit = self.cached(name)
         if hit is None:
             raise RuntimeError(f"dependency {name} has no finished result")
-        return {k: self._in_workdir(name, v) if k in OUTPUT_PATH_KEYS else v for k, v in hit.items()}
+        return self._in_workdir(name, hit)
 
-    def _in_workdir(self, name: str, stored: str) -> str:
-        """``stored`` as written by the run that produced it; when that work folder has moved (another checkout,
-        a renamed data root), the same file under this runner's work folder for ``name``."""
-        path = Path(stored)
+    def _in_workdir(self, name: str, stored: Any) -> Any:
+        """``stored`` (a result, or any value in it) with each path into a moved copy of ``name``'s work folder
+        (another checkout, a renamed data root) pointed at this runner's; other values are left as they are."""
+        if isinstance(stored, dict):
+            return {k: self._in_workdir(name, v) for k, v in stored.items()}
+        if isinstance(stored, list):
+            return [self._in_workdir(name, v) for v in stored]
         folder = self.workdir(name)
-        if path.exists() or folder.name not in path.parts:
+        if not isinstance(stored, str) or f"/{folder.name}/" not in stored or stored.startswith(str(folder)):
             return stored
-        moved = folder.joinpath(*path.parts[path.parts.index(folder.name) + 1 :])
-        return str(moved) if moved.exists() else stored
+        if Path(stored).exists() or not folder.is_dir():
+            return stored
+        return str(folder) + stored[stored.index(f"/{folder.name}/") + len(folder.name) + 1 :]
 
     # ---- dataset -------------------------------------------------------------------------------------------
     def _existing_params(self) -> Optional[dict[str, Any]]:

@@ -284,15 +284,18 @@ def test_dependencies_resolve_in_a_moved_work_folder(tmp_path: Path) -> None:
 
     old = Runner(BUDGETS["small"], tmp_path / "results", tmp_path / "old_work", data_root=tmp_path / "data")
     ckpt = old.workdir("segmenter") / "checkpoints" / "segmenter.pth"
-    old.handlers["segmenter"] = lambda v: {"checkpoint": str(ckpt)}
+    template = str(old.workdir("segmenter") / "subset" / "{split}.json.gz")
+    old.handlers["segmenter"] = lambda v: {"checkpoint": str(ckpt), "data": {"subset": template}, "n": 3}
     old.run("segmenter")
-    assert old.dep("segmenter")["checkpoint"] == str(ckpt)  # missing everywhere: left as stored
-    # The work folder moved (another checkout): the same file under the new one.
+    assert old.dep("segmenter")["checkpoint"] == str(ckpt)  # no copy anywhere: left as stored
+    # The work folder moved (another checkout): paths into it, templates too, point at the new one.
     new = Runner(BUDGETS["small"], tmp_path / "results", tmp_path / "new_work", data_root=tmp_path / "data")
     moved = new.workdir("segmenter") / "checkpoints" / "segmenter.pth"
     moved.parent.mkdir(parents=True)
     moved.write_bytes(b"w")
-    assert new.dep("segmenter")["checkpoint"] == str(moved)
+    dep = new.dep("segmenter")
+    assert dep["checkpoint"] == str(moved) and dep["n"] == 3
+    assert dep["data"]["subset"] == str(new.workdir("segmenter") / "subset" / "{split}.json.gz")
     assert json.loads(new.result_path("segmenter").read_text())["checkpoint"] == str(ckpt)  # not rewritten
 
 
