@@ -309,11 +309,7 @@ PAPER_TABLE4_SCALED: dict[str, tuple[float, ...]] = {
 
 def scaling_section(results: Results, budget: Any) -> list[str]:
     """The data-scaling run (not in the paper): CM2-GT retrained on more episodes and samples."""
-    episodes = getattr(budget, "scaled_train_episodes", None)
-    updates = getattr(budget, "cm2_gt_scaled_updates", None)
-    if episodes is None or updates is None:
-        return []
-    batch = budget.batch_size
+    episodes, updates, batch = budget.scaled_train_episodes, budget.cm2_gt_scaled_updates, budget.batch_size
     return [
         "## Data scaling (beyond the paper) — CM2-GT on more train episodes and samples",
         "",

@@ -99,6 +99,8 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
     "map_cm2_gt_no_p0",
     "map_cm2_gt_no_xi",
     "map_cm2_gt_no_p0_no_xi",
+    "cm2_gt_384",
+    "qualitative",
     # The data-scaling run.
     "cm2_gt_scaled",
     "cm2_gt_scaled_no_language",
@@ -107,8 +109,6 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
     "map_cm2_gt_unseen",
     "map_cm2_gt_scaled",
     "map_cm2_gt_scaled_unseen",
-    "cm2_gt_384",
-    "qualitative",
 )
 
 BUDGETS: dict[str, Budget] = {
