@@ -1,11 +1,23 @@
-"""Instruction encoder: a pretrained BERT-family transformer followed by a linear map to the model width."""
+"""Instruction encoder: a pretrained BERT-family transformer followed by a linear map to the model width.
+
+The frozen part of the transformer (embeddings and every block below the trainable ones) is a fixed function
+of the tokens, so its output is computed once per instruction and kept in :class:`FrozenFeatureCache`; each
+forward pass then runs only the trainable top blocks and the projection. Training, collection and evaluation
+all go through :meth:`InstructionEncoder.forward`, so they share the cache of the encoder they hold.
+"""
 
 from __future__ import annotations
+
+import contextlib
+from collections import OrderedDict
+from collections.abc import Hashable, Iterator, Sequence
 
 import torch
 from torch import nn
 
 from habitat_extensions.text import resolve_text_model_path
+
+DEFAULT_CACHE_BYTES = 1 << 30  # 1 GiB: ~9K instructions of 80 tokens at MiniLM's width (384, fp32)
 
 
 def _transformer_layers(model: nn.Module) -> nn.ModuleList:
@@ -18,12 +30,74 @@ def _transformer_layers(model: nn.Module) -> nn.ModuleList:
     raise TypeError(f"cannot find the transformer layers of {type(model).__name__}")
 
 
+def _embedding_module(model: nn.Module) -> nn.Module:
+    embeddings = getattr(model, "embeddings", None)
+    if not isinstance(embeddings, nn.Module):
+        raise TypeError(f"cannot find the embeddings of {type(model).__name__}")
+    return embeddings
+
+
+class _SkipLayer(nn.Module):
+    """Stands in for a transformer block that must not run: passes its hidden states through unchanged,
+    in the container the real block returns (a tensor in transformers 5, a 1-tuple in transformers 4)."""
+
+    def __init__(self, returns_tuple: bool) -> None:
+        super().__init__()
+        self.returns_tuple = returns_tuple
+
+    def forward(self, hidden_states: torch.Tensor, *args: object, **kwargs: object) -> object:
+        return (hidden_states,) if self.returns_tuple else hidden_states
+
+
+class FrozenFeatureCache:
+    """An LRU map from (encoder identity, numeric context, token row) to one instruction's frozen features
+    (M, hidden), bounded in bytes. Hits and misses are counted for the benchmarks."""
+
+    def __init__(self, max_bytes: int = DEFAULT_CACHE_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self.nbytes = 0
+        self.hits = 0
+        self.misses = 0
+        self._entries: OrderedDict[Hashable, torch.Tensor] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def get(self, key: Hashable) -> torch.Tensor | None:
+        value = self._entries.get(key)
+        if value is None:
+            self.misses += 1
+            return None
+        self._entries.move_to_end(key)
+        self.hits += 1
+        return value
+
+    def put(self, key: Hashable, value: torch.Tensor) -> None:
+        size = value.numel() * value.element_size()
+        if size > self.max_bytes:
+            return
+        old = self._entries.pop(key, None)
+        if old is not None:
+            self.nbytes -= old.numel() * old.element_size()
+        self._entries[key] = value
+        self.nbytes += size
+        while self.nbytes > self.max_bytes:
+            _, evicted = self._entries.popitem(last=False)
+            self.nbytes -= evicted.numel() * evicted.element_size()
+
+    def clear(self) -> None:
+        self._entries.clear()
+        self.nbytes = self.hits = self.misses = 0
+
+
 class InstructionEncoder(nn.Module):
     """Per-token instruction features X = Linear(BERT(w)) (paper Sec. 3.2, "Instruction Encoding").
 
     Only the last ``trainable_layers`` transformer blocks are fine-tuned (the paper fine-tunes the last one);
     embeddings, earlier blocks and the pooler are frozen and kept in eval mode so their features are
     deterministic. ``trainable_layers=0`` freezes the whole transformer (only the projection trains).
+    With ``cache_frozen=True`` the frozen blocks run once per distinct instruction (see the module docstring);
+    the result equals the uncached path, which ``cache_frozen=False`` keeps.
 
     Shapes:
         token_ids: (B, M) int64; attention_mask: (B, M), 1 / True = real token, 0 = padding.
@@ -33,10 +107,18 @@ class InstructionEncoder(nn.Module):
     raises ``TextModelNotFoundError`` when they are missing.
     """
 
-    def __init__(self, name_or_path: str, feature_dim: int = 128, trainable_layers: int = 1) -> None:
+    def __init__(
+        self,
+        name_or_path: str,
+        feature_dim: int = 128,
+        trainable_layers: int = 1,
+        cache_frozen: bool = True,
+        cache_bytes: int = DEFAULT_CACHE_BYTES,
+    ) -> None:
         super().__init__()
         from transformers import AutoModel  # heavy import, only when a text encoder is built
 
+        self.name_or_path = name_or_path
         self.transformer = AutoModel.from_pretrained(
             resolve_text_model_path(name_or_path), local_files_only=True
         )
@@ -44,14 +126,23 @@ class InstructionEncoder(nn.Module):
         if not 0 <= trainable_layers <= len(layers):
             raise ValueError(f"trainable_layers must be in [0, {len(layers)}], got {trainable_layers}")
         self.transformer.requires_grad_(False)
+        self.num_frozen_layers = len(layers) - trainable_layers
         # A plain list (not a ModuleList) so the blocks are not registered twice in the state dict.
-        self._trainable_blocks: list[nn.Module] = list(layers[len(layers) - trainable_layers :])
+        self._trainable_blocks: list[nn.Module] = list(layers[self.num_frozen_layers :])
         for block in self._trainable_blocks:
             block.requires_grad_(True)
         self.trainable_layers = trainable_layers
         self.hidden_size = int(self.transformer.config.hidden_size)
         self.feature_dim = feature_dim
         self.projection = nn.Linear(self.hidden_size, feature_dim)
+        self.cache_frozen = cache_frozen
+        self.frozen_cache = FrozenFeatureCache(cache_bytes)
+        self._layer_returns_tuple = self._probe_layer_output(layers[0])
+
+    def _probe_layer_output(self, layer: nn.Module) -> bool:
+        with torch.no_grad():
+            out = layer.eval()(torch.zeros(1, 1, self.hidden_size))
+        return isinstance(out, tuple)
 
     def train(self, mode: bool = True) -> InstructionEncoder:
         super().train(mode)
@@ -65,5 +156,75 @@ class InstructionEncoder(nn.Module):
         self, token_ids: torch.Tensor, attention_mask: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         mask = attention_mask.bool()
-        hidden = self.transformer(input_ids=token_ids, attention_mask=mask.long()).last_hidden_state
+        if not self.cache_frozen:
+            hidden = self.transformer(input_ids=token_ids, attention_mask=mask.long()).last_hidden_state
+            return self.projection(hidden), mask
+        frozen = self.frozen_features(token_ids, mask)
+        if self.trainable_layers == 0:
+            hidden = frozen
+        else:
+            # The model's own forward builds the attention mask its blocks expect; the embeddings' output is
+            # replaced by the cached features and the frozen blocks are skipped.
+            with self._skipping(range(self.num_frozen_layers)), self._embeddings_replaced_by(frozen):
+                hidden = self.transformer(input_ids=token_ids, attention_mask=mask.long()).last_hidden_state
         return self.projection(hidden), mask
+
+    def frozen_features(self, token_ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The hidden states (B, M, hidden) that enter the first trainable block (the last hidden states when
+        nothing trains), from the cache where present; the missing rows are computed in one batch."""
+        context = self._cache_context(token_ids)
+        keys = [
+            (context, ids.shape[0], ids.numpy().tobytes(), m.numpy().tobytes())
+            for ids, m in zip(token_ids.cpu(), mask.cpu())
+        ]
+        rows: list[torch.Tensor | None] = [self.frozen_cache.get(key) for key in keys]
+        missing = [i for i, row in enumerate(rows) if row is None]
+        if missing:
+            computed = self._run_frozen(token_ids[missing], mask[missing])
+            for i, row in zip(missing, computed):
+                rows[i] = row
+                self.frozen_cache.put(keys[i], row)
+        return torch.stack(rows)  # type: ignore[arg-type]
+
+    @torch.no_grad()
+    def _run_frozen(self, token_ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        trainable = range(self.num_frozen_layers, self.num_frozen_layers + self.trainable_layers)
+        with self._skipping(trainable):
+            return self.transformer(input_ids=token_ids, attention_mask=mask.long()).last_hidden_state
+
+    def _cache_context(self, token_ids: torch.Tensor) -> Hashable:
+        """What the frozen features depend on besides the tokens: the frozen weights (by storage and version
+        counter, so a ``load_state_dict`` or ``.to()`` invalidates), autocast and inference mode."""
+        device_type = token_ids.device.type
+        autocast = torch.is_autocast_enabled(device_type)
+        weights = tuple(
+            (p.data_ptr(), p._version, p.dtype) for p in self.transformer.parameters() if not p.requires_grad
+        )
+        return (
+            self.name_or_path,
+            self.num_frozen_layers,
+            hash(weights),
+            str(token_ids.device),
+            autocast and torch.get_autocast_dtype(device_type),
+            torch.is_inference_mode_enabled(),
+        )
+
+    @contextlib.contextmanager
+    def _skipping(self, indices: Sequence[int] | range) -> Iterator[None]:
+        layers = _transformer_layers(self.transformer)
+        originals = {i: layers[i] for i in indices}
+        try:
+            for i in originals:
+                layers[i] = _SkipLayer(self._layer_returns_tuple)
+            yield
+        finally:
+            for i, layer in originals.items():
+                layers[i] = layer
+
+    @contextlib.contextmanager
+    def _embeddings_replaced_by(self, hidden: torch.Tensor) -> Iterator[None]:
+        handle = _embedding_module(self.transformer).register_forward_hook(lambda *_: hidden)
+        try:
+            yield
+        finally:
+            handle.remove()
