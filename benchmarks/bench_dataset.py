@@ -17,8 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from habitat_extensions.datasets.generate import GenerationParams, generate
-from habitat_extensions.datasets.io import write_json
+from habitat_extensions.embedded.datasets.generate import GenerationParams, generate
+from habitat_extensions.io import write_json
 
 
 def run_once(params: GenerationParams, workers: int) -> dict:

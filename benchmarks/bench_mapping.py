@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from habitat_extensions.conventions import DEFAULT_MAP
-from habitat_extensions.mapping import CameraIntrinsics, GlobalMap, GroundProjector
+from habitat_extensions.task.mapping import CameraIntrinsics, GlobalMap, GroundProjector
 
 RESULTS = Path(__file__).resolve().parent / "results" / "mapping.json"
 TARGET_MS_PER_ENV = 2.0  # issue 5: projection + update + crop per environment and step, CPU, 1 thread

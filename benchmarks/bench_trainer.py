@@ -139,7 +139,7 @@ def main() -> int:
                 [
                     sys.executable,
                     "-m",
-                    "habitat_extensions.datasets.generate",
+                    "habitat_extensions.embedded.datasets.generate",
                     "--out",
                     str(data),
                     "--scenes",

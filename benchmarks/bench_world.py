@@ -50,8 +50,8 @@ def _dataset(glb: str, n: int = 8) -> Any:
     from habitat.tasks.nav.nav import NavigationGoal
     from habitat.tasks.vln.vln import InstructionData, VLNEpisode
 
-    from habitat_extensions.worlds.house import load_house
-    from habitat_extensions.worlds.navigation import GridPathfinder
+    from habitat_extensions.embedded.worlds.house import load_house
+    from habitat_extensions.embedded.worlds.navigation import GridPathfinder
 
     pf = GridPathfinder.from_house(load_house(glb), seed=0)
     eps = []
@@ -78,7 +78,7 @@ def _dataset(glb: str, n: int = 8) -> Any:
 def _make_rl_env(config: Any, glb: str) -> Any:
     """VectorEnv worker factory: the project's own RLEnv wrapper; registers the simulator in the worker
     (registrations are not inherited)."""
-    import habitat_extensions.simulator  # noqa: F401
+    import habitat_extensions.embedded.simulator  # noqa: F401
     from cm2_habitat.envs import CM2Env
 
     return CM2Env(config=config, dataset=_dataset(glb))
@@ -88,7 +88,7 @@ _ACTIONS = np.array([1, 1, 1, 2, 1, 1, 3])
 
 
 def bench_raw(glb: str, steps: int) -> float:
-    import habitat_extensions.simulator as simmod
+    import habitat_extensions.embedded.simulator as simmod
 
     sim = simmod.EmbeddedSimulator(config=_config(glb).habitat.simulator)
     sim.reset()
@@ -105,7 +105,7 @@ def bench_raw(glb: str, steps: int) -> float:
 def bench_env(glb: str, steps: int) -> float:
     import habitat
 
-    import habitat_extensions.simulator  # noqa: F401
+    import habitat_extensions.embedded.simulator  # noqa: F401
 
     with habitat.Env(_config(glb), _dataset(glb)) as env:
         env.reset()
@@ -136,8 +136,8 @@ def bench_vector(glb: str, steps: int, n_envs: int = 2) -> float:
 
 
 def bench_geodesic(glb: str, n: int) -> tuple[float, float]:
-    from habitat_extensions.worlds.house import load_house
-    from habitat_extensions.worlds.navigation import GridPathfinder
+    from habitat_extensions.embedded.worlds.house import load_house
+    from habitat_extensions.embedded.worlds.navigation import GridPathfinder
 
     pf = GridPathfinder.from_house(load_house(glb), seed=1)
     pts = [pf.get_random_navigable_point() for _ in range(n + 1)]
@@ -157,7 +157,7 @@ def bench_geodesic(glb: str, n: int) -> tuple[float, float]:
 
 
 def bench_generation(n: int) -> float:
-    from habitat_extensions.worlds.house import generate_house, write_scene
+    from habitat_extensions.embedded.worlds.house import generate_house, write_scene
 
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
@@ -173,7 +173,7 @@ def main() -> None:
     ap.add_argument("--skip-vector", action="store_true")
     args = ap.parse_args()
 
-    from habitat_extensions.worlds.house import generate_house, write_scene
+    from habitat_extensions.embedded.worlds.house import generate_house, write_scene
 
     with tempfile.TemporaryDirectory() as d:
         glb = str(write_scene(generate_house(1), d))

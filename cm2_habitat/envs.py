@@ -40,7 +40,7 @@ class CM2Env(habitat.RLEnv):
     # ---- optional extras, switched on by the caller through VectorEnv.call --------------------------------
     def enable_semantic_frames(self) -> bool:
         """Add "semantic_frame" (H, W) uint8 CM2 class ids of the semantic camera to every observation."""
-        from habitat_extensions.sensors import InstanceToClass
+        from habitat_extensions.task.sensors import InstanceToClass
 
         self._semantic_frames, self._to_class = True, InstanceToClass()
         return True
@@ -67,7 +67,7 @@ class CM2Env(habitat.RLEnv):
 
     def follower_action(self, goal_radius: float = 0.5) -> int:
         """The greedy geodesic follower's action towards the next reference-path node (STOP at the last)."""
-        from habitat_extensions.worlds.follower import GreedyFollower
+        from habitat_extensions.task.follower import GreedyFollower
 
         if self._follower is None:
             self._follower = GreedyFollower(self.habitat_env.sim, goal_radius)
@@ -93,7 +93,7 @@ class CM2Env(habitat.RLEnv):
 
     def agent_state(self) -> dict[str, list[float]]:
         """World position (x, y, z) and rotation [x, y, z, w] of the agent (for the leaderboard file)."""
-        from habitat_extensions.mapping import quaternion_to_coeffs
+        from habitat_extensions.task.mapping import quaternion_to_coeffs
 
         state = self.habitat_env.sim.get_agent_state()
         return {

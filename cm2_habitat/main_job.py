@@ -2,7 +2,7 @@
 
     python -m cm2_habitat.main_job [--budget small|full] [--workdir .]
 
-1. the dataset (``python -m habitat_extensions.datasets.generate``) if ``data/datasets/...`` is missing;
+1. the dataset (``python -m habitat_extensions.embedded.datasets.generate``) if ``data/datasets/...`` is missing;
 2. segmenter pretraining (``--config-name=rgb_segmentation``);
 3. data collection along the train reference paths + CM2 training (``--config-name=cm2``);
 4. evaluation of the last checkpoint on val_unseen (``habitat_baselines.evaluate=True``);
@@ -89,7 +89,10 @@ def main(argv: list[str] | None = None) -> int:
     hb = [py, "-m", "habitat_baselines.run"]
     t0 = time.time()
     if not (cwd / DATASET / "manifest.json").is_file():
-        _run([py, "-m", "habitat_extensions.datasets.generate", "--out", "data", *budget["generate"]], cwd)
+        _run(
+            [py, "-m", "habitat_extensions.embedded.datasets.generate", "--out", "data", *budget["generate"]],
+            cwd,
+        )
     if not (cwd / "data/cm2/segmenter.pth").is_file():
         _run([*hb, "--config-name=rgb_segmentation", *budget["segmenter"]], cwd)
     _run([*hb, "--config-name=cm2", *budget["train"]], cwd)

@@ -1,7 +1,7 @@
 """The CM2 navigation policy: observations -> maps -> CM2 -> waypoints -> controller -> actions.
 
 Data flows one way: simulator observations (depth, RGB, ``relative_pose``, ``instruction_tokens``) ->
-:class:`ObservationMapper` (ground projection, per-environment :class:`~habitat_extensions.mapping.GlobalMap`,
+:class:`ObservationMapper` (ground projection, per-environment :class:`~habitat_extensions.task.mapping.GlobalMap`,
 egocentric crop, segmenter chi_hat) -> :class:`~cm2_habitat.models.CM2` -> decoded waypoints (mode + confidence)
 -> :class:`~cm2_habitat.controller.WaypointController` -> actions. Per-environment episode state (global map,
 encoded instruction, collision marks) is reset where habitat's not-done mask is False.
@@ -28,10 +28,10 @@ from cm2_habitat.models.inference import prepare_for_inference
 from cm2_habitat.models.targets import start_heatmap
 from cm2_habitat.planner import FMMPlanner, PlannerConfig
 from habitat_extensions.conventions import Action, MapGeometry, Occupancy, local_to_world, world_to_local
-from habitat_extensions.mapping import CameraIntrinsics, GlobalMap, GroundProjector
 from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES
+from habitat_extensions.task.mapping import CameraIntrinsics, GlobalMap, GroundProjector
 
-# Observation uuids (habitat's stock sensors and habitat_extensions.sensors).
+# Observation uuids (habitat's stock sensors and habitat_extensions.task.sensors).
 RGB, DEPTH = "rgb", "depth"
 RELATIVE_POSE = "relative_pose"
 INSTRUCTION = "instruction_tokens"
@@ -390,7 +390,7 @@ def episode_to_world_xyz(
     points_episode_xz: np.ndarray, start_position: Any, start_rotation: Any
 ) -> np.ndarray:
     """Episode-frame (k, 2) points -> world (k, 3) at the start height (what the PCW measure reads)."""
-    from habitat_extensions.mapping import pose_from_position_rotation
+    from habitat_extensions.task.mapping import pose_from_position_rotation
 
     origin = pose_from_position_rotation(start_position, start_rotation)
     xz = local_to_world(points_episode_xz, origin[:2], float(origin[2]))

@@ -3,7 +3,7 @@
 # CM2Embedded-v0 simulator. The dataset is the generated R2R_VLNCE_v1-3_embedded (same format as VLN-CE's
 # R2R_VLNCE_v1-3); for the real data set data_path to data/datasets/R2R_VLNCE_v1-3/{split}/{split}.json.gz
 # and simulator.type back to Sim-v0. Build the data with:
-#   python -m habitat_extensions.datasets.generate --out data
+#   python -m habitat_extensions.embedded.datasets.generate --out data
 defaults:
   - /benchmark/nav: vln_r2r
   - _self_

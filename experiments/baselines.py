@@ -29,8 +29,8 @@ import numpy as np
 
 from experiments.common import NAV_METRICS, episode_value, finite_mean
 from habitat_extensions.conventions import FORWARD_STEP_M, TURN_ANGLE_DEG, Action
-from habitat_extensions.datasets.generate import DATASET_NAME, STOP_RADIUS_M, WAYPOINT_RADIUS_M
-from habitat_extensions.datasets.io import read_json_gz
+from habitat_extensions.embedded.datasets.generate import DATASET_NAME, STOP_RADIUS_M, WAYPOINT_RADIUS_M
+from habitat_extensions.io import read_json_gz
 
 REPO = Path(__file__).resolve().parents[1]
 ENV_CONFIG = REPO / "config" / "vln_r2r_embedded.yaml"
@@ -153,7 +153,7 @@ class ReferencePathOracle(Agent):
         self._followers: dict[float, Any] = {}
 
     def reset(self, env: Any, rng: np.random.Generator) -> None:
-        from habitat_extensions.worlds.follower import GreedyFollower
+        from habitat_extensions.task.follower import GreedyFollower
 
         path = env.current_episode.reference_path or [env.current_episode.goals[0].position]
         self._nodes = [np.asarray(p, dtype=np.float64) for p in path]
@@ -180,7 +180,7 @@ class ShortestPathOracle(Agent):
         self._follower: Any = None
 
     def reset(self, env: Any, rng: np.random.Generator) -> None:
-        from habitat_extensions.worlds.follower import GreedyFollower
+        from habitat_extensions.task.follower import GreedyFollower
 
         self._follower = GreedyFollower(env.sim, self.stop_radius)
         self._goal = np.asarray(env.current_episode.goals[0].position, dtype=np.float64)
@@ -209,8 +209,8 @@ def make_env(
     import habitat
     from habitat.config import read_write
 
-    import habitat_extensions.configs
-    import habitat_extensions.simulator  # noqa: F401  (registers CM2Embedded-v0)
+    import habitat_extensions.embedded.simulator  # (registers CM2Embedded-v0)
+    import habitat_extensions.task.configs  # noqa: F401  (registers the lab sensor / measure configs)
 
     cfg = habitat.get_config(str(ENV_CONFIG), overrides=["+extensions=vlnce_measures"])
     with read_write(cfg):

@@ -23,7 +23,7 @@ import numpy as np
 
 from experiments.baselines import REPO, DataPaths
 from experiments.common import atomic_write_bytes
-from habitat_extensions.datasets.io import read_json_gz, write_json_gz
+from habitat_extensions.io import read_json_gz, write_json_gz
 
 
 class StageError(RuntimeError):

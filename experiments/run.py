@@ -175,7 +175,7 @@ class Runner:
     def ensure_dataset(self) -> dict[str, Any]:
         """Generate the budget's dataset if there is none at the data root; an existing one is used as it is
         (its own generation parameters enter the variants' hashes). Returns the manifest."""
-        from habitat_extensions.datasets import generate as gen
+        from habitat_extensions.embedded.datasets import generate as gen
 
         if self.paths.exists():
             manifest = json.loads((self.paths.dataset_dir / "manifest.json").read_text())

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Optional
 
 from habitat_extensions.conventions import MAX_EPISODE_STEPS
-from habitat_extensions.datasets.generate import GenerationParams
+from habitat_extensions.embedded.datasets.generate import GenerationParams
 
 SPLITS: tuple[str, ...] = ("val_seen", "val_unseen")
 

@@ -7,8 +7,7 @@ from typing import Optional
 
 import pytest
 
-from habitat_extensions.semantics import MPCAT40_ID
-from habitat_extensions.worlds.house import (
+from habitat_extensions.embedded.worlds.house import (
     FLOOR_THICKNESS,
     WALL_THICKNESS,
     House,
@@ -17,6 +16,7 @@ from habitat_extensions.worlds.house import (
     generate_house,
     write_scene,
 )
+from habitat_extensions.semantics import MPCAT40_ID
 
 CORRIDOR_HALF_WIDTH = 1.0  # wall centre lines at x = +-1
 CORRIDOR_HALF_LENGTH = 5.0  # wall centre lines at z = +-5
@@ -91,7 +91,7 @@ def make_habitat_config(
 @pytest.fixture()
 def make_sim():
     """Factory: ``make_sim(scene_path, size=64, ...) -> EmbeddedSimulator``; closes them after the test."""
-    import habitat_extensions.simulator as simmod
+    import habitat_extensions.embedded.simulator as simmod
 
     sims = []
 

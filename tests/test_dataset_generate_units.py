@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from habitat_extensions.datasets import generate as gen
-from habitat_extensions.datasets.io import DatasetError, read_json_gz, write_json_gz
+from habitat_extensions.embedded.datasets import generate as gen
+from habitat_extensions.io import DatasetError, read_json_gz, write_json_gz
 
 
 def test_reference_nodes_keep_corners_and_ends():
@@ -69,7 +69,7 @@ def test_goal_radius_is_the_success_distance():
 
 
 def test_scene_files_of_another_house_are_never_overwritten(tmp_path):
-    from habitat_extensions.datasets import _world
+    from habitat_extensions.embedded.datasets import _world
 
     params = gen.GenerationParams(scenes=1, seed=0, min_rooms=4, max_rooms=5)
     scene = gen.scene_name(0, params.seed)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from habitat_extensions.datasets import instructions as instr
+from habitat_extensions.embedded.datasets import instructions as instr
 
 
 @dataclass

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 from habitat_extensions.conventions import SUCCESS_DISTANCE_M, Action
-from habitat_extensions.datasets import generate as gen
-from habitat_extensions.datasets.io import read_json_gz
-from habitat_extensions.datasets.validate import dataset_scene_path, validate_dataset
+from habitat_extensions.embedded.datasets import generate as gen
+from habitat_extensions.embedded.datasets.validate import dataset_scene_path, validate_dataset
+from habitat_extensions.io import read_json_gz
 
 TINY = gen.GenerationParams(scenes=3, episodes_per_scene=9, seed=7)
 REPO = Path(__file__).resolve().parent.parent
@@ -171,7 +171,7 @@ def test_validator_reports_file_and_episode(tiny_root, tmp_path):
     assert "file not found" in validate_dataset(pattern, scenes, "nosuchsplit")[0].message
     # The CLI exits non-zero and prints the same problems.
     res = subprocess.run(
-        [sys.executable, "-m", "habitat_extensions.datasets.validate", "--data-path", pattern,
+        [sys.executable, "-m", "habitat_extensions.embedded.datasets.validate", "--data-path", pattern,
          "--scenes-dir", scenes, "--split", "val_seen"],
         capture_output=True, text=True, cwd=REPO, timeout=120,
     )  # fmt: skip
@@ -223,7 +223,7 @@ def test_second_dataset_under_the_same_out_leaves_the_first_scenes_alone(tiny_ro
 
 
 def _cli(out: Path, extra: tuple[str, ...] = ()) -> list[str]:
-    return [sys.executable, "-m", "habitat_extensions.datasets.generate", "--out", str(out), "--scenes",
+    return [sys.executable, "-m", "habitat_extensions.embedded.datasets.generate", "--out", str(out), "--scenes",
             str(TINY.scenes), "--episodes-per-scene", str(TINY.episodes_per_scene), "--seed", str(TINY.seed),
             "--no-progress", *extra]  # fmt: skip
 
@@ -295,8 +295,8 @@ def test_checked_loader_matches_stock_and_names_bad_episodes(tiny_root, tmp_path
     from habitat.config.default_structured_configs import DatasetConfig
     from omegaconf import OmegaConf
 
-    from habitat_extensions.datasets.io import DatasetError
-    from habitat_extensions.datasets.r2r import CheckedVLNDatasetV1
+    from habitat_extensions.io import DatasetError
+    from habitat_extensions.task.dataset import CheckedVLNDatasetV1
 
     layout = gen.Layout(tiny_root)
 

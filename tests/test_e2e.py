@@ -46,7 +46,7 @@ def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
         [
             sys.executable,
             "-m",
-            "habitat_extensions.datasets.generate",
+            "habitat_extensions.embedded.datasets.generate",
             "--out",
             str(work / "data"),
             "--scenes",

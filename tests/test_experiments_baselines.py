@@ -10,7 +10,7 @@ from test_dataset_world import tiny_dataset_root
 
 from experiments import baselines as bl
 from habitat_extensions.conventions import FORWARD_STEP_M, Action
-from habitat_extensions.datasets.io import read_json_gz
+from habitat_extensions.io import read_json_gz
 
 SPLITS = ("val_seen", "val_unseen")
 

@@ -13,8 +13,8 @@ import pytest
 from test_dataset_world import tiny_dataset_root
 
 from habitat_extensions.conventions import FORWARD_STEP_M, SUCCESS_DISTANCE_M, Action
-from habitat_extensions.datasets import generate as gen
-from habitat_extensions.datasets.io import read_json_gz
+from habitat_extensions.embedded.datasets import generate as gen
+from habitat_extensions.io import read_json_gz
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "config" / "vln_r2r_embedded.yaml"
@@ -29,7 +29,7 @@ def make_env(root: Path, split: str, size: int = 48):
     import habitat
     from habitat.config import read_write
 
-    import habitat_extensions.simulator  # noqa: F401  (registers CM2Embedded-v0)
+    import habitat_extensions.embedded.simulator  # noqa: F401  (registers CM2Embedded-v0)
 
     layout = gen.Layout(root)
     cfg = habitat.get_config(str(CONFIG))
@@ -57,7 +57,7 @@ def test_config_composes_stock_task_and_dataset():
 def test_measures_take_their_success_distance_from_the_success_measure():
     import habitat
 
-    import habitat_extensions.configs  # noqa: F401  (registers the measure configs)
+    import habitat_extensions.task.configs  # noqa: F401  (registers the measure configs)
 
     cfg = habitat.get_config(str(CONFIG), overrides=["+extensions=vlnce_measures"])
     m = cfg.habitat.task.measurements
@@ -125,7 +125,7 @@ def test_gt_actions_replay_locations_and_succeed(tiny_root, split):
 
 
 def test_greedy_follower_in_env_reaches_every_goal(tiny_root):
-    from habitat_extensions.worlds.follower import GreedyFollower
+    from habitat_extensions.task.follower import GreedyFollower
 
     results = []
     for split in ("val_seen", "val_unseen"):

@@ -10,7 +10,8 @@ import torch
 import torch.nn.functional as F
 
 from habitat_extensions.conventions import DEFAULT_MAP, LARGE_MAP, Occupancy, local_to_world, world_to_local
-from habitat_extensions.mapping import (
+from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES
+from habitat_extensions.task.mapping import (
     CameraIntrinsics,
     GlobalMap,
     GroundProjector,
@@ -18,7 +19,6 @@ from habitat_extensions.mapping import (
     pose_from_position_rotation,
     relative_pose,
 )
-from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES
 
 CAMERA_HEIGHT = 1.25
 CELL = DEFAULT_MAP.cell_size
@@ -228,7 +228,7 @@ def test_sensor_orientation_is_one_rotation_for_projection_and_rendering():
     import quaternion
 
     from habitat_extensions.conventions import sensor_rotation_matrix
-    from habitat_extensions.simulator import _euler_quaternion
+    from habitat_extensions.embedded.simulator import _euler_quaternion
 
     orientation = (-0.4, 0.3, 0.2)
     rot = sensor_rotation_matrix(orientation)
@@ -481,7 +481,7 @@ def reference_frames():
 
 @pytest.mark.parametrize("min_points", [(1, 1), (3, 2)])
 def test_projection_matches_the_reference_implementation(min_points, monkeypatch):
-    import habitat_extensions.mapping as mapping
+    import habitat_extensions.task.mapping as mapping
 
     cases = [(case, mapping._CPU_CHUNK_PIXELS) for case in reference_frames()]
     cases.append((cases[1][0], 1000))  # many CPU pieces, the last one partial

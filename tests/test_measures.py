@@ -14,7 +14,7 @@ from habitat.core.embodied_task import Measurements
 from habitat.tasks.nav.nav import SPL, DistanceToGoal, Success
 from omegaconf import OmegaConf
 
-from habitat_extensions.measures import (
+from habitat_extensions.task.measures import (
     NDTW,
     PCW,
     SDTW,
@@ -31,7 +31,7 @@ from habitat_extensions.measures import (
     pcw_fraction,
     spl,
 )
-from habitat_extensions.waypoints import sample_path_waypoints
+from habitat_extensions.task.waypoints import sample_path_waypoints
 
 
 class FakeSim:

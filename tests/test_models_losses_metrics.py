@@ -17,7 +17,7 @@ from cm2_habitat.models.targets import (
     waypoint_visibility,
 )
 from habitat_extensions.conventions import DEFAULT_MAP
-from habitat_extensions.waypoints import sample_path_waypoints, waypoint_arc_lengths
+from habitat_extensions.task.waypoints import sample_path_waypoints, waypoint_arc_lengths
 
 L_PATH = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [3.0, 0.0, -3.0]])  # 3 m along +x, then 3 m along -z
 

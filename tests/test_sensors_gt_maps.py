@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from habitat_extensions.conventions import DEFAULT_MAP, Occupancy, local_to_world
-from habitat_extensions.gt_maps import SceneMap, SceneMapProvider, build_scene_map, scene_fingerprint
-from habitat_extensions.mapping import HeightBands
 from habitat_extensions.semantics import CM2_CLASS_COLORS, CM2_CLASS_ID, MPCAT40_ID
-from habitat_extensions.visualization import colorize_occupancy, colorize_semantic_map, draw_episode
+from habitat_extensions.task.gt_maps import SceneMap, SceneMapProvider, build_scene_map, scene_fingerprint
+from habitat_extensions.task.mapping import HeightBands
+from habitat_extensions.task.visualization import colorize_occupancy, colorize_semantic_map, draw_episode
 
 CELL = 0.05
 LOWER = np.array([-2.0, 0.0, -1.5])
@@ -254,7 +254,7 @@ def test_corrupt_cache_file_is_rebuilt_with_a_warning(tmp_path, caplog, garbage)
             np.savez(f, other=np.zeros(3))
     else:
         path.write_bytes(garbage)
-    with caplog.at_level(logging.WARNING, logger="habitat_extensions.gt_maps"):
+    with caplog.at_level(logging.WARNING, logger="habitat_extensions.task.gt_maps"):
         again = SceneMapProvider(str(tmp_path), CELL).get(sim, scene_id, 0.0)
     assert sim.topdown_calls == 2  # rebuilt
     assert str(path) in caplog.text and "rebuilding" in caplog.text
@@ -302,7 +302,7 @@ def test_pictures(tmp_path):
     assert image.shape[1] == 80 + 4 + 60  # the top-down view, a gap, the egocentric panel scaled to 60 px
     # The reference path is drawn in its colour through the free floor.
     r, c = cell_of(0.0, 0.0)
-    from habitat_extensions.visualization import REFERENCE_PATH_COLOR
+    from habitat_extensions.task.visualization import REFERENCE_PATH_COLOR
 
     assert tuple(image[r, c]) == REFERENCE_PATH_COLOR
     import imageio.v2 as imageio

@@ -15,7 +15,7 @@ from habitat_extensions.conventions import (
     quaternion_coeffs_from_yaw,
     yaw_from_quaternion_coeffs,
 )
-from habitat_extensions.worlds.house import WALL_THICKNESS, load_house
+from habitat_extensions.embedded.worlds.house import WALL_THICKNESS, load_house
 
 EYE = 1.25  # the stock sensor height
 SIZE = 64
@@ -95,7 +95,7 @@ def test_turns_and_forward_follow_the_conventions(make_sim, house_glbs) -> None:
 
 
 def test_greedy_follower_reaches_goal(make_sim, house_glbs) -> None:
-    from habitat_extensions.worlds.follower import GreedyFollower
+    from habitat_extensions.task.follower import GreedyFollower
 
     sim = make_sim(house_glbs["cm2_house_00001"], size=16, semantic=False)
     pf = sim.pathfinder
@@ -123,7 +123,7 @@ def test_greedy_follower_reaches_goal(make_sim, house_glbs) -> None:
 def test_greedy_follower_breaks_left_right_thrashing() -> None:
     from types import SimpleNamespace
 
-    from habitat_extensions.worlds.follower import GreedyFollower
+    from habitat_extensions.task.follower import GreedyFollower
 
     class FlipSim:
         """The next path corner flips between the agent's left and right at every query: a turn oscillation."""
@@ -170,7 +170,7 @@ def test_semantic_annotations_mimic_habitat_sim(make_sim, house_glbs) -> None:
 
 
 def test_unknown_scene_error_names_it(house_glbs) -> None:
-    import habitat_extensions.simulator as simmod
+    import habitat_extensions.embedded.simulator as simmod
 
     cfg = make_habitat_config("data/scene_datasets/cm2_embedded/nope/nope.glb")
     with pytest.raises(FileNotFoundError, match=r"nope/nope\.glb"):
@@ -232,7 +232,7 @@ def _vln_dataset(sim, glb, n=2):
 def test_habitat_env_vln_runs_with_measures(make_sim, house_glbs) -> None:
     import habitat
 
-    from habitat_extensions.worlds.follower import GreedyFollower
+    from habitat_extensions.task.follower import GreedyFollower
 
     glb = house_glbs["cm2_house_00001"]
     ds = _vln_dataset(make_sim(glb, size=16, semantic=False), glb)

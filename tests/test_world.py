@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 from conftest import CORRIDOR_HALF_LENGTH, corridor_house
 
-from habitat_extensions.semantics import MPCAT40_ID
-from habitat_extensions.worlds.house import (
+from habitat_extensions.embedded.worlds.house import (
     MIN_DOOR_WIDTH,
     WALL_THICKNESS,
     House,
@@ -20,7 +19,8 @@ from habitat_extensions.worlds.house import (
     load_house,
     write_scene,
 )
-from habitat_extensions.worlds.navigation import GridPathfinder, NavGrid, semantic_topdown
+from habitat_extensions.embedded.worlds.navigation import GridPathfinder, NavGrid, semantic_topdown
+from habitat_extensions.semantics import MPCAT40_ID
 
 
 def test_house_is_deterministic_per_seed() -> None:

@@ -2,7 +2,7 @@
 
 Each train episode is replayed with the actions of ``{split}_gt.json.gz`` (``cm2.data.path_source=gt_actions``)
 or driven by the greedy geodesic follower along its reference path (``follower``). Per env a
-:class:`~habitat_extensions.mapping.GlobalMap` accumulates the occupancy input; chi_hat comes from the pretrained
+:class:`~habitat_extensions.task.mapping.GlobalMap` accumulates the occupancy input; chi_hat comes from the pretrained
 RGB segmenter (or the GT projected semantics with ``cm2.segmenter.use_gt_semantics``). Whole episodes are written
 with their completion records in one LMDB transaction (:class:`~cm2_habitat.data.store.SampleStore`), so a
 killed collection resumes where it stopped. Also: RGB + semantic frames for the segmenter pretraining.
@@ -35,12 +35,12 @@ from cm2_habitat.policy import (
     load_segmenter,
 )
 from habitat_extensions.conventions import Action, MapGeometry
-from habitat_extensions.mapping import CameraIntrinsics
+from habitat_extensions.task.mapping import CameraIntrinsics
 
 from .store import SampleStore, describe
 
 SEMANTIC_FRAME = (
-    "semantic_frame"  # per-pixel CM2 class ids of the semantic camera (habitat_extensions.sensors)
+    "semantic_frame"  # per-pixel CM2 class ids of the semantic camera (habitat_extensions.task.sensors)
 )
 
 
@@ -319,7 +319,7 @@ def collect_frames(config: Any) -> dict[str, Any]:
     def on_step(batch: dict, current: list[str], steps: list[int], first: torch.Tensor) -> None:
         if SEMANTIC_FRAME not in batch:
             raise KeyError(
-                f"segmenter frames need the {SEMANTIC_FRAME!r} observation (habitat_extensions.sensors)"
+                f"segmenter frames need the {SEMANTIC_FRAME!r} observation (habitat_extensions.task.sensors)"
             )
         for i, t in enumerate(steps):
             if first[i]:

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from habitat_extensions.conventions import DEFAULT_MAP, HEATMAP_SIGMA_CELLS, MapGeometry
-from habitat_extensions.waypoints import sample_path_waypoints, waypoint_arc_lengths
+from habitat_extensions.task.waypoints import sample_path_waypoints, waypoint_arc_lengths
 
 __all__ = [
     "gaussian_heatmaps",

@@ -1,5 +1,5 @@
 # @package _global_
-# cm2-habitat's lab sensors (habitat_extensions.sensors) added to any habitat task, e.g.
+# cm2-habitat's lab sensors (habitat_extensions.task.sensors) added to any habitat task, e.g.
 #   habitat.get_config("config/vln_r2r_embedded.yaml", overrides=["+extensions=cm2_lab_sensors"])
 # or one at a time: +habitat/task/lab_sensors@habitat.task.lab_sensors.projected_occupancy=projected_occupancy
 # projected_semantics needs a semantic camera: the stock semantic_sensor is added below (same intrinsics as

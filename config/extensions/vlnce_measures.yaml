@@ -1,5 +1,5 @@
 # @package _global_
-# VLN-CE's metrics (habitat_extensions.measures) after habitat's distance_to_goal / success / spl, e.g.
+# VLN-CE's metrics (habitat_extensions.task.measures) after habitat's distance_to_goal / success / spl, e.g.
 #   habitat.get_config("config/vln_r2r_embedded.yaml", overrides=["+extensions=vlnce_measures"])
 # Order matters: navigation_error / oracle_* need distance_to_goal, navigation_error_fallback needs
 # navigation_error, safe_spl and sdtw need success, sdtw needs ndtw, pcw_steps needs pcw. ndtw reads VLN-CE's {split}_gt.json.gz ("{split}" = habitat.dataset.split).

@@ -1,9 +1,10 @@
 """``CM2R2RVLN-v1``: habitat's ``R2RVLN-v1`` loader with errors that name the file and the episode.
 
 Same format, same episodes, same scene-path resolution (it is a subclass and reuses ``from_json``); before
-handing the data over it runs :func:`~habitat_extensions.datasets.validate.check_split_data`, so a malformed
-file, a missing or unknown scene, a missing field or a start that is not navigable (embedded scenes) fails at
-load time with ``<file>: episode <id>: <what>`` instead of a bare ``KeyError`` deep inside habitat or the
+handing the data over it runs :func:`~habitat_extensions.task.dataset_checks.check_split_data`, so a
+malformed file, a missing or unknown scene, a missing field or a start that is not navigable (on scenes a
+registered pathfinder provider knows: the embedded houses once :mod:`habitat_extensions.embedded` is imported,
+which :mod:`habitat_extensions.registration` does) fails at load time with ``<file>: episode <id>: <what>`` instead of a bare ``KeyError`` deep inside habitat or the
 simulator. Select it with ``habitat.dataset.type=CM2R2RVLN-v1``.
 """
 
@@ -15,8 +16,8 @@ from typing import TYPE_CHECKING, Optional
 from habitat.core.registry import registry
 from habitat.datasets.vln.r2r_vln_dataset import VLNDatasetV1
 
-from habitat_extensions.datasets.io import DatasetError, read_json_gz
-from habitat_extensions.datasets.validate import check_split_data
+from habitat_extensions.io import DatasetError, read_json_gz
+from habitat_extensions.task.dataset_checks import check_split_data
 
 if TYPE_CHECKING:
     from omegaconf import DictConfig

@@ -1,4 +1,4 @@
-"""VLN-CE measures for habitat-lab (registered; configs in :mod:`habitat_extensions.configs`).
+"""VLN-CE measures for habitat-lab (registered; configs in :mod:`habitat_extensions.task.configs`).
 
 Definitions follow VLN-CE (Krantz et al. 2020) and Ilharco et al. 2019 (nDTW / SDTW). habitat's own
 ``distance_to_goal`` (NE at the episode end), ``success`` (set ``success_distance: 3.0``) and ``spl`` are reused;
@@ -29,8 +29,9 @@ from habitat.core.embodied_task import Measure
 from habitat.core.registry import registry
 
 from habitat_extensions.conventions import PCW_THRESHOLD_M, SUCCESS_DISTANCE_M
+from habitat_extensions.io import read_json_gz
+from habitat_extensions.task.waypoints import sample_path_waypoints
 from habitat_extensions.utils import config_get
-from habitat_extensions.waypoints import sample_path_waypoints
 
 logger = logging.getLogger(__name__)
 
@@ -287,8 +288,6 @@ _GT_CACHE: dict[str, dict[str, Any]] = {}
 def load_gt_locations(path: str) -> dict[str, Any]:
     """``{split}_gt.json.gz`` (episode id -> {"locations": [[x, y, z], ...], ...}), loaded once per process."""
     if path not in _GT_CACHE:
-        from habitat_extensions.datasets.io import read_json_gz
-
         _GT_CACHE[path] = {str(k): v for k, v in read_json_gz(path).items()}
     return _GT_CACHE[path]
 

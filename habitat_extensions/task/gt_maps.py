@@ -31,8 +31,8 @@ from typing import Any, Optional
 import numpy as np
 
 from habitat_extensions.conventions import MapGeometry, Occupancy, local_to_world, quaternion_from_coeffs
-from habitat_extensions.mapping import HeightBands
 from habitat_extensions.semantics import CM2_CLASS_ID, MPCAT40_ID, mpcat40_to_cm2
+from habitat_extensions.task.mapping import HeightBands
 
 # Floor heights are rounded to this for cache keys: one key per storey (agents on a floor share its height).
 _FLOOR_KEY_RESOLUTION_M = 0.1

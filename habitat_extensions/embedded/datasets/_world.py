@@ -15,7 +15,7 @@ def house_seed(seed: int, index: int) -> int:
 
 
 def make_house(params: Any, index: int, scene: str) -> Any:
-    from habitat_extensions.worlds.house import generate_house
+    from habitat_extensions.embedded.worlds.house import generate_house
 
     return generate_house(
         house_seed(params.seed, index), scene_id=scene, min_rooms=params.min_rooms, max_rooms=params.max_rooms
@@ -25,8 +25,8 @@ def make_house(params: Any, index: int, scene: str) -> Any:
 def write_scene_files(house: Any, scenes_dir: Path) -> Path:
     """Write the house's scene files; refuse (DatasetError naming the file) to replace a scene of the same
     name whose description differs: another dataset under the same ``--out`` may use it."""
-    from habitat_extensions.datasets.io import DatasetError
-    from habitat_extensions.worlds.house import write_scene
+    from habitat_extensions.embedded.worlds.house import write_scene
+    from habitat_extensions.io import DatasetError
 
     existing = Path(scenes_dir) / house.scene_id / f"{house.scene_id}.json"
     if existing.is_file():
@@ -49,13 +49,13 @@ def write_scene_files(house: Any, scenes_dir: Path) -> Path:
 
 
 def load_house_file(path: Path) -> Any:
-    from habitat_extensions.worlds.house import load_house
+    from habitat_extensions.embedded.worlds.house import load_house
 
     return load_house(path)
 
 
 def make_pathfinder(house: Any) -> Any:
-    from habitat_extensions.worlds.navigation import GridPathfinder
+    from habitat_extensions.embedded.worlds.navigation import GridPathfinder
 
     return GridPathfinder.from_house(house)
 
@@ -73,7 +73,7 @@ def simulator_config(scene: str) -> Any:
     if _SIM_CONFIG is None:
         from habitat.config.default import get_config
 
-        yaml = Path(__file__).resolve().parents[2] / "config" / "vln_r2r_embedded.yaml"
+        yaml = Path(__file__).resolve().parents[3] / "config" / "vln_r2r_embedded.yaml"
         _SIM_CONFIG = get_config(str(yaml)).habitat.simulator
     cfg = _SIM_CONFIG.copy()
     with read_write(cfg):
@@ -88,7 +88,7 @@ class FollowerAgent:
 
     def __init__(self, scene_path: Path) -> None:
         global _SIM
-        import habitat_extensions.simulator as embedded  # registers CM2Embedded-v0
+        import habitat_extensions.embedded.simulator as embedded  # registers CM2Embedded-v0
 
         cfg = simulator_config(str(scene_path))
         if _SIM is None:
@@ -107,7 +107,7 @@ class FollowerAgent:
         return [float(v) for v in self.sim.get_agent_state().position]
 
     def next_action(self, goal: np.ndarray, radius: float) -> Optional[int]:
-        from habitat_extensions.worlds.follower import GreedyFollower
+        from habitat_extensions.task.follower import GreedyFollower
 
         follower = self._followers.get(radius)
         if follower is None:

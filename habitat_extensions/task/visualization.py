@@ -16,8 +16,8 @@ import numpy as np
 from habitat.utils.visualizations import maps
 
 from habitat_extensions.conventions import DEFAULT_MAP, MapGeometry, Occupancy, world_to_local
-from habitat_extensions.gt_maps import SceneMap
 from habitat_extensions.semantics import CM2_CLASS_COLORS
+from habitat_extensions.task.gt_maps import SceneMap
 
 OCCUPANCY_COLORS = np.zeros((3, 3), dtype=np.uint8)
 OCCUPANCY_COLORS[int(Occupancy.VOID)] = (255, 255, 255)
@@ -107,7 +107,7 @@ def draw_episode(
 ) -> np.ndarray:
     """Top-down picture of an episode (RGB uint8).
 
-    scene_map: the scene's :class:`~habitat_extensions.gt_maps.SceneMap`; agent_path / reference_path:
+    scene_map: the scene's :class:`~habitat_extensions.task.gt_maps.SceneMap`; agent_path / reference_path:
     world points (n, 3); agent_pose: world [x, z, yaw] (drawn with habitat's agent marker); layer: "semantic"
     or "occupancy". With ``egocentric_semantic`` ((S, S) ids or (C, S, S) probabilities) a second panel shows
     it with the predicted / ground-truth world waypoints (k, 3), scaled to the top-down view's height.

@@ -1,37 +1,41 @@
-"""Check an R2R-VLNCE split (the embedded one or the real R2R_VLNCE_v1-3) and report every problem.
-
-Usage::
-
-    python -m habitat_extensions.datasets.validate \\
-        --data-path 'data/datasets/R2R_VLNCE_v1-3_embedded/{split}/{split}.json.gz' \\
-        --scenes-dir data/scene_datasets --split val_seen [--split val_unseen ...]
+"""Structural checks of an R2R-VLNCE split (the embedded one or the real R2R_VLNCE_v1-3), with a hook for
+navigability.
 
 Each problem names the file and the episode id. Scene files are resolved exactly as habitat's ``R2RVLN-v1``
-loader does (strip a leading ``data/scene_datasets/``, join ``scenes_dir``). Navigability of start, goal and
-reference nodes is checked where the scene is an embedded house (its ``.json`` beside the ``.glb``); a
-real MP3D scene has no navmesh here (no habitat-sim), so only its file is checked. The ``_gt`` file is
-checked when present (locations start at the start position, actions end with STOP, forward_steps counts
-MOVE_FORWARD).
+loader does (strip a leading ``data/scene_datasets/``, join ``scenes_dir``). Start, goal and reference nodes
+are checked for navigability where a registered *pathfinder provider* (:func:`register_pathfinder_provider`)
+returns a pathfinder for the scene: the embedded world registers one for its houses when it is imported
+(:mod:`habitat_extensions.registration` imports it), so this module never imports a simulator. A scene no
+provider knows (a real MP3D scene without habitat-sim) gets only its file checked. The ``_gt`` checks
+(:func:`check_gt_file`) need no scene at all.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
-import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 from habitat.datasets.vln.r2r_vln_dataset import DEFAULT_SCENE_PATH_PREFIX  # what R2RVLN-v1 strips
 
 from habitat_extensions.conventions import Action
-from habitat_extensions.datasets.io import DatasetError, read_json_gz
+from habitat_extensions.io import DatasetError, read_json_gz
 
-NAVIGABLE_TOLERANCE_M = 0.3  # a point counts as navigable if it snaps this close on the embedded grid
+NAVIGABLE_TOLERANCE_M = 0.3  # a point counts as navigable if it snaps this close on the scene's navmesh
+
+# scene file -> a pathfinder with habitat-sim's ``is_navigable`` / ``snap_point``, or None (not its scene).
+PathfinderProvider = Callable[[str], Optional[Any]]
+_PATHFINDER_PROVIDERS: list[PathfinderProvider] = []
+
+
+def register_pathfinder_provider(provider: PathfinderProvider) -> PathfinderProvider:
+    """Add a source of pathfinders for the navigability checks (idempotent; usable as a decorator)."""
+    if provider not in _PATHFINDER_PROVIDERS:
+        _PATHFINDER_PROVIDERS.append(provider)
+    return provider
 
 
 @dataclass(frozen=True)
@@ -62,19 +66,18 @@ def _is_vec(v: Any, n: int) -> bool:
 
 
 class _SceneCache:
-    """Embedded houses + pathfinders by scene file, loaded once; None for scenes without a house json."""
+    """Pathfinders by scene file from the registered providers, loaded once; None where none knows it."""
 
     def __init__(self) -> None:
         self._cache: dict[str, Any] = {}
 
     def pathfinder(self, scene_path: str) -> Optional[Any]:
         if scene_path not in self._cache:
-            house_json = Path(scene_path).with_suffix(".json")
             pf = None
-            if house_json.is_file():
-                from habitat_extensions.datasets import _world
-
-                pf = _world.make_pathfinder(_world.load_house_file(house_json))
+            for provider in _PATHFINDER_PROVIDERS:
+                pf = provider(scene_path)
+                if pf is not None:
+                    break
             self._cache[scene_path] = pf
         return self._cache[scene_path]
 
@@ -168,7 +171,9 @@ def _check_episode(
             bad("reference_path[-1] is not the goal position")
 
 
-def _check_gt(gt_file: str, episodes: list[Any], problems: list[Problem]) -> None:
+def check_gt_file(gt_file: str, episodes: list[Any], problems: list[Problem]) -> None:
+    """Append the problems of a ``{split}_gt.json.gz`` file (locations start at the start position, actions
+    end with STOP, forward_steps counts MOVE_FORWARD) for the split's ``episodes``."""
     try:
         gt = read_json_gz(gt_file)
     except DatasetError as err:
@@ -203,22 +208,6 @@ def _check_gt(gt_file: str, episodes: list[Any], problems: list[Problem]) -> Non
             problems.append(Problem(gt_file, eid, "locations[0] is not the episode's start_position"))
 
 
-def validate_dataset(
-    data_path_pattern: str, scenes_dir: str, split: str, check_gt: bool = True
-) -> list[Problem]:
-    """Every problem found in one split (empty list: the split is fine)."""
-    file = data_path_pattern.format(split=split)
-    try:
-        data = read_json_gz(file)
-    except DatasetError as err:
-        return [Problem(file, None, str(err).split(": ", 1)[-1])]
-    problems = check_split_data(data, file, scenes_dir)
-    gt_file = file.replace(".json.gz", "_gt.json.gz")
-    if check_gt and gt_file != file and os.path.isfile(gt_file) and isinstance(data, dict):
-        _check_gt(gt_file, data.get("episodes") or [], problems)
-    return problems
-
-
 def check_split_data(data: Any, file: str, scenes_dir: str) -> list[Problem]:
     """The problems of an already parsed split file (``file`` only names it in the reports)."""
     problems: list[Problem] = []
@@ -245,30 +234,3 @@ def check_split_data(data: Any, file: str, scenes_dir: str) -> list[Problem]:
         seen.add(eid)
         _check_episode(ep, file, scenes_dir, scenes, num_vocab, problems)
     return problems
-
-
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m habitat_extensions.datasets.validate", description=__doc__.split("\n")[0]
-    )
-    p.add_argument("--data-path", required=True, help="pattern with {split}, as habitat.dataset.data_path")
-    p.add_argument("--scenes-dir", required=True, help="as habitat.dataset.scenes_dir")
-    p.add_argument("--split", action="append", required=True, help="repeatable")
-    p.add_argument("--no-gt", action="store_true", help="skip the {split}_gt.json.gz checks")
-    p.add_argument("--max-report", type=int, default=50, help="problems printed per split")
-    args = p.parse_args(argv)
-    total = 0
-    for split in args.split:
-        problems = validate_dataset(args.data_path, args.scenes_dir, split, check_gt=not args.no_gt)
-        total += len(problems)
-        status = "ok" if not problems else f"{len(problems)} problem(s)"
-        print(f"{split}: {status}")
-        for prob in problems[: args.max_report]:
-            print(f"  {prob}")
-        if len(problems) > args.max_report:
-            print(f"  ... {len(problems) - args.max_report} more")
-    return 1 if total else 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,10 +1,10 @@
 """Habitat lab sensors for map-based VLN: ground projections, ground-truth maps, episode pose, tokens, waypoints.
 
-Every sensor is registered with habitat's registry and has a config dataclass in :mod:`habitat_extensions.configs`
+Every sensor is registered with habitat's registry and has a config dataclass in :mod:`habitat_extensions.task.configs`
 (``habitat.task.lab_sensors.<key>``), so a yaml adds it to any task. Only habitat's Simulator / Sensor APIs
 are used (``get_agent_state``, ``sensor_suite``, ``habitat_config``, ``semantic_annotations``), so the same
 sensor runs on the embedded simulator and on habitat-sim. Maps follow :mod:`habitat_extensions.conventions`
-(agent at the centre facing up); poses follow :mod:`habitat_extensions.mapping`.
+(agent at the centre facing up); poses follow :mod:`habitat_extensions.task.mapping`.
 """
 
 from __future__ import annotations
@@ -26,16 +26,16 @@ from habitat_extensions.conventions import (
     local_to_world,
     world_to_local,
 )
-from habitat_extensions.mapping import (
+from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES, mpcat40_to_cm2
+from habitat_extensions.task.mapping import (
     CameraIntrinsics,
     GroundProjector,
     HeightBands,
     pose_from_position_rotation,
     relative_pose,
 )
-from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES, mpcat40_to_cm2
+from habitat_extensions.task.waypoints import sample_path_waypoints, waypoint_arc_lengths
 from habitat_extensions.utils import config_get
-from habitat_extensions.waypoints import sample_path_waypoints, waypoint_arc_lengths
 
 _FLOAT_MAX = float(np.finfo(np.float32).max)
 logger = logging.getLogger(__name__)
@@ -254,13 +254,13 @@ class ProjectedSemanticsSensor(_ProjectionMixin, Sensor):
 # Ground-truth maps
 # ----------------------------------------------------------------------------------------------------------
 class _GTMapSensor(Sensor):
-    """Shared base: egocentric crops of the scene's ground-truth map (:mod:`habitat_extensions.gt_maps`)."""
+    """Shared base: egocentric crops of the scene's ground-truth map (:mod:`habitat_extensions.task.gt_maps`)."""
 
     _layer: str = ""
     _num_classes: int = 0
 
     def __init__(self, sim: Any, config: Any, *args: Any, **kwargs: Any) -> None:
-        from habitat_extensions.gt_maps import SceneMapProvider
+        from habitat_extensions.task.gt_maps import SceneMapProvider
 
         self._sim = sim
         self._geometry = _map_geometry(config)
@@ -317,7 +317,7 @@ class RelativePoseSensor(Sensor):
 
     x is metres to the right of the start heading, z metres behind it, yaw the rotation since the start
     (counter-clockwise positive, wrapped to (-pi, pi]). [0, 0, 0] at the episode start. This is the pose that
-    :class:`habitat_extensions.mapping.GlobalMap` registers frames by.
+    :class:`habitat_extensions.task.mapping.GlobalMap` registers frames by.
     """
 
     cls_uuid: str = "relative_pose"

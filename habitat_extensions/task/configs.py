@@ -1,5 +1,5 @@
-"""Structured configs (hydra ConfigStore) of the lab sensors and measures in :mod:`habitat_extensions.sensors`
-and :mod:`habitat_extensions.measures`, stored next to habitat's own so that a yaml or an override adds them:
+"""Structured configs (hydra ConfigStore) of the lab sensors and measures in :mod:`habitat_extensions.task.sensors`
+and :mod:`habitat_extensions.task.measures`, stored next to habitat's own so that a yaml or an override adds them:
 
     defaults:
       - /habitat/task/lab_sensors: [projected_occupancy, relative_pose]
@@ -16,10 +16,10 @@ from typing import Optional
 from habitat.config.default_structured_configs import LabSensorConfig, MeasurementConfig
 from hydra.core.config_store import ConfigStore
 
-import habitat_extensions.measures
-import habitat_extensions.sensors  # noqa: F401  (registers the sensors)
+import habitat_extensions.task.measures
+import habitat_extensions.task.sensors  # noqa: F401  (registers the sensors)
 from habitat_extensions.conventions import DEFAULT_MAP, NUM_WAYPOINTS, PCW_THRESHOLD_M
-from habitat_extensions.mapping import HeightBands
+from habitat_extensions.task.mapping import HeightBands
 from habitat_extensions.text import EMBEDDED_TEXT_MODEL
 
 _BANDS = HeightBands()

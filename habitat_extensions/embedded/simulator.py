@@ -1,9 +1,9 @@
 """``CM2Embedded-v0``: a CPU simulator for habitat-lab that speaks habitat-sim's ``Simulator`` API.
 
-It loads procedural houses written by :func:`habitat_extensions.worlds.house.write_scene` (the .json beside
-the .glb), renders RGB / depth / instance ids with :mod:`habitat_extensions.worlds.renderer`, moves the agent
+It loads procedural houses written by :func:`habitat_extensions.embedded.worlds.house.write_scene` (the .json beside
+the .glb), renders RGB / depth / instance ids with :mod:`habitat_extensions.embedded.worlds.renderer`, moves the agent
 with sliding collision like habitat-sim's navmesh ``try_step`` and answers geodesic queries with
-:class:`~habitat_extensions.worlds.navigation.GridPathfinder`. Everything above it (habitat's Env, VLN-v0 task,
+:class:`~habitat_extensions.embedded.worlds.navigation.GridPathfinder`. Everything above it (habitat's Env, VLN-v0 task,
 measures, VectorEnv) works unchanged on habitat-sim (``Sim-v0``) + MP3D.
 
 Scene resolution (``config.scene``): the path as given (relative to the working directory), then relative to
@@ -47,13 +47,13 @@ from habitat_extensions.conventions import (
     quaternion_from_coeffs,
     sensor_rotation_matrix,
 )
+from habitat_extensions.embedded.worlds.house import House, house_mesh, load_house
+from habitat_extensions.embedded.worlds.navigation import GridPathfinder, NavGrid, SemanticTopdown
 from habitat_extensions.semantics import MPCAT40_NAMES
-from habitat_extensions.worlds.house import House, house_mesh, load_house
-from habitat_extensions.worlds.navigation import GridPathfinder, NavGrid, SemanticTopdown
 
 SIM_NAME = "CM2Embedded-v0"
 EMBEDDED_SCENES_SUBDIR = "data/scene_datasets/cm2_embedded"
-_REPO_ROOT = Path(__file__).resolve().parents[1]
+_REPO_ROOT = Path(__file__).resolve().parents[2]
 # A forward step collided when the move filter shortened it by more than this many metres. habitat-sim's agent
 # compares *squared* lengths, ``(filter_end - start).dot() + 1e-5 < (end - start).dot()`` (EPS in m^2, i.e. a
 # shortfall of ~2e-5 m on a 0.25 m step); comparing lengths with 1e-5 m is the same test to within 1e-5 m.
@@ -330,7 +330,7 @@ class _Scene:
 def find_embedded_scene_file(scene: str) -> Path:
     """The embedded scene file (with its .json beside it) for a ``config.scene`` string (see the module
     docstring); clear error if none exists. Not habitat's dataset rule (that is
-    :func:`habitat_extensions.datasets.validate.dataset_scene_path`)."""
+    :func:`habitat_extensions.task.dataset_checks.dataset_scene_path`)."""
     s = str(scene)
     p = Path(s)
     cands = [p]
@@ -345,7 +345,7 @@ def find_embedded_scene_file(scene: str) -> Path:
     tried = ", ".join(str(c) for c in dict.fromkeys(cands))
     raise FileNotFoundError(
         f"{SIM_NAME}: scene {s!r} not found: no scene file with its .json description at {tried}. "
-        f"Generate embedded scenes with habitat_extensions.worlds.house.write_scene()."
+        f"Generate embedded scenes with habitat_extensions.embedded.worlds.house.write_scene()."
     )
 
 
@@ -534,7 +534,7 @@ class EmbeddedSimulator(Simulator):
 
     def _ensure_renderer(self) -> Any:
         if self._renderer is None:
-            from habitat_extensions.worlds.renderer import Renderer
+            from habitat_extensions.embedded.worlds.renderer import Renderer
 
             self._renderer = Renderer()
         assert self._scene is not None
@@ -694,7 +694,7 @@ class EmbeddedSimulator(Simulator):
         ``fix_thrashing`` a left/right oscillation of ``thrashing_threshold`` actions is broken (see
         :class:`GreedyFollower`).
         """
-        from habitat_extensions.worlds.follower import GreedyFollower
+        from habitat_extensions.task.follower import GreedyFollower
 
         self.get_agent(agent_id)
         return GreedyFollower(

@@ -2,8 +2,8 @@
 
 Usage::
 
-    python -m habitat_extensions.datasets.generate --out data --scenes 30 --episodes-per-scene 90 --seed 0
-    python -m habitat_extensions.datasets.generate --out data --large --workers 2   # 300 scenes, ~1e5 episodes
+    python -m habitat_extensions.embedded.datasets.generate --out data --scenes 30 --episodes-per-scene 90 --seed 0
+    python -m habitat_extensions.embedded.datasets.generate --out data --large --workers 2   # 300 scenes, ~1e5 episodes
 
 Layout written under ``--out`` (the paths VLN-CE uses, with ``mp3d`` -> ``cm2_embedded``)::
 
@@ -47,10 +47,13 @@ from habitat_extensions.conventions import (
     Action,
     quaternion_coeffs_from_yaw,
 )
-from habitat_extensions.datasets import instructions as instr
-from habitat_extensions.datasets.io import DatasetError, read_json_gz, write_json, write_json_gz
+from habitat_extensions.embedded.datasets import instructions as instr
+from habitat_extensions.io import DatasetError, read_json_gz, write_json, write_json_gz
 
 GENERATOR_VERSION = "1.0"
+# The manifest's generator identity: the module path of the first layout, kept so that datasets generated
+# before the package split still match their manifest (it names the generator, not an import path).
+GENERATOR_ID = "habitat_extensions.datasets.generate"
 DATASET_NAME = "R2R_VLNCE_v1-3_embedded"
 SCENE_DATASET = "cm2_embedded"
 SPLITS: tuple[str, ...] = ("train", "val_seen", "val_unseen", "test")
@@ -243,7 +246,7 @@ def _as_list(p: Any) -> list[float]:
 
 def build_scene(index: int, role: str, params: GenerationParams, layout: Layout) -> dict[str, Any]:
     """Build one house and its paths (with instructions and follower ground truth); returns the shard."""
-    from habitat_extensions.datasets import _world
+    from habitat_extensions.embedded.datasets import _world
 
     scene = scene_name(index, params.seed)
     house = _world.make_house(params, index, scene)
@@ -437,7 +440,7 @@ class ManifestMismatchError(RuntimeError):
 
 
 def _manifest_core(params: GenerationParams, name: str) -> dict[str, Any]:
-    return {"generator": "habitat_extensions.datasets.generate", "version": GENERATOR_VERSION, "name": name,
+    return {"generator": GENERATOR_ID, "version": GENERATOR_VERSION, "name": name,
             "params": params.to_dict()}  # fmt: skip
 
 
@@ -552,7 +555,7 @@ def _restore_scene_files(scenes: Sequence[str], params: GenerationParams, layout
 
     Houses are deterministic from (seed, index, scene name), so the rewritten files equal the lost ones.
     """
-    from habitat_extensions.datasets import _world
+    from habitat_extensions.embedded.datasets import _world
 
     for scene in scenes:
         if not (layout.scenes_dir / scene / f"{scene}.glb").is_file():
@@ -562,7 +565,7 @@ def _restore_scene_files(scenes: Sequence[str], params: GenerationParams, layout
 
 def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     p = argparse.ArgumentParser(
-        prog="python -m habitat_extensions.datasets.generate", description=__doc__.split("\n")[0]
+        prog="python -m habitat_extensions.embedded.datasets.generate", description=__doc__.split("\n")[0]
     )
     p.add_argument("--out", default="data", help="root folder (gets scene_datasets/ and datasets/)")
     p.add_argument("--scenes", type=int, default=None, help="number of houses (default 30; 300 with --large)")

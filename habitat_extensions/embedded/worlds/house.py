@@ -144,7 +144,7 @@ class House:
 
     def semantic_topdown(self, cell_size: float = 0.05, max_height: float = 2.0) -> Any:
         """Exact top-down map of mpcat40 ids (see :func:`navigation.semantic_topdown`)."""
-        from habitat_extensions.worlds.navigation import semantic_topdown
+        from habitat_extensions.embedded.worlds.navigation import semantic_topdown
 
         return semantic_topdown(self, cell_size=cell_size, max_height=max_height)
 
@@ -814,7 +814,7 @@ def _door_leaf(
 
 def _drop_disconnecting(house: House, removable: list[int]) -> None:
     """Drop furniture/door leaves (newest first) until every doorway and room is in the main component."""
-    from habitat_extensions.worlds.navigation import NavGrid
+    from habitat_extensions.embedded.worlds.navigation import NavGrid
 
     for _ in range(len(removable) + 1):
         grid = NavGrid.from_house(house)
