@@ -1,0 +1,250 @@
+"""Profile of one CM2 training update, part by part, against the machine's own matmul peak.
+
+    python benchmarks/bench_profile.py [--variant cm2 cm2_gt] [--batch-size 8] [--threads 2] [--repeats 5]
+
+For every network part (text encoder, map encoders, map UNets, attention, waypoint head) the part runs forward
+and backward on its own, on the inputs it received in a real forward pass, under the trainer's autocast; its
+FLOPs per sample come from ``torch.utils.flop_counter`` (matmuls and convolutions, forward + backward). The loss,
+the optimizer step and data loading (the trainer's dataset + collate on a synthetic store of the real layout)
+are timed the same way, and the whole update is timed as the trainer runs it. The peak is a large GEMM
+(bf16 and fp32) measured in the same run with the same threads. Prints a table, writes JSON atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from cm2_habitat.data.dataset import CM2SampleDataset, collate
+from cm2_habitat.data.synthetic import write_synthetic_store
+from cm2_habitat.models import CM2, CM2Loss, CM2ModelConfig
+from cm2_habitat.models.precision import autocast, resolve_precision
+from habitat_extensions.conventions import MapGeometry
+from habitat_extensions.text import EMBEDDED_TEXT_MODEL
+from habitat_extensions.utils import atomic_write_json
+
+# The parts of CM2 whose inputs are captured and which are profiled on their own (absent ones are skipped).
+PARTS = (
+    "text_encoder",
+    "map_predictor.occupancy_encoder",
+    "map_predictor.attention",
+    "map_predictor.occupancy_unet",
+    "map_predictor.semantic_unet",
+    "semantic_encoder",
+    "path_attention",
+    "waypoint_predictor",
+)
+
+
+def timed(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    """Median wall time of ``fn`` in ms."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - start) * 1000)
+    return statistics.median(times)
+
+
+def gemm_peak_tflops(dtype: torch.dtype, n: int = 4096, repeats: int = 3) -> float:
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    ms = timed(lambda: a @ b, repeats)
+    return 2 * n**3 / (ms / 1000) / 1e12
+
+
+def _tensors(value: Any) -> Iterator[torch.Tensor]:
+    if isinstance(value, torch.Tensor):
+        yield value
+    elif isinstance(value, (tuple, list)):
+        for v in value:
+            yield from _tensors(v)
+    elif isinstance(value, dict):
+        for v in value.values():
+            yield from _tensors(v)
+
+
+def _detach_inputs(value: Any) -> Any:
+    """A copy of captured inputs cut from the graph; floats that carried gradient keep requiring it."""
+    if isinstance(value, torch.Tensor):
+        out = value.detach().clone()
+        return out.requires_grad_(True) if value.requires_grad and out.is_floating_point() else out
+    if isinstance(value, tuple):
+        return tuple(_detach_inputs(v) for v in value)
+    if isinstance(value, list):
+        return [_detach_inputs(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _detach_inputs(v) for k, v in value.items()}
+    return value
+
+
+def capture_part_inputs(model: CM2, batch: dict[str, torch.Tensor]) -> dict[str, tuple[tuple, dict]]:
+    captured: dict[str, tuple[tuple, dict]] = {}
+    modules = dict(model.named_modules())
+    handles = [
+        modules[name].register_forward_pre_hook(
+            lambda _m, args, kwargs, name=name: captured.setdefault(name, _detach_inputs((args, kwargs))),
+            with_kwargs=True,
+        )
+        for name in PARTS
+        if name in modules
+    ]
+    try:
+        model(batch)
+    finally:
+        for handle in handles:
+            handle.remove()
+    return captured
+
+
+def forward_backward(module: torch.nn.Module, args: tuple, kwargs: dict) -> Callable[[], None]:
+    def run() -> None:
+        module.zero_grad(set_to_none=True)
+        outputs = module(*args, **kwargs)
+        total = sum(t.float().sum() for t in _tensors(outputs) if t.requires_grad)
+        if isinstance(total, torch.Tensor):
+            total.backward()
+
+    return run
+
+
+def flops_of(fn: Callable[[], object]) -> int:
+    counter = FlopCounterMode(display=False)
+    with counter:
+        fn()
+    return int(counter.get_total_flops())
+
+
+def profile_variant(
+    variant: str, batch_size: int, repeats: int, map_size: int, dtype: torch.dtype, store_dir: Path
+) -> dict[str, Any]:
+    torch.manual_seed(0)
+    config = CM2ModelConfig(variant=variant, map_size=map_size, text_encoder_name_or_path=EMBEDDED_TEXT_MODEL)
+    model, criterion = CM2(config).train(), CM2Loss()
+    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=2e-4)
+    dataset = CM2SampleDataset(str(store_dir), MapGeometry(size=map_size), variant)
+    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(0)).tolist()
+    batches = (
+        collate([dataset[order[(n * batch_size + i) % len(order)]] for i in range(batch_size)])
+        for n in range(10**9)
+    )
+    batch = next(batches)
+    targets = batch  # the loss reads its targets from the same collated dict
+
+    rows: list[dict[str, Any]] = []
+
+    def add(part: str, ms: float, flops: int = 0) -> None:
+        rows.append({"part": part, "ms": ms, "gflop_per_sample": flops / batch_size / 1e9})
+
+    add("data loading (dataset + collate, main process)", timed(lambda: next(batches), repeats))
+    with autocast(dtype, torch.device("cpu")):
+        inputs = capture_part_inputs(model, batch)
+        modules = dict(model.named_modules())
+        for name, (args, kwargs) in inputs.items():
+            run = forward_backward(modules[name], args, kwargs)
+            add(f"{name} (fwd+bwd)", timed(run, repeats), flops_of(run))
+        if "text_encoder" in inputs:
+            encoder = model.text_encoder
+            encoder.cache_frozen = False
+            run = forward_backward(encoder, *inputs["text_encoder"])
+            add("text_encoder uncached (fwd+bwd, reference)", timed(run, repeats), flops_of(run))
+            encoder.cache_frozen = True
+        outputs = {k: v.detach().requires_grad_(v.is_floating_point()) for k, v in model(batch).items()}
+        add("loss (fwd+bwd)", timed(lambda: criterion(outputs, targets)["loss"].backward(), repeats))
+
+    def update() -> None:
+        optimizer.zero_grad(set_to_none=True)
+        with autocast(dtype, torch.device("cpu")):
+            loss = criterion(model(batch), targets)["loss"]
+        loss.backward()
+        optimizer.step()
+
+    update()  # Adam's state exists from here on
+    add("optimizer step (Adam)", timed(optimizer.step, repeats))
+    step_ms = timed(update, repeats)
+    step_flops = flops_of(update)
+    return {
+        "variant": variant,
+        "batch_size": batch_size,
+        "parts": rows,
+        "update_ms": step_ms,
+        "update_gflop_per_sample": step_flops / batch_size / 1e9,
+        "samples_per_s": batch_size / (step_ms / 1000),
+        "achieved_tflops": step_flops / (step_ms / 1000) / 1e12,
+        "text_cache": {
+            "hits": model.text_encoder.frozen_cache.hits,
+            "misses": model.text_encoder.frozen_cache.misses,
+        },
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--variant", nargs="+", default=["cm2", "cm2_gt"], choices=["cm2", "cm2_gt"])
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--map-size", type=int, default=192)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--precision", default="auto", help="training autocast: auto | bfloat16 | float32")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/profile.json"))
+    args = parser.parse_args(argv)
+
+    torch.set_num_threads(args.threads)
+    dtype = resolve_precision(args.precision, torch.device("cpu"))
+    peaks = {"bf16": gemm_peak_tflops(torch.bfloat16), "fp32": gemm_peak_tflops(torch.float32)}
+    peak = peaks["bf16"] if dtype == torch.bfloat16 else peaks["fp32"]
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Path(tmp) / "store"
+        write_synthetic_store(str(store), episodes=16, steps=8, map_size=args.map_size)
+        results = [
+            profile_variant(v, args.batch_size, args.repeats, args.map_size, dtype, store)
+            for v in args.variant
+        ]
+
+    print(
+        f"matmul peak ({args.threads} threads): bf16 {peaks['bf16']:.2f} TFLOP/s, fp32 {peaks['fp32']:.2f} TFLOP/s"
+    )
+    for result in results:
+        result["fraction_of_peak"] = result["achieved_tflops"] / peak
+        print(
+            f"\n{result['variant']}: batch {result['batch_size']}, {dtype}, update {result['update_ms']:.0f} ms "
+            f"= {result['samples_per_s']:.1f} samples/s, {result['update_gflop_per_sample']:.2f} GFLOP/sample, "
+            f"{result['achieved_tflops']:.3f} TFLOP/s = {100 * result['fraction_of_peak']:.1f} % of peak"
+        )
+        print(f"  {'part':58} {'ms':>8} {'GFLOP/sample':>13} {'% of peak':>10}")
+        for row in result["parts"]:
+            tflops = (
+                row["gflop_per_sample"] * result["batch_size"] / max(row["ms"], 1e-9)
+            )  # GFLOP/ms = TFLOP/s
+            row["fraction_of_peak"] = tflops / peak
+            share = f"{100 * tflops / peak:9.1f}%" if row["gflop_per_sample"] else ""
+            print(f"  {row['part']:58} {row['ms']:8.1f} {row['gflop_per_sample']:13.3f} {share:>10}")
+    atomic_write_json(
+        args.out,
+        {
+            "torch": torch.__version__,
+            "threads": args.threads,
+            "precision": str(dtype),
+            "matmul_peak_tflops": peaks,
+            "map_size": args.map_size,
+            "results": results,
+        },
+    )
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
