@@ -50,8 +50,8 @@ def _dataset(glb: str, n: int = 8) -> Any:
     from habitat.tasks.nav.nav import NavigationGoal
     from habitat.tasks.vln.vln import InstructionData, VLNEpisode
 
-    from habitat_extensions.embedded.worlds.house import load_house
     from habitat_extensions.embedded.worlds.navigation import GridPathfinder
+    from habitat_extensions.embedded.worlds.scene_files import load_house
 
     pf = GridPathfinder.from_house(load_house(glb), seed=0)
     eps = []
@@ -136,8 +136,8 @@ def bench_vector(glb: str, steps: int, n_envs: int = 2) -> float:
 
 
 def bench_geodesic(glb: str, n: int) -> tuple[float, float]:
-    from habitat_extensions.embedded.worlds.house import load_house
     from habitat_extensions.embedded.worlds.navigation import GridPathfinder
+    from habitat_extensions.embedded.worlds.scene_files import load_house
 
     pf = GridPathfinder.from_house(load_house(glb), seed=1)
     pts = [pf.get_random_navigable_point() for _ in range(n + 1)]
@@ -157,7 +157,8 @@ def bench_geodesic(glb: str, n: int) -> tuple[float, float]:
 
 
 def bench_generation(n: int) -> float:
-    from habitat_extensions.embedded.worlds.house import generate_house, write_scene
+    from habitat_extensions.embedded.worlds.house import generate_house
+    from habitat_extensions.embedded.worlds.scene_files import write_scene
 
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
@@ -173,7 +174,8 @@ def main() -> None:
     ap.add_argument("--skip-vector", action="store_true")
     args = ap.parse_args()
 
-    from habitat_extensions.embedded.worlds.house import generate_house, write_scene
+    from habitat_extensions.embedded.worlds.house import generate_house
+    from habitat_extensions.embedded.worlds.scene_files import write_scene
 
     with tempfile.TemporaryDirectory() as d:
         glb = str(write_scene(generate_house(1), d))

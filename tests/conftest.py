@@ -7,15 +7,9 @@ from typing import Optional
 
 import pytest
 
-from habitat_extensions.embedded.worlds.house import (
-    FLOOR_THICKNESS,
-    WALL_THICKNESS,
-    House,
-    Room,
-    SceneObject,
-    generate_house,
-    write_scene,
-)
+from habitat_extensions.embedded.worlds.house import generate_house
+from habitat_extensions.embedded.worlds.model import FLOOR_THICKNESS, WALL_THICKNESS, House, Room, SceneObject
+from habitat_extensions.embedded.worlds.scene_files import write_scene
 from habitat_extensions.semantics import MPCAT40_ID
 
 CORRIDOR_HALF_WIDTH = 1.0  # wall centre lines at x = +-1

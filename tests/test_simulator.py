@@ -15,7 +15,8 @@ from habitat_extensions.conventions import (
     quaternion_coeffs_from_yaw,
     yaw_from_quaternion_coeffs,
 )
-from habitat_extensions.embedded.worlds.house import WALL_THICKNESS, load_house
+from habitat_extensions.embedded.worlds.model import WALL_THICKNESS
+from habitat_extensions.embedded.worlds.scene_files import load_house
 
 EYE = 1.25  # the stock sensor height
 SIZE = 64

@@ -10,16 +10,11 @@ import numpy as np
 import pytest
 from conftest import CORRIDOR_HALF_LENGTH, corridor_house
 
-from habitat_extensions.embedded.worlds.house import (
-    MIN_DOOR_WIDTH,
-    WALL_THICKNESS,
-    House,
-    generate_house,
-    house_mesh,
-    load_house,
-    write_scene,
-)
+from habitat_extensions.embedded.worlds.house import generate_house
+from habitat_extensions.embedded.worlds.mesh import house_mesh
+from habitat_extensions.embedded.worlds.model import MIN_DOOR_WIDTH, WALL_THICKNESS, House
 from habitat_extensions.embedded.worlds.navigation import GridPathfinder, NavGrid, semantic_topdown
+from habitat_extensions.embedded.worlds.scene_files import load_house, write_scene
 from habitat_extensions.semantics import MPCAT40_ID
 
 
@@ -179,3 +174,34 @@ def test_semantic_topdown_is_exact() -> None:
         r = int((d.center_xz[1] - gt.origin_xz[1]) / 0.05)
         c = int((d.center_xz[0] - gt.origin_xz[0]) / 0.05)
         assert gt.ids[r, c] == MPCAT40_ID["floor"]
+
+
+def test_furniture_recipes_are_named_data_and_relative_ones_sit_on_their_parent() -> None:
+    from habitat_extensions.embedded.worlds.furniture import RECIPES, RELATIVE_PLACEMENTS, Placement, Recipe
+
+    # A relative placement names a category placed before it in the same room type.
+    for room_type, recipes in RECIPES.items():
+        for k, recipe in enumerate(recipes):
+            if recipe.placement in RELATIVE_PLACEMENTS:
+                assert recipe.relative_to in {r.category for r in recipes[:k]}, (room_type, recipe)
+    with pytest.raises(ValueError, match=r"recipe 'cushion': placement 'on' needs relative_to"):
+        Recipe("cushion", (0.4, 0.5), (0.15, 0.2), (0.4, 0.45), Placement.ON, 1.0, (1, 2))
+    with pytest.raises(ValueError, match=r"recipe 'bed': placement 'wall' takes no relative_to \('sofa'\)"):
+        Recipe("bed", (1.4, 1.8), (1.9, 2.1), (0.5, 0.6), Placement.WALL, 1.0, (1, 1), relative_to="sofa")
+    # Placement.ON puts a cushion on top of its room's sofa / bed: its bottom is the parent's top, inside its
+    # footprint (where the connectivity repair kept the parent: it may drop a bed and leave the cushion).
+    on_parent = 0
+    for seed in range(12):
+        house = generate_house(seed)
+        for cushion in (o for o in house.objects if o.category == "cushion"):
+            parents = [o for o in house.objects if o.room == cushion.room and o.category in ("sofa", "bed")]
+            if not parents:
+                continue
+            assert any(
+                cushion.bbox_min[1] == pytest.approx(p.bbox_max[1], abs=1e-3)
+                and p.bbox_min[0] - 1e-3 <= cushion.bbox_min[0]
+                and cushion.bbox_max[0] <= p.bbox_max[0] + 1e-3
+                for p in parents
+            ), (seed, cushion.name)
+            on_parent += 1
+    assert on_parent >= 10

@@ -1,6 +1,6 @@
 """``CM2Embedded-v0``: a CPU simulator for habitat-lab that speaks habitat-sim's ``Simulator`` API.
 
-It loads procedural houses written by :func:`habitat_extensions.embedded.worlds.house.write_scene` (the .json beside
+It loads procedural houses written by :func:`habitat_extensions.embedded.worlds.scene_files.write_scene` (the .json beside
 the .glb), renders RGB / depth / instance ids with :mod:`habitat_extensions.embedded.worlds.renderer`, moves the agent
 with sliding collision like habitat-sim's navmesh ``try_step`` and answers geodesic queries with
 :class:`~habitat_extensions.embedded.worlds.navigation.GridPathfinder`. Everything above it (habitat's Env, VLN-v0 task,
@@ -47,8 +47,10 @@ from habitat_extensions.conventions import (
     quaternion_from_coeffs,
     sensor_rotation_matrix,
 )
-from habitat_extensions.embedded.worlds.house import House, house_mesh, load_house
+from habitat_extensions.embedded.worlds.mesh import house_mesh
+from habitat_extensions.embedded.worlds.model import House
 from habitat_extensions.embedded.worlds.navigation import GridPathfinder, NavGrid, SemanticTopdown
+from habitat_extensions.embedded.worlds.scene_files import load_house
 from habitat_extensions.semantics import MPCAT40_NAMES
 
 SIM_NAME = "CM2Embedded-v0"
@@ -345,7 +347,7 @@ def find_embedded_scene_file(scene: str) -> Path:
     tried = ", ".join(str(c) for c in dict.fromkeys(cands))
     raise FileNotFoundError(
         f"{SIM_NAME}: scene {s!r} not found: no scene file with its .json description at {tried}. "
-        f"Generate embedded scenes with habitat_extensions.embedded.worlds.house.write_scene()."
+        f"Generate embedded scenes with habitat_extensions.embedded.worlds.scene_files.write_scene()."
     )
 
 

@@ -25,7 +25,7 @@ def make_house(params: Any, index: int, scene: str) -> Any:
 def write_scene_files(house: Any, scenes_dir: Path) -> Path:
     """Write the house's scene files; refuse (DatasetError naming the file) to replace a scene of the same
     name whose description differs: another dataset under the same ``--out`` may use it."""
-    from habitat_extensions.embedded.worlds.house import write_scene
+    from habitat_extensions.embedded.worlds.scene_files import write_scene
     from habitat_extensions.io import DatasetError
 
     existing = Path(scenes_dir) / house.scene_id / f"{house.scene_id}.json"
@@ -49,7 +49,7 @@ def write_scene_files(house: Any, scenes_dir: Path) -> Path:
 
 
 def load_house_file(path: Path) -> Any:
-    from habitat_extensions.embedded.worlds.house import load_house
+    from habitat_extensions.embedded.worlds.scene_files import load_house
 
     return load_house(path)
 

@@ -23,7 +23,7 @@ from habitat_extensions.conventions import DEFAULT_MAP, MAX_CLIMB_M
 from habitat_extensions.semantics import MPCAT40_ID
 
 if TYPE_CHECKING:
-    from habitat_extensions.embedded.worlds.house import House
+    from habitat_extensions.embedded.worlds.model import House
 
 # habitat-lab's default AgentConfig (radius 0.1 m, height 1.5 m, as VLN-CE uses).
 DEFAULT_AGENT_RADIUS = 0.1
