@@ -228,11 +228,11 @@ def test_sensor_orientation_is_one_rotation_for_projection_and_rendering():
     import quaternion
 
     from habitat_extensions.conventions import sensor_rotation_matrix
-    from habitat_extensions.embedded.simulator import _euler_quaternion
+    from habitat_extensions.embedded.agent import euler_quaternion
 
     orientation = (-0.4, 0.3, 0.2)
     rot = sensor_rotation_matrix(orientation)
-    np.testing.assert_allclose(quaternion.as_rotation_matrix(_euler_quaternion(orientation)), rot, atol=1e-12)
+    np.testing.assert_allclose(quaternion.as_rotation_matrix(euler_quaternion(orientation)), rot, atol=1e-12)
     # Rz @ Ry @ Rx: a pure pitch tilts the optical axis (-z) down for a negative angle.
     down = sensor_rotation_matrix((-0.4, 0.0, 0.0)) @ np.array([0.0, 0.0, -1.0])
     np.testing.assert_allclose(down, [0.0, -math.sin(0.4), -math.cos(0.4)], atol=1e-12)

@@ -172,12 +172,13 @@ def test_semantic_annotations_mimic_habitat_sim(make_sim, house_glbs) -> None:
 
 def test_unknown_scene_error_names_it(house_glbs) -> None:
     import habitat_extensions.embedded.simulator as simmod
+    from habitat_extensions.embedded.scenes import find_embedded_scene_file
 
     cfg = make_habitat_config("data/scene_datasets/cm2_embedded/nope/nope.glb")
     with pytest.raises(FileNotFoundError, match=r"nope/nope\.glb"):
         simmod.EmbeddedSimulator(config=cfg.habitat.simulator)
     with pytest.raises(FileNotFoundError, match="missing_scene"):
-        simmod.find_embedded_scene_file("missing_scene")
+        find_embedded_scene_file("missing_scene")
 
 
 def test_reconfigure_switches_scenes_and_frees_gl_buffers(make_sim, house_glbs) -> None:

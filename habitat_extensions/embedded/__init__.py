@@ -1,7 +1,8 @@
 """The embedded world: what stands in for habitat-sim + MP3D when neither is installed.
 
-- :mod:`.simulator`: ``CM2Embedded-v0``, a habitat ``Simulator`` (RGB / depth / semantic cameras, agent
-  state, a grid pathfinder) over procedural houses;
+- :mod:`.simulator`: ``CM2Embedded-v0``, a habitat ``Simulator`` over procedural houses, with its parts:
+  :mod:`.cameras` (RGB / depth / semantic sensors), :mod:`.agent` (agent state), :mod:`.semantic_scene`
+  (habitat-sim's semantic scene API) and :mod:`.scenes` (scene look-up, the loaded scene);
 - :mod:`.worlds`: the houses (generation, ``.glb`` / ``.json`` I/O), the navigability grid and the renderer;
 - :mod:`.datasets`: the R2R-VLNCE dataset generator, its instruction templates and the command-line validator.
 
@@ -17,6 +18,8 @@ from pathlib import Path
 from typing import Any, Optional
 
 from habitat_extensions.task.dataset_checks import register_pathfinder_provider
+
+SIM_NAME = "CM2Embedded-v0"  # the embedded simulator's name in habitat's registry (habitat.simulator.type)
 
 
 @register_pathfinder_provider

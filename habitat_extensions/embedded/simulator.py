@@ -6,9 +6,8 @@ with sliding collision like habitat-sim's navmesh ``try_step`` and answers geode
 :class:`~habitat_extensions.embedded.worlds.navigation.GridPathfinder`. Everything above it (habitat's Env, VLN-v0 task,
 measures, VectorEnv) works unchanged on habitat-sim (``Sim-v0``) + MP3D.
 
-Scene resolution (``config.scene``): the path as given (relative to the working directory), then relative to
-the repository root; a bare name ``<scene>`` is looked up as
-``data/scene_datasets/cm2_embedded/<scene>/<scene>.glb``. The .json next to the .glb is what is loaded.
+The simulator's parts: :mod:`.cameras` (sensors), :mod:`.agent` (agent state), :mod:`.semantic_scene`
+(habitat-sim's semantic scene API), :mod:`.scenes` (scene look-up and the loaded scene).
 """
 
 from __future__ import annotations
@@ -16,342 +15,38 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
-from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, Optional, Union
 
-import attr
 import numpy as np
 import quaternion
 from gym import spaces
 from habitat.config.default import get_agent_config
 from habitat.core.dataset import Episode
 from habitat.core.registry import registry
-from habitat.core.simulator import (
-    AgentState,
-    DepthSensor,
-    Observations,
-    RGBSensor,
-    SemanticSensor,
-    Sensor,
-    SensorSuite,
-    Simulator,
-)
+from habitat.core.simulator import Observations, Sensor, SensorSuite, Simulator
 from omegaconf import DictConfig
 
-from habitat_extensions.conventions import (
-    FORWARD_STEP_M,
-    MAX_CLIMB_M,
-    TURN_ANGLE_DEG,
-    Action,
-    quaternion_from_coeffs,
-    sensor_rotation_matrix,
+from habitat_extensions.conventions import FORWARD_STEP_M, MAX_CLIMB_M, TURN_ANGLE_DEG, Action
+from habitat_extensions.embedded import SIM_NAME
+from habitat_extensions.embedded.agent import (
+    EmbeddedAgent,
+    EmbeddedAgentState,
+    as_quaternion,
+    euler_quaternion,
+    yaw_quaternion,
 )
-from habitat_extensions.embedded.worlds.mesh import house_mesh
+from habitat_extensions.embedded.cameras import SENSOR_KIND, SENSOR_TYPE_MAP
+from habitat_extensions.embedded.scenes import LoadedScene, find_embedded_scene_file
+from habitat_extensions.embedded.semantic_scene import SemanticScene
 from habitat_extensions.embedded.worlds.model import House
-from habitat_extensions.embedded.worlds.navigation import GridPathfinder, NavGrid, SemanticTopdown
+from habitat_extensions.embedded.worlds.navigation import GridPathfinder, SemanticTopdown
 from habitat_extensions.embedded.worlds.scene_files import load_house
-from habitat_extensions.semantics import MPCAT40_NAMES
 
-SIM_NAME = "CM2Embedded-v0"
-EMBEDDED_SCENES_SUBDIR = "data/scene_datasets/cm2_embedded"
-_REPO_ROOT = Path(__file__).resolve().parents[2]
 # A forward step collided when the move filter shortened it by more than this many metres. habitat-sim's agent
 # compares *squared* lengths, ``(filter_end - start).dot() + 1e-5 < (end - start).dot()`` (EPS in m^2, i.e. a
 # shortfall of ~2e-5 m on a 0.25 m step); comparing lengths with 1e-5 m is the same test to within 1e-5 m.
 _COLLISION_EPS = 1e-5
-
-
-# --------------------------------------------------------------------------------------------- sensors
-
-
-class _EmbeddedCameraMixin:
-    config: DictConfig
-
-    def _hw(self) -> tuple[int, int]:
-        return int(self.config.height), int(self.config.width)
-
-
-@registry.register_sensor(name="CM2EmbeddedRGBSensor")
-class EmbeddedRGBSensor(RGBSensor, _EmbeddedCameraMixin):
-    """RGB camera: uint8 (H, W, 3), as ``HabitatSimRGBSensor``."""
-
-    def __init__(self, config: DictConfig) -> None:
-        super().__init__(config=config)
-
-    def _get_observation_space(self, *args: Any, **kwargs: Any) -> spaces.Box:
-        return spaces.Box(low=0, high=255, shape=(*self._hw(), 3), dtype=np.uint8)
-
-    def get_observation(self, sim_obs: dict[str, Any]) -> np.ndarray:
-        return sim_obs[self.uuid][:, :, :3]
-
-
-@registry.register_sensor(name="CM2EmbeddedDepthSensor")
-class EmbeddedDepthSensor(DepthSensor, _EmbeddedCameraMixin):
-    """z-depth float32 (H, W, 1), clipped to [min_depth, max_depth], normalised if configured."""
-
-    def __init__(self, config: DictConfig) -> None:
-        self.min_depth_value = float(config.min_depth)
-        self.max_depth_value = float(config.max_depth)
-        self.normalize_depth = bool(config.normalize_depth)
-        super().__init__(config=config)
-
-    def _get_observation_space(self, *args: Any, **kwargs: Any) -> spaces.Box:
-        lo, hi = (0.0, 1.0) if self.normalize_depth else (self.min_depth_value, self.max_depth_value)
-        return spaces.Box(low=lo, high=hi, shape=(*self._hw(), 1), dtype=np.float32)
-
-    def get_observation(self, sim_obs: dict[str, Any]) -> np.ndarray:
-        obs = np.clip(sim_obs[self.uuid], self.min_depth_value, self.max_depth_value)[:, :, None]
-        if self.normalize_depth:
-            obs = (obs - self.min_depth_value) / (self.max_depth_value - self.min_depth_value)
-        return obs
-
-
-@registry.register_sensor(name="CM2EmbeddedSemanticSensor")
-class EmbeddedSemanticSensor(SemanticSensor, _EmbeddedCameraMixin):
-    """Instance ids int32 (H, W, 1) (0 = nothing); map them with ``semantic_annotations()``."""
-
-    def __init__(self, config: DictConfig) -> None:
-        super().__init__(config=config)
-
-    def _get_observation_space(self, *args: Any, **kwargs: Any) -> spaces.Box:
-        return spaces.Box(
-            low=np.iinfo(np.uint32).min, high=np.iinfo(np.uint32).max, shape=(*self._hw(), 1), dtype=np.int32
-        )
-
-    def get_observation(self, sim_obs: dict[str, Any]) -> np.ndarray:
-        return sim_obs[self.uuid][:, :, None]
-
-
-# The stock habitat-sim sensor types of habitat's configs -> ours.
-SENSOR_TYPE_MAP: dict[str, type] = {
-    "HabitatSimRGBSensor": EmbeddedRGBSensor,
-    "HabitatSimDepthSensor": EmbeddedDepthSensor,
-    "HabitatSimSemanticSensor": EmbeddedSemanticSensor,
-    "CM2EmbeddedRGBSensor": EmbeddedRGBSensor,
-    "CM2EmbeddedDepthSensor": EmbeddedDepthSensor,
-    "CM2EmbeddedSemanticSensor": EmbeddedSemanticSensor,
-}
-_KIND = {EmbeddedRGBSensor: 0, EmbeddedDepthSensor: 1, EmbeddedSemanticSensor: 2}
-
-
-# ---------------------------------------------------------------------------------------- agent state
-
-
-@attr.s(auto_attribs=True)
-class SixDOFPose:
-    position: np.ndarray
-    rotation: quaternion.quaternion
-
-
-@attr.s(auto_attribs=True)
-class EmbeddedAgentState(AgentState):
-    """habitat-sim's ``AgentState``: position (3,) float32, rotation quaternion, absolute sensor poses."""
-
-    sensor_states: dict[str, SixDOFPose] = attr.Factory(dict)
-
-
-def _as_quaternion(rotation: Any) -> quaternion.quaternion:
-    """quaternion.quaternion, or [x, y, z, w] coefficients (habitat's storage order) -> unit quaternion."""
-    return quaternion_from_coeffs(rotation)
-
-
-def _yaw_quaternion(angle_rad: float) -> quaternion.quaternion:
-    return quaternion.quaternion(math.cos(angle_rad / 2), 0.0, math.sin(angle_rad / 2), 0.0)
-
-
-def _euler_quaternion(xyz: Sequence[float]) -> quaternion.quaternion:
-    """A sensor ``orientation`` (Euler radians about x, y, z) as habitat-sim applies it
-    (:func:`habitat_extensions.conventions.sensor_rotation_matrix`: Rz * Ry * Rx)."""
-    q = quaternion.from_rotation_matrix(sensor_rotation_matrix(xyz))
-    return q / abs(q)
-
-
-class EmbeddedAgent:
-    """The agent handle of ``get_agent(i)``: ``state`` / ``get_state()`` / ``set_state()``."""
-
-    def __init__(self, sim: EmbeddedSimulator) -> None:
-        self._sim = sim
-        self.position = np.zeros(3, dtype=np.float32)
-        self.rotation = quaternion.quaternion(1, 0, 0, 0)
-
-    def get_state(self) -> EmbeddedAgentState:
-        sensor_states = {}
-        for uuid, (pos, rot) in self._sim._sensor_poses(self.position, self.rotation).items():
-            sensor_states[uuid] = SixDOFPose(pos.astype(np.float32), rot)
-        return EmbeddedAgentState(self.position.copy(), quaternion.quaternion(self.rotation), sensor_states)
-
-    @property
-    def state(self) -> EmbeddedAgentState:
-        return self.get_state()
-
-    def set_state(
-        self, state: AgentState, reset_sensors: bool = True, infer_sensor_states: bool = True
-    ) -> None:
-        self.position = np.asarray(state.position, dtype=np.float32).reshape(3).copy()
-        self.rotation = _as_quaternion(state.rotation)
-
-
-# ------------------------------------------------------------------------------ semantic annotations
-
-
-class _Vec(np.ndarray):
-    """A vector that can also be called: ``aabb.center`` (old habitat-sim) and ``aabb.center()`` (magnum)."""
-
-    def __call__(self) -> np.ndarray:
-        return np.asarray(self)
-
-
-def _vec(v: Any) -> _Vec:
-    return np.asarray(v, dtype=np.float32).view(_Vec)
-
-
-class SemanticCategory:
-    def __init__(self, index: int, name: str) -> None:
-        self._index, self._name = index, name
-
-    def index(self, mapping: str = "") -> int:
-        return self._index
-
-    def name(self, mapping: str = "") -> str:
-        return self._name
-
-
-class AABB:
-    def __init__(self, lo: Sequence[float], hi: Sequence[float]) -> None:
-        lo_a, hi_a = np.asarray(lo, dtype=np.float32), np.asarray(hi, dtype=np.float32)
-        self.min, self.max = _vec(lo_a), _vec(hi_a)
-        self.center = _vec((lo_a + hi_a) / 2)
-        self.sizes = _vec(hi_a - lo_a)
-
-    def size(self) -> np.ndarray:
-        return np.asarray(self.sizes)
-
-
-class SemanticRegion:
-    def __init__(self, rid: str, name: str, lo: Sequence[float], hi: Sequence[float]) -> None:
-        self.id = rid
-        self.category = SemanticCategory(-1, name)
-        self.aabb = AABB(lo, hi)
-        self.objects: list[SemanticObject] = []
-        self.level: Any = None
-
-
-class SemanticObject:
-    """habitat-sim ``SemanticObject``: ``id`` "level_region_instance", ``semantic_id`` (int), category, aabb."""
-
-    def __init__(
-        self, oid: str, semantic_id: int, category: SemanticCategory, aabb: AABB, region: Any
-    ) -> None:
-        self.id = oid
-        self.semantic_id = semantic_id
-        self.category = category
-        self.aabb = aabb
-        self.obb = aabb
-        self.region = region
-
-
-class SemanticScene:
-    """``objects[i]`` is the instance with id i (index 0: void), as semantic observations index it."""
-
-    def __init__(self, house: House) -> None:
-        self.categories = [SemanticCategory(i, n) for i, n in enumerate(MPCAT40_NAMES)]
-        lo, hi = house.bounds()
-        self.aabb = AABB(lo, hi)
-        self.regions = []
-        region_of: dict[str, SemanticRegion] = {}
-        for k, room in enumerate(house.rooms):
-            reg = SemanticRegion(
-                f"0_{k}",
-                room.room_type,
-                (room.min_xz[0], house.floor_y, room.min_xz[1]),
-                (room.max_xz[0], house.floor_y + house.wall_height, room.max_xz[1]),
-            )
-            self.regions.append(reg)
-            region_of[room.name] = reg
-        n = max((o.object_id for o in house.objects), default=0)
-        void = SemanticObject("0_0_0", 0, self.categories[0], AABB((0, 0, 0), (0, 0, 0)), None)
-        self.objects: list[SemanticObject] = [void] * (n + 1)
-        for o in house.objects:
-            reg = region_of.get(o.room)
-            rk = reg.id.split("_")[1] if reg is not None else "0"
-            so = SemanticObject(
-                f"0_{rk}_{o.object_id}",
-                o.object_id,
-                SemanticCategory(o.mpcat40_id, o.category),
-                AABB(o.bbox_min, o.bbox_max),
-                reg,
-            )
-            self.objects[o.object_id] = so
-            if reg is not None:
-                reg.objects.append(so)
-        level = SimpleNamespace(id="0", aabb=self.aabb, regions=self.regions, objects=self.objects)
-        for reg in self.regions:
-            reg.level = level
-        self.levels = [level]
-
-
-# ------------------------------------------------------------------------------------------ scenes
-
-
-class _Scene:
-    """A loaded house with its pathfinder and mesh (CPU side; GL buffers live in the renderer)."""
-
-    def __init__(
-        self,
-        path: Path,
-        house: House,
-        agent_radius: float,
-        agent_height: float,
-        max_climb: float = MAX_CLIMB_M,
-    ) -> None:
-        self.path = path
-        self.house = house
-        self.pathfinder = GridPathfinder(
-            NavGrid.from_house(
-                house, agent_radius=agent_radius, agent_height=agent_height, max_climb=max_climb
-            )
-        )
-        self.mesh = house_mesh(house)
-        self._semantic: Optional[SemanticScene] = None
-        self._topdown: dict[tuple[float, float], SemanticTopdown] = {}
-
-    @property
-    def semantic_scene(self) -> SemanticScene:
-        if self._semantic is None:
-            self._semantic = SemanticScene(self.house)
-        return self._semantic
-
-    def topdown(self, cell_size: float, max_height: float) -> SemanticTopdown:
-        key = (float(cell_size), float(max_height))
-        if key not in self._topdown:
-            self._topdown[key] = self.house.semantic_topdown(cell_size=cell_size, max_height=max_height)
-        return self._topdown[key]
-
-
-def find_embedded_scene_file(scene: str) -> Path:
-    """The embedded scene file (with its .json beside it) for a ``config.scene`` string (see the module
-    docstring); clear error if none exists. Not habitat's dataset rule (that is
-    :func:`habitat_extensions.task.dataset_checks.dataset_scene_path`)."""
-    s = str(scene)
-    p = Path(s)
-    cands = [p]
-    if not p.is_absolute():
-        cands.append(_REPO_ROOT / p)
-    if p.suffix == "" and "/" not in s:
-        rel = Path(EMBEDDED_SCENES_SUBDIR) / s / f"{s}.glb"
-        cands += [rel, _REPO_ROOT / rel]
-    for c in cands:
-        if c.is_file() and (c.suffix.lower() == ".json" or c.with_suffix(".json").is_file()):
-            return c
-    tried = ", ".join(str(c) for c in dict.fromkeys(cands))
-    raise FileNotFoundError(
-        f"{SIM_NAME}: scene {s!r} not found: no scene file with its .json description at {tried}. "
-        f"Generate embedded scenes with habitat_extensions.embedded.worlds.scene_files.write_scene()."
-    )
-
-
-# --------------------------------------------------------------------------------------- simulator
 
 
 @registry.register_simulator(name=SIM_NAME)
@@ -376,20 +71,20 @@ class EmbeddedSimulator(Simulator):
         self._sensor_suite = SensorSuite(sensors)
         # Sensor offsets read once: DictConfig attribute access is slow on the step path.
         self._sensor_offsets = {
-            uuid: (np.asarray(s.config.position, dtype=np.float64), _euler_quaternion(s.config.orientation))
+            uuid: (np.asarray(s.config.position, dtype=np.float64), euler_quaternion(s.config.orientation))
             for uuid, s in self._sensor_suite.sensors.items()
         }
         self._groups = self._group_sensors()
         self._read_motion_config()
         self._action_space = spaces.Discrete(len(Action))
-        self._scenes: OrderedDict[str, _Scene] = OrderedDict()
-        self._scene: Optional[_Scene] = None
+        self._scenes: OrderedDict[str, LoadedScene] = OrderedDict()
+        self._scene: Optional[LoadedScene] = None
         self._renderer: Any = None
         self._renderer_scene: Optional[str] = None
         self._agent = EmbeddedAgent(self)
         self._initial_state: tuple[np.ndarray, quaternion.quaternion] = (
             np.zeros(3, np.float32),
-            _yaw_quaternion(0),
+            yaw_quaternion(0),
         )
         self._prev_collided = False
         self._rng = np.random.default_rng(int(config.seed) if "seed" in config else None)
@@ -454,7 +149,7 @@ class EmbeddedSimulator(Simulator):
         if cached is None:
             agent_cfg = self._agent_cfg()
             max_climb = float(agent_cfg.max_climb) if "max_climb" in agent_cfg else MAX_CLIMB_M
-            cached = _Scene(
+            cached = LoadedScene(
                 path, load_house(path), float(agent_cfg.radius), float(agent_cfg.height), max_climb
             )
             self._scenes[key] = cached
@@ -466,7 +161,7 @@ class EmbeddedSimulator(Simulator):
         cached.pathfinder.seed(int(self._rng.integers(2**31)))
         # habitat-sim puts the agent on a random navigable point when a scene loads.
         p = cached.pathfinder.get_random_navigable_point()
-        self._initial_state = (p, _yaw_quaternion(0.0))
+        self._initial_state = (p, yaw_quaternion(0.0))
         self._set_pose(*self._initial_state)
 
     def reconfigure(
@@ -501,7 +196,7 @@ class EmbeddedSimulator(Simulator):
 
     def _set_pose(self, position: Any, rotation: Any) -> None:
         self._agent.position = np.asarray(position, dtype=np.float32).reshape(3).copy()
-        self._agent.rotation = _as_quaternion(rotation)
+        self._agent.rotation = as_quaternion(rotation)
 
     def set_agent_state(
         self, position: Any, rotation: Any, agent_id: int = 0, reset_sensors: bool = True
@@ -531,7 +226,7 @@ class EmbeddedSimulator(Simulator):
                 tuple(float(v) for v in c.position),
                 tuple(float(v) for v in c.orientation),
             )
-            groups.setdefault(key, []).append((uuid, _KIND[type(s)]))
+            groups.setdefault(key, []).append((uuid, SENSOR_KIND[type(s)]))
         return list(groups.items())
 
     def _ensure_renderer(self) -> Any:
@@ -558,7 +253,7 @@ class EmbeddedSimulator(Simulator):
         for (w, h, hfov, spos, sori), members in self._groups:
             pos = self._agent.position.astype(np.float64) + rot_m @ np.asarray(spos)
             cam_rot = (
-                rot_m if not any(sori) else quaternion.as_rotation_matrix(rot_a * _euler_quaternion(sori))
+                rot_m if not any(sori) else quaternion.as_rotation_matrix(rot_a * euler_quaternion(sori))
             )
             kinds = {k for _, k in members}
             frames = renderer.render(pos, cam_rot, w, h, hfov, (0 in kinds, 1 in kinds, 2 in kinds))
@@ -613,7 +308,7 @@ class EmbeddedSimulator(Simulator):
         elif a in (Action.TURN_LEFT, Action.TURN_RIGHT):
             angle = self._turn_angle
             sign = 1.0 if a == Action.TURN_LEFT else -1.0
-            q = self._agent.rotation * _yaw_quaternion(sign * math.radians(angle))
+            q = self._agent.rotation * yaw_quaternion(sign * math.radians(angle))
             self._agent.rotation = q / abs(q)
             self._prev_collided = False
         else:
