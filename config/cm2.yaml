@@ -40,6 +40,9 @@ habitat:
             height: 256
             hfov: 90
   dataset:
+    # habitat's R2RVLN-v1 with the dataset checks run at load time, in the main process before any worker:
+    # a malformed file, NaN pose, unknown scene or empty instruction names the file, episode and field.
+    type: CM2R2RVLN-v1
     split: train
   task:
     lab_sensors:

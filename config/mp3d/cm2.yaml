@@ -11,7 +11,7 @@ habitat:
   simulator:
     type: Sim-v0
   dataset:
-    type: R2RVLN-v1
+    type: CM2R2RVLN-v1  # R2RVLN-v1 with the dataset checks at load time
     data_path: data/datasets/R2R_VLNCE_v1-3_preprocessed/{split}/{split}.json.gz
     scenes_dir: data/scene_datasets
   task:

@@ -1,0 +1,178 @@
+"""Bad datasets stop at load time, in the main process, with one error naming the file, the episode and the
+field (issue: bad input stops at the entry point). The trainer configs use the checked ``CM2R2RVLN-v1`` loader;
+a small fuzz test feeds it random truncations and byte flips."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import random
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+import pytest
+
+from cm2_habitat.envs import dataset_episodes
+from cm2_habitat.registration import compose_config
+from habitat_extensions.io import DatasetError
+
+SPLIT = "val_unseen"
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("bad_input") / "data"
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "habitat_extensions.embedded.datasets.generate",
+            "--out",
+            str(out),
+            "--scenes",
+            "3",
+            "--episodes-per-scene",
+            "3",
+            "--no-progress",
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+    return out
+
+
+def _copy(generated: Path, tmp_path: Path) -> tuple[Path, Path]:
+    """A private copy of the dataset folder (scenes are shared); returns (split file, scenes dir)."""
+    src = generated / "datasets" / "R2R_VLNCE_v1-3_embedded"
+    dst = tmp_path / "datasets"
+    shutil.copytree(src, dst)
+    return dst / SPLIT / f"{SPLIT}.json.gz", generated / "scene_datasets"
+
+
+def _overrides(split_file: Path, scenes_dir: Path) -> list[str]:
+    pattern = str(split_file.parent.parent / "{split}" / "{split}.json.gz")
+    return [f'habitat.dataset.data_path="{pattern}"', f"habitat.dataset.scenes_dir={scenes_dir}",
+            f"habitat.dataset.split={SPLIT}"]  # fmt: skip
+
+
+def _load(split_file: Path, scenes_dir: Path) -> list[Any]:
+    return dataset_episodes(compose_config("cm2", _overrides(split_file, scenes_dir)))
+
+
+def _edit(split_file: Path, change: Callable[[dict], None]) -> None:
+    with gzip.open(split_file, "rt") as f:
+        data = json.load(f)
+    change(data)
+    with gzip.open(split_file, "wt") as f:
+        json.dump(data, f)
+
+
+def test_trainer_configs_use_the_checked_loader(generated: Path, tmp_path: Path) -> None:
+    for name in ("cm2", "cm2_gt", "cm2_no_map_attn", "rgb_segmentation", "mp3d/cm2", "mp3d/cm2_gt"):
+        assert compose_config(name).habitat.dataset.type == "CM2R2RVLN-v1", name
+    split_file, scenes_dir = _copy(generated, tmp_path)
+    assert len(_load(split_file, scenes_dir)) == 3
+
+
+def _first_id(split_file: Path) -> str:
+    with gzip.open(split_file, "rt") as f:
+        return str(json.load(f)["episodes"][0]["episode_id"])
+
+
+CASES: dict[str, tuple[Callable[[dict], None], str]] = {
+    "nan start": (
+        lambda d: d["episodes"][0]["start_position"].__setitem__(0, float("nan")),
+        "start_position",
+    ),
+    "inf goal": (lambda d: d["episodes"][0]["goals"][0]["position"].__setitem__(2, float("inf")), "goal"),
+    "unknown scene": (
+        lambda d: d["episodes"][0].__setitem__("scene_id", "nowhere/nowhere.glb"),
+        "unknown scene",
+    ),
+    "empty instruction": (
+        lambda d: d["episodes"][0]["instruction"].__setitem__("instruction_text", "  "),
+        "instruction_text",
+    ),
+    "missing field": (lambda d: d["episodes"][0].pop("reference_path"), "'reference_path'"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_bad_episode_names_file_episode_and_field(generated: Path, tmp_path: Path, case: str) -> None:
+    split_file, scenes_dir = _copy(generated, tmp_path)
+    episode_id = _first_id(split_file)
+    change, field = CASES[case]
+    _edit(split_file, change)
+    with pytest.raises(DatasetError) as err:
+        _load(split_file, scenes_dir)
+    message = str(err.value)
+    assert str(split_file) in message and f"episode {episode_id}" in message and field in message
+
+
+def test_truncated_file_and_missing_episodes_name_the_file(generated: Path, tmp_path: Path) -> None:
+    split_file, scenes_dir = _copy(generated, tmp_path)
+    blob = split_file.read_bytes()
+    split_file.write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(DatasetError, match="truncated") as err:
+        _load(split_file, scenes_dir)
+    assert str(split_file) in str(err.value)
+    with gzip.open(split_file, "wt") as f:
+        json.dump({"instruction_vocab": {"word_list": []}}, f)
+    with pytest.raises(DatasetError, match="'episodes'") as err:
+        _load(split_file, scenes_dir)
+    assert str(split_file) in str(err.value)
+
+
+def test_run_command_fails_once_before_any_worker(generated: Path, tmp_path: Path) -> None:
+    """Through ``python -m habitat_baselines.run``: one error naming file, episode and field, no worker traces."""
+    split_file, scenes_dir = _copy(generated, tmp_path)
+    episode_id = _first_id(split_file)
+    _edit(split_file, CASES["nan start"][0])
+    cmd = [
+        sys.executable,
+        "-m",
+        "habitat_baselines.run",
+        "--config-name=cm2",
+        "cm2.stage=collect",
+        f"cm2.data.split={SPLIT}",
+        f"cm2.data.store_path={tmp_path / 'store'}",
+        "cm2.segmenter.use_gt_semantics=True",
+        *_overrides(split_file, scenes_dir),
+    ]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300, env=env)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode != 0
+    assert f"{split_file}: episode {episode_id}: start_position" in out
+    assert "EOFError" not in out and "BrokenPipeError" not in out and "_worker_env" not in out
+
+
+def test_fuzzed_dataset_files_fail_clearly_or_load(generated: Path, tmp_path: Path) -> None:
+    """Random truncations and byte flips of the .json.gz: a DatasetError naming the file, or a load whose
+    episodes all pass the checks; never another exception."""
+    split_file, scenes_dir = _copy(generated, tmp_path)
+    pristine = split_file.read_bytes()
+    rng = random.Random(0)
+    outcomes = {"error": 0, "loaded": 0}
+    for trial in range(24):
+        blob = bytearray(pristine)
+        if trial % 2:
+            blob = blob[: rng.randrange(1, len(blob))]
+        else:
+            for _ in range(rng.randint(1, 4)):
+                blob[rng.randrange(len(blob))] ^= 1 << rng.randrange(8)
+        split_file.write_bytes(bytes(blob))
+        try:
+            episodes = _load(split_file, scenes_dir)
+        except DatasetError as err:
+            assert str(split_file) in str(err)
+            outcomes["error"] += 1
+        else:
+            assert len(episodes) == 3
+            outcomes["loaded"] += 1
+    assert outcomes["error"] >= 12  # every truncation at least
