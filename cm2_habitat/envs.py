@@ -93,7 +93,7 @@ class CM2Env(habitat.RLEnv):
 
     def agent_state(self) -> dict[str, list[float]]:
         """World position (x, y, z) and rotation [x, y, z, w] of the agent (for the leaderboard file)."""
-        from habitat_extensions.task.mapping import quaternion_to_coeffs
+        from habitat_extensions.conventions import quaternion_to_coeffs
 
         state = self.habitat_env.sim.get_agent_state()
         return {

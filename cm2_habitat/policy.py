@@ -390,7 +390,7 @@ def episode_to_world_xyz(
     points_episode_xz: np.ndarray, start_position: Any, start_rotation: Any
 ) -> np.ndarray:
     """Episode-frame (k, 2) points -> world (k, 3) at the start height (what the PCW measure reads)."""
-    from habitat_extensions.task.mapping import pose_from_position_rotation
+    from habitat_extensions.task.poses import pose_from_position_rotation
 
     origin = pose_from_position_rotation(start_position, start_rotation)
     xz = local_to_world(points_episode_xz, origin[:2], float(origin[2]))

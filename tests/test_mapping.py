@@ -15,10 +15,8 @@ from habitat_extensions.task.mapping import (
     CameraIntrinsics,
     GlobalMap,
     GroundProjector,
-    compose_pose,
-    pose_from_position_rotation,
-    relative_pose,
 )
+from habitat_extensions.task.poses import compose_pose, pose_from_position_rotation, relative_pose
 
 CAMERA_HEIGHT = 1.25
 CELL = DEFAULT_MAP.cell_size

@@ -17,12 +17,13 @@ from habitat_extensions.conventions import (
     FORWARD_STEP_M,
     Action,
     Occupancy,
+    quaternion_to_coeffs,
     world_to_local,
     yaw_from_quaternion_coeffs,
 )
 from habitat_extensions.embedded.datasets import generate as gen
 from habitat_extensions.io import read_json_gz
-from habitat_extensions.task.mapping import GlobalMap, quaternion_to_coeffs
+from habitat_extensions.task.mapping import GlobalMap
 from habitat_extensions.task.waypoints import sample_path_waypoints
 
 REPO = Path(__file__).resolve().parent.parent

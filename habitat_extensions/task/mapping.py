@@ -2,16 +2,11 @@
 
 Everything here is torch, batched over environments (leading dim B), on whatever device the inputs live on.
 
-Frames (the one place that defines the pose convention used by the maps and the ``relative_pose`` sensor):
+Frames (poses ``(x, z, yaw)`` and episode poses are defined in :mod:`habitat_extensions.task.poses`):
 
 - **camera frame**: habitat's; x right, y up, z backward (the camera looks along -z).
 - **agent frame**: habitat's agent body frame; x right, y up (0 = the floor the agent stands on), z backward.
   The camera sits at ``position`` and is rotated by ``orientation`` (sensor config) in this frame.
-- **pose** ``(x, z, yaw)``: an agent's position on the ground plane and its rotation about +y (radians,
-  counter-clockwise seen from above, :func:`habitat_extensions.conventions.yaw_from_quaternion_coeffs`).
-  World poses come from the simulator; *episode poses* are relative to the episode start pose: ``(x, z)`` =
-  the agent's position in the start pose's local frame (x right of the start heading, z behind it) and
-  ``yaw`` = world yaw - start yaw, wrapped to (-pi, pi]. :func:`relative_pose` converts one to the other.
 - **egocentric map**: :class:`~habitat_extensions.conventions.MapGeometry`; a point at agent-local (x, z)
   falls in row ``S/2 + z / cell``, col ``S/2 + x / cell`` (agent at the centre, facing up).
 - **global map**: a ``G x G`` grid in the episode frame with the same rule, i.e. the egocentric map of the
@@ -44,47 +39,11 @@ from habitat_extensions.conventions import (
     NUM_OCCUPANCY_CLASSES,
     MapGeometry,
     Occupancy,
-    local_to_world,
-    quaternion_to_coeffs,
     sensor_rotation_matrix,
-    world_to_local,
-    yaw_from_quaternion_coeffs,
 )
 from habitat_extensions.utils import config_get
 
 Device = Union[str, torch.device, None]
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Poses
-# ----------------------------------------------------------------------------------------------------------
-def wrap_angle(angle: float) -> float:
-    """An angle wrapped to (-pi, pi]."""
-    return math.atan2(math.sin(angle), math.cos(angle))
-
-
-def pose_from_position_rotation(position: Sequence[float], rotation: Any) -> np.ndarray:
-    """World pose (3,) ``[x, z, yaw]`` of an agent at ``position`` (x, y, z) with ``rotation`` (see above)."""
-    return np.array(
-        [float(position[0]), float(position[2]), yaw_from_quaternion_coeffs(quaternion_to_coeffs(rotation))],
-        dtype=np.float64,
-    )
-
-
-def relative_pose(pose: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """World pose(s) (..., 3) -> pose(s) in the frame of the world pose ``origin`` (3,) (episode poses)."""
-    pose = np.asarray(pose, dtype=np.float64)
-    xz = world_to_local(pose[..., :2], origin[:2], float(origin[2]))
-    yaw = np.arctan2(np.sin(pose[..., 2] - origin[2]), np.cos(pose[..., 2] - origin[2]))
-    return np.concatenate([xz, yaw[..., None]], axis=-1)
-
-
-def compose_pose(origin: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`relative_pose`: episode pose(s) (..., 3) -> world pose(s), given the world ``origin``."""
-    pose = np.asarray(pose, dtype=np.float64)
-    xz = local_to_world(pose[..., :2], origin[:2], float(origin[2]))
-    yaw = np.arctan2(np.sin(pose[..., 2] + origin[2]), np.cos(pose[..., 2] + origin[2]))
-    return np.concatenate([xz, yaw[..., None]], axis=-1)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -761,11 +720,6 @@ __all__ = [
     "OccupancyProjection",
     "ProjectedPoints",
     "SemanticProjection",
-    "compose_pose",
     "occupancy_ids_from_codes",
     "occupancy_one_hot",
-    "pose_from_position_rotation",
-    "quaternion_to_coeffs",
-    "relative_pose",
-    "wrap_angle",
 ]

@@ -4,7 +4,7 @@ Every sensor is registered with habitat's registry and has a config dataclass in
 (``habitat.task.lab_sensors.<key>``), so a yaml adds it to any task. Only habitat's Simulator / Sensor APIs
 are used (``get_agent_state``, ``sensor_suite``, ``habitat_config``, ``semantic_annotations``), so the same
 sensor runs on the embedded simulator and on habitat-sim. Maps follow :mod:`habitat_extensions.conventions`
-(agent at the centre facing up); poses follow :mod:`habitat_extensions.task.mapping`.
+(agent at the centre facing up); poses follow :mod:`habitat_extensions.task.poses`.
 """
 
 from __future__ import annotations
@@ -31,9 +31,8 @@ from habitat_extensions.task.mapping import (
     CameraIntrinsics,
     GroundProjector,
     HeightBands,
-    pose_from_position_rotation,
-    relative_pose,
 )
+from habitat_extensions.task.poses import pose_from_position_rotation, relative_pose
 from habitat_extensions.task.waypoints import sample_path_waypoints, waypoint_arc_lengths
 from habitat_extensions.utils import config_get
 
@@ -313,7 +312,7 @@ class GTOccupancyMapSensor(_GTMapSensor):
 # ----------------------------------------------------------------------------------------------------------
 @registry.register_sensor
 class RelativePoseSensor(Sensor):
-    """float32 (3,) [x, z, yaw]: the agent's episode pose (mapping.relative_pose to the episode start).
+    """float32 (3,) [x, z, yaw]: the agent's episode pose (poses.relative_pose to the episode start).
 
     x is metres to the right of the start heading, z metres behind it, yaw the rotation since the start
     (counter-clockwise positive, wrapped to (-pi, pi]). [0, 0, 0] at the episode start. This is the pose that
