@@ -1,0 +1,82 @@
+"""The lab sensors in tasks they were not written for degrade as a user expects: all of
+``+extensions=cm2_lab_sensors`` on a PointNav task (no instruction: empty tokens), and a semantic camera that
+cannot pair with the depth camera refused when the task is built, naming the sensor to resize."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_dataset_world import tiny_dataset_root
+
+from habitat_extensions.embedded.datasets import generate as gen
+from habitat_extensions.io import read_json_gz
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_dataset_root(tmp_path_factory)
+
+
+def _pointnav_env(tiny_root: Path, semantic_size: tuple[int, int] | None = None):
+    import habitat
+    from habitat.config import read_write
+    from habitat.datasets.pointnav.pointnav_dataset import PointNavDatasetV1
+    from habitat.tasks.nav.nav import NavigationEpisode, NavigationGoal
+
+    import habitat_extensions.embedded.simulator  # (registers CM2Embedded-v0)
+    import habitat_extensions.task.configs  # noqa: F401  (registers the lab sensor configs)
+
+    layout = gen.Layout(tiny_root)
+    vln = read_json_gz(Path(layout.data_path_pattern().format(split="val_seen")))["episodes"][0]
+    cfg = habitat.get_config(
+        "benchmark/nav/pointnav/pointnav_habitat_test.yaml", overrides=["+extensions=cm2_lab_sensors"]
+    )
+    with read_write(cfg):
+        cfg.habitat.simulator.type = "CM2Embedded-v0"
+        cfg.habitat.simulator.scene = str(
+            layout.scenes_root / vln["scene_id"].removeprefix("data/scene_datasets/")
+        )
+        for name in ("gt_semantic_map", "gt_occupancy_map"):
+            cfg.habitat.task.lab_sensors[name].cache_dir = None
+        sensors = cfg.habitat.simulator.agents.main_agent.sim_sensors
+        for sensor in sensors.values():
+            sensor.width = sensor.height = SIZE
+        if semantic_size is not None:
+            sensors.semantic_sensor.width, sensors.semantic_sensor.height = semantic_size
+    dataset = PointNavDatasetV1()
+    dataset.episodes = [
+        NavigationEpisode(
+            episode_id="0",
+            scene_id=cfg.habitat.simulator.scene,
+            start_position=vln["start_position"],
+            start_rotation=vln["start_rotation"],
+            goals=[NavigationGoal(position=vln["goals"][0]["position"], radius=0.2)],
+        )
+    ]
+    return habitat.Env(cfg, dataset=dataset)
+
+
+def test_all_lab_sensors_on_pointnav_give_empty_instruction_tokens(tiny_root: Path) -> None:
+    env = _pointnav_env(tiny_root)
+    try:
+        obs = env.reset()
+        tokens = obs["instruction_tokens"]
+        assert tokens.shape == (2, 128) and tokens.dtype == np.int64 and not tokens.any()
+        assert obs["projected_semantics"].shape == (192, 192) and obs["projected_semantics"].any()
+        obs = env.step(1)  # MOVE_FORWARD
+        assert not obs["instruction_tokens"].any()
+    finally:
+        env.close()
+
+
+def test_unpaired_semantic_camera_is_refused_when_the_task_is_built(tiny_root: Path) -> None:
+    with pytest.raises(ValueError) as err:
+        env = _pointnav_env(tiny_root, semantic_size=(640, 480))
+        env.close()
+    message = str(err.value)
+    assert "differ in width, height" in message
+    assert f"semantic_sensor.width={SIZE}" in message and f"height={SIZE}" in message
