@@ -5,7 +5,8 @@
 workers like ``HabitatVectorEnvFactory`` but builds :class:`CM2Env` (a habitat ``RLEnv``) instead of the gym
 wrapper, because CM2 steps with ``{"action": a, "action_args": {"predicted_waypoints": ...}}`` for the PCW
 measure, which the gym wrapper's discrete action space rejects. Workers are separate processes and do not
-inherit the parent's registry: :func:`make_cm2_env` calls ``register_all()`` inside the worker.
+inherit the parent's registry: :func:`make_cm2_env` registers the Habitat extensions (sensors, measures, the
+embedded simulator and dataset) inside the worker.
 """
 
 from __future__ import annotations
@@ -17,10 +18,17 @@ from typing import Any
 
 import habitat
 import numpy as np
+import torch
 from habitat import ThreadedVectorEnv, VectorEnv, logger
 from habitat.config import read_write
 from habitat_baselines.common.env_factory import VectorEnvFactory
+from hydra.utils import instantiate
 from omegaconf import DictConfig
+
+from habitat_extensions.conventions import quaternion_to_coeffs
+from habitat_extensions.registration import register_all
+from habitat_extensions.task.follower import GreedyFollower
+from habitat_extensions.task.sensors import InstanceToClass
 
 AGENT_STATE_KEY = "_cm2_agent_state"
 
@@ -40,8 +48,6 @@ class CM2Env(habitat.RLEnv):
     # ---- optional extras, switched on by the caller through VectorEnv.call --------------------------------
     def enable_semantic_frames(self) -> bool:
         """Add "semantic_frame" (H, W) uint8 CM2 class ids of the semantic camera to every observation."""
-        from habitat_extensions.task.sensors import InstanceToClass
-
         self._semantic_frames, self._to_class = True, InstanceToClass()
         return True
 
@@ -67,8 +73,6 @@ class CM2Env(habitat.RLEnv):
 
     def follower_action(self, goal_radius: float = 0.5) -> int:
         """The greedy geodesic follower's action towards the next reference-path node (STOP at the last)."""
-        from habitat_extensions.task.follower import GreedyFollower
-
         if self._follower is None:
             self._follower = GreedyFollower(self.habitat_env.sim, goal_radius)
         path = self.habitat_env.current_episode.reference_path
@@ -93,8 +97,6 @@ class CM2Env(habitat.RLEnv):
 
     def agent_state(self) -> dict[str, list[float]]:
         """World position (x, y, z) and rotation [x, y, z, w] of the agent (for the leaderboard file)."""
-        from habitat_extensions.conventions import quaternion_to_coeffs
-
         state = self.habitat_env.sim.get_agent_state()
         return {
             "position": [float(v) for v in state.position],
@@ -104,10 +106,6 @@ class CM2Env(habitat.RLEnv):
 
 def make_cm2_env(config: DictConfig, episode_ids: Collection[str] | None = None) -> CM2Env:
     """Worker-side constructor: registrations, the dataset (optionally filtered to ``episode_ids``), the env."""
-    import torch
-
-    from cm2_habitat.registration import register_all
-
     # One thread per worker: the sensors' torch ops on small tensors run ~10x slower when every worker
     # spawns a thread per core (measured on 2 cores: 0.61 s -> 0.065 s per step at 192 x 192).
     torch.set_num_threads(1)
@@ -134,8 +132,6 @@ def leave_cores_to_workers(num_workers: int) -> int:
     cores with 2 workers the main process's mapping step went from 7 ms to 386 ms (collection 10.3 -> 2.2
     samples/s). OMP_NUM_THREADS, when set, wins. Returns the thread count in use.
     """
-    import torch
-
     if "OMP_NUM_THREADS" not in os.environ:
         spare = max(1, (os.cpu_count() or 1) - num_workers)
         torch.set_num_threads(min(torch.get_num_threads(), spare))
@@ -202,8 +198,6 @@ class CM2VectorEnvFactory(VectorEnvFactory):
 
 def construct_envs(config: DictConfig, **kwargs: Any) -> VectorEnv:
     """Instantiate ``habitat_baselines.vector_env_factory`` (ours by default) and build the envs."""
-    from hydra.utils import instantiate
-
     factory = instantiate(config.habitat_baselines.vector_env_factory)
     if not isinstance(factory, CM2VectorEnvFactory):
         raise TypeError(

@@ -1,13 +1,10 @@
 """The CM2 navigation policy: observations -> maps -> CM2 -> waypoints -> controller -> actions.
 
-Data flows one way: simulator observations (depth, RGB, ``relative_pose``, ``instruction_tokens``) ->
-:class:`ObservationMapper` (ground projection, per-environment :class:`~habitat_extensions.task.mapping.GlobalMap`,
-egocentric crop, segmenter chi_hat) -> :class:`~cm2_habitat.models.CM2` -> decoded waypoints (mode + confidence)
--> :class:`~cm2_habitat.controller.WaypointController` -> actions. Per-environment episode state (global map,
-encoded instruction, collision marks) is reset where habitat's not-done mask is False.
-
-The same :class:`ObservationMapper` builds the training inputs during data collection, so training and
-navigation see identical inputs.
+Simulator observations go through :class:`~cm2_habitat.observations.ObservationMapper` (ground projection,
+per-environment global map, egocentric crop, segmenter chi_hat) and :func:`~cm2_habitat.observations.model_inputs`
+(the transform the training dataset uses too) into :class:`~cm2_habitat.models.CM2`; its decoded waypoints (mode +
+confidence) go to :class:`~cm2_habitat.controller.WaypointController`, which chooses the actions. Per-environment
+episode state (global map, encoded instruction, collision marks) is reset where habitat's not-done mask is False.
 """
 
 from __future__ import annotations
@@ -17,148 +14,29 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from habitat_baselines.common.baseline_registry import baseline_registry
 from habitat_baselines.rl.ppo.policy import Policy
 from torch import nn
 
+from cm2_habitat.checkpoints import checkpoint_geometry, load_checkpoint_file, load_weights
+from cm2_habitat.configs import check_geometry, model_config
 from cm2_habitat.controller import DDPPOLocalPolicy, WaypointController
 from cm2_habitat.models import CM2, RGBSegmentationUNet, decode_waypoints
 from cm2_habitat.models.inference import prepare_for_inference
-from cm2_habitat.models.targets import start_heatmap
+from cm2_habitat.observations import (
+    DEPTH,
+    GT_SEMANTIC_MAP,
+    INSTRUCTION,
+    RELATIVE_POSE,
+    ObservationMapper,
+    camera_of,
+    load_segmenter,
+    model_inputs,
+)
 from cm2_habitat.planner import FMMPlanner, PlannerConfig
-from habitat_extensions.conventions import Action, MapGeometry, Occupancy, local_to_world, world_to_local
-from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES
-from habitat_extensions.task.mapping import CameraIntrinsics, GlobalMap, GroundProjector
-
-# Observation uuids (habitat's stock sensors and habitat_extensions.task.sensors).
-RGB, DEPTH = "rgb", "depth"
-RELATIVE_POSE = "relative_pose"
-INSTRUCTION = "instruction_tokens"
-PROJECTED_SEMANTICS = "projected_semantics"
-GT_SEMANTIC_MAP = "gt_semantic_map"
-GT_OCCUPANCY_MAP = "gt_occupancy_map"
-REFERENCE_WAYPOINTS = "reference_waypoints"
-FREE_SPACE = CM2_CLASS_ID["free-space"]
-
-
-def quantize(probs: torch.Tensor) -> torch.Tensor:
-    """Probabilities -> uint8 (how the store keeps them); the model always sees the de-quantized values."""
-    return (probs.clamp(0, 1) * 255.0).round().to(torch.uint8)
-
-
-def load_segmenter(cm2_cfg: Any, device: torch.device) -> RGBSegmentationUNet:
-    """The pretrained RGB segmenter named by ``cm2.segmenter.checkpoint`` (clear error when missing/bad)."""
-    import os
-
-    path = cm2_cfg.segmenter.checkpoint
-    if not os.path.isfile(path):
-        raise FileNotFoundError(
-            f"segmenter checkpoint {path!r} (cm2.segmenter.checkpoint) does not exist: run the segmenter stage "
-            "(--config-name=rgb_segmentation) first, or set cm2.segmenter.use_gt_semantics=True"
-        )
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        net = RGBSegmentationUNet(use_depth=bool(state["use_depth"]), widths=tuple(state["widths"]))
-        net.load_state_dict(state["state_dict"])
-    except Exception as err:
-        raise ValueError(
-            f"segmenter checkpoint {path!r} (cm2.segmenter.checkpoint) is unusable: {err}"
-        ) from err
-    return prepare_for_inference(net.to(device), cm2_cfg.eval.precision, "cm2.eval.precision")
-
-
-def segment(
-    segmenter: RGBSegmentationUNet, rgb: torch.Tensor, depth_m: torch.Tensor, downsample: int = 1
-) -> torch.Tensor:
-    """Per-pixel class probabilities (B, 27, H, W) from RGB (B, H, W, 3) uint8 (and depth (B, 1, H, W) m)."""
-    image = rgb.permute(0, 3, 1, 2).float() / 255.0
-    if segmenter.use_depth:
-        image = torch.cat([image, depth_m], dim=1)
-    size = image.shape[-2:]
-    if downsample > 1:
-        image = F.interpolate(image, scale_factor=1.0 / downsample, mode="bilinear", align_corners=False)
-    logits = segmenter(image)
-    if downsample > 1:
-        logits = F.interpolate(logits, size=size, mode="bilinear", align_corners=False)
-    return logits.softmax(dim=1)
-
-
-class ObservationMapper:
-    """Per-environment mapping state and the map inputs of CM2 for one batch of observations."""
-
-    def __init__(
-        self,
-        num_envs: int,
-        camera: CameraIntrinsics,
-        geometry: MapGeometry,
-        segmenter: RGBSegmentationUNet | None,
-        use_gt_semantics: bool,
-        device: torch.device,
-        global_size: int | None = None,
-        segmenter_downsample: int = 1,
-    ) -> None:
-        self.geometry, self.device = geometry, device
-        self.projector = GroundProjector(camera, geometry, device=device)
-        # Large enough for a 500-step episode (125 m of travel is unlikely; VLN-CE paths are ~10 m).
-        self.global_map = GlobalMap(
-            num_envs,
-            size=global_size or 4 * geometry.size,
-            cell_size=geometry.cell_size,
-            egocentric=geometry,
-            device=device,
-        )
-        self.segmenter, self.use_gt_semantics = segmenter, use_gt_semantics
-        self.segmenter_downsample = segmenter_downsample
-
-    @torch.no_grad()
-    def step(self, observations: dict[str, torch.Tensor], reset: torch.Tensor) -> dict[str, torch.Tensor]:
-        """reset (B,) bool: first step of a new episode. Returns uint8 "occupancy_input" (B, 3, S, S) quantized
-        accumulated occupancy and "semantic_projection" (B, S, S) chi_hat class ids of this frame."""
-        if reset.any():
-            self.global_map.reset(torch.nonzero(reset).flatten().tolist())
-        depth = observations[DEPTH].to(self.device).float().permute(0, 3, 1, 2)  # (B, 1, H, W)
-        pose = observations[RELATIVE_POSE].to(self.device).float()
-        points = self.projector.points(depth)
-        self.global_map.update(self.projector.occupancy_from_points(points).ids, pose)
-        occupancy = quantize(self.global_map.egocentric_crop(pose, self.geometry.size).probs)
-        if self.use_gt_semantics or self.segmenter is None:
-            if PROJECTED_SEMANTICS not in observations:
-                raise KeyError(f"no segmenter and no {PROJECTED_SEMANTICS!r} observation for chi_hat")
-            chi = observations[PROJECTED_SEMANTICS].to(self.device).to(torch.uint8)
-        else:
-            probs = segment(
-                self.segmenter,
-                observations[RGB].to(self.device),
-                self.projector.camera.metric_depth(depth),
-                self.segmenter_downsample,
-            )
-            chi = self.projector.project_labels(probs, NUM_CM2_CLASSES, points, free_class=FREE_SPACE).ids
-        return {"occupancy_input": occupancy, "semantic_projection": chi}
-
-
-def model_inputs(
-    maps: dict[str, torch.Tensor],
-    pose: torch.Tensor,
-    geometry: MapGeometry,
-    variant: str,
-    gt_semantic: torch.Tensor | None = None,
-) -> dict[str, torch.Tensor]:
-    """uint8 maps + episode poses -> the float tensors CM2 takes (same transform as the training dataset)."""
-    out: dict[str, torch.Tensor] = {}
-    if variant == "cm2":
-        out["occupancy_input"] = maps["occupancy_input"].float() / 255.0
-        out["semantic_projection"] = (
-            F.one_hot(maps["semantic_projection"].long(), NUM_CM2_CLASSES).permute(0, 3, 1, 2).float()
-        )
-    else:
-        if gt_semantic is None:
-            raise KeyError(f"cm2_gt needs the {GT_SEMANTIC_MAP!r} observation")
-        out["semantic_map_gt"] = F.one_hot(gt_semantic.long(), NUM_CM2_CLASSES).permute(0, 3, 1, 2).float()
-    poses = pose.detach().cpu().double().numpy()
-    heatmaps = [start_heatmap(world_to_local(np.zeros(2), p[:2], float(p[2])), geometry) for p in poses]
-    out["start_heatmap"] = torch.stack(heatmaps).to(pose.device)
-    return out
+from habitat_extensions.conventions import Action, Occupancy, local_to_world, world_to_local
+from habitat_extensions.task.mapping import CameraIntrinsics
+from habitat_extensions.task.poses import pose_from_position_rotation
 
 
 @dataclass
@@ -233,42 +111,37 @@ class CM2Policy(nn.Module, Policy):
         cls, config: Any, observation_space: Any = None, action_space: Any = None, **kwargs: Any
     ) -> CM2Policy:
         """Build from a full habitat config; weights come from :meth:`load_checkpoint`."""
-        from cm2_habitat.configs import model_config
-
         device = kwargs.get("device", "cpu")
         model = CM2(model_config(config.cm2)).to(device).eval()
-        depth_cfg = config.habitat.simulator.agents.main_agent.sim_sensors.depth_sensor
         segmenter = None
         if config.cm2.model.variant == "cm2" and not config.cm2.segmenter.use_gt_semantics:
             segmenter = load_segmenter(config.cm2, torch.device(device))
         return cls(
             config.cm2,
             model,
-            CameraIntrinsics.from_sensor_config(depth_cfg),
+            camera_of(config),
             kwargs.get("num_envs", config.habitat_baselines.num_environments),
             segmenter,
             device,
         )
 
     def load_checkpoint(self, path: str) -> dict:
-        from cm2_habitat.trainer import load_checkpoint_file
-
+        """Load a checkpoint's weights (its map geometry must be this model's), then prepare for inference."""
         checkpoint = load_checkpoint_file(path)
-        try:
-            self.model.load_state_dict(checkpoint["state_dict"])
-        except RuntimeError as err:
-            raise ValueError(
-                f"checkpoint {path!r} does not match the model of this config (cm2.model): {err}"
-            ) from err
+        check_geometry(
+            checkpoint_geometry(checkpoint),
+            self.geometry,
+            f"checkpoint {path!r}",
+            "this config's (cm2.model)",
+        )
+        load_weights(self.model, checkpoint, path)
         # BatchNorm folding + channels_last (+ bf16 where fast): the policy never trains.
         prepare_for_inference(self.model, self.cfg.eval.precision, "cm2.eval.precision")
         return checkpoint
 
     def pause(self, keep: list[int]) -> None:
         """Drop the state of paused environments (habitat's VectorEnv.pause_at), keeping ``keep`` in order."""
-        gm = self.mapper.global_map
-        gm.occupancy = gm.occupancy[keep]
-        gm.num_envs = len(keep)
+        self.mapper.keep(keep)
         if self._features is not None:
             self._features, self._mask = self._features[keep], self._mask[keep]
         self._collisions = [self._collisions[i] for i in keep]
@@ -343,7 +216,10 @@ class CM2Policy(nn.Module, Policy):
         maps = self.mapper.step(observations, reset)
         gt = observations.get(GT_SEMANTIC_MAP)
         batch = model_inputs(
-            maps, pose_t, self.geometry, self.variant, None if gt is None else gt.to(self.device)
+            {**maps, "gt_semantic": None if gt is None else gt.to(self.device)},
+            pose_t,
+            self.geometry,
+            self.variant,
         )
         batch["instruction_features"], batch["instruction_mask"] = self._features, self._mask
         outputs = self.model(batch)
@@ -390,12 +266,10 @@ def episode_to_world_xyz(
     points_episode_xz: np.ndarray, start_position: Any, start_rotation: Any
 ) -> np.ndarray:
     """Episode-frame (k, 2) points -> world (k, 3) at the start height (what the PCW measure reads)."""
-    from habitat_extensions.task.poses import pose_from_position_rotation
-
     origin = pose_from_position_rotation(start_position, start_rotation)
     xz = local_to_world(points_episode_xz, origin[:2], float(origin[2]))
     y = np.full((xz.shape[0], 1), float(start_position[1]))
     return np.concatenate([xz[:, :1], y, xz[:, 1:]], axis=1)
 
 
-__all__ = ["CM2Policy", "ObservationMapper", "PolicyOutput", "episode_to_world_xyz", "model_inputs"]
+__all__ = ["CM2Policy", "PolicyOutput", "episode_to_world_xyz"]

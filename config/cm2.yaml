@@ -49,14 +49,20 @@ habitat:
       instruction_tokens:
         tokenizer: ${cm2.model.text_encoder_name_or_path}
         max_length: 128
+      # The map geometry has one home, cm2.model (map_size, cell_size, heatmap_downsample); the trainer checks
+      # that every sensor's agrees with it.
       projected_semantics:
         map_size: ${cm2.model.map_size}
+        cell_size: ${cm2.model.cell_size}
       gt_semantic_map:
         map_size: ${cm2.model.map_size}
+        cell_size: ${cm2.model.cell_size}
       gt_occupancy_map:
         map_size: ${cm2.model.map_size}
+        cell_size: ${cm2.model.cell_size}
       reference_waypoints:
         map_size: ${cm2.model.map_size}
+        cell_size: ${cm2.model.cell_size}
         num_waypoints: ${cm2.model.num_waypoints}
     measurements:
       success:

@@ -241,10 +241,10 @@ def map_metrics(
     (its map metrics are None)."""
     import torch
 
+    from cm2_habitat.checkpoints import model_from_checkpoint
     from cm2_habitat.configs import ControllerConfig
     from cm2_habitat.data.dataset import CM2SampleDataset, collate
     from cm2_habitat.models import ConfusionMatrix, GoalConfidenceMeter, PCWMeter, decode_waypoints
-    from cm2_habitat.trainer import model_from_checkpoint
     from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES
     from habitat_extensions.semantics import NUM_CM2_CLASSES
 

@@ -105,9 +105,9 @@ def attention_figures(
     predicted waypoints, and the path module's cross-modal attention of that word over the map (Sec. 4.3)."""
     import torch
 
+    from cm2_habitat.checkpoints import model_from_checkpoint
     from cm2_habitat.data.dataset import CM2SampleDataset, collate
     from cm2_habitat.models import decode_waypoints
-    from cm2_habitat.trainer import model_from_checkpoint
     from habitat_extensions.semantics import CM2_CLASS_COLORS, CM2_CLASS_NAMES
     from habitat_extensions.text import load_tokenizer
 

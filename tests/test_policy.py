@@ -10,7 +10,8 @@ import pytest
 import torch
 from tiny_config import TINY_MODEL
 
-from cm2_habitat.evaluation import aggregate, leaderboard_path
+from cm2_habitat.episode_metrics import aggregate
+from cm2_habitat.inference import leaderboard_path
 from cm2_habitat.policy import CM2Policy, episode_to_world_xyz
 from cm2_habitat.registration import compose_config, register_all
 from habitat_extensions.conventions import Action, quaternion_coeffs_from_yaw

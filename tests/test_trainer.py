@@ -15,15 +15,11 @@ import torch
 from hydra.errors import ConfigCompositionException
 from tiny_config import TINY_MODEL
 
+from cm2_habitat.checkpoints import list_checkpoints, load_checkpoint_file, model_from_checkpoint
 from cm2_habitat.data.synthetic import write_synthetic_store
 from cm2_habitat.registration import compose_config, register_all
-from cm2_habitat.trainer import (
-    CM2Trainer,
-    NonFiniteLossError,
-    list_checkpoints,
-    load_checkpoint_file,
-    model_from_checkpoint,
-)
+from cm2_habitat.trainer import CM2Trainer
+from cm2_habitat.training import NonFiniteLossError
 
 register_all()
 
@@ -122,8 +118,9 @@ def test_model_from_checkpoint_uses_the_checkpoint_settings_and_weights(tmp_path
     model = model_from_checkpoint(path)
     assert not model.training
     assert model.config.map_size == config.cm2.model.map_size != 192  # the tiny model, not the default
-    saved = load_checkpoint_file(path)["state_dict"]
-    assert all(torch.equal(v, saved[k]) for k, v in model.state_dict().items())
+    saved = load_checkpoint_file(path)["state_dict"]  # the trainable weights (the frozen encoder is rebuilt)
+    state = model.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in saved.items())
 
 
 def test_bad_checkpoint_is_a_clear_error(tmp_path: Path) -> None:

@@ -13,27 +13,26 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset, Sampler
 
-from cm2_habitat.models.targets import gaussian_heatmaps, start_heatmap
-from habitat_extensions.conventions import MapGeometry, world_to_local
-from habitat_extensions.semantics import NUM_CM2_CLASSES
+from cm2_habitat.configs import check_geometry
+from cm2_habitat.models.targets import gaussian_heatmaps
+from cm2_habitat.observations import model_inputs
+from habitat_extensions.conventions import MapGeometry
 
-from .store import SampleStore
+from .store import SampleStore, store_geometry
 
 
 def sample_to_tensors(
     sample: dict[str, np.ndarray], episode: dict[str, np.ndarray], geometry: MapGeometry, variant: str = "cm2"
 ) -> dict[str, torch.Tensor]:
-    """One stored sample (+ its episode arrays) -> model inputs and loss targets (unbatched)."""
-    out: dict[str, torch.Tensor] = {}
-    gt_semantic = torch.from_numpy(sample["gt_semantic"].astype(np.int64))
-    out["occupancy_target"] = torch.from_numpy(sample["gt_occupancy"].astype(np.int64))
-    out["semantic_target"] = gt_semantic
+    """One stored sample (+ its episode arrays) -> model inputs (the policy's transform,
+    :func:`~cm2_habitat.observations.model_inputs`) and loss targets (unbatched)."""
+    maps = {"gt_semantic": torch.from_numpy(sample["gt_semantic"])}
     if variant == "cm2":
-        out["occupancy_input"] = torch.from_numpy(sample["occupancy_input"]).float() / 255.0
-        chi = torch.from_numpy(sample["semantic_projection"].astype(np.int64))
-        out["semantic_projection"] = F.one_hot(chi, NUM_CM2_CLASSES).permute(2, 0, 1).float()
-    else:
-        out["semantic_map_gt"] = F.one_hot(gt_semantic, NUM_CM2_CLASSES).permute(2, 0, 1).float()
+        maps["occupancy_input"] = torch.from_numpy(sample["occupancy_input"])
+        maps["semantic_projection"] = torch.from_numpy(sample["semantic_projection"])
+    out = model_inputs(maps, torch.from_numpy(sample["relative_pose"]), geometry, variant)
+    out["occupancy_target"] = torch.from_numpy(sample["gt_occupancy"].astype(np.int64))
+    out["semantic_target"] = torch.from_numpy(sample["gt_semantic"].astype(np.int64))
     wp = torch.from_numpy(sample["waypoints"].astype(np.float32))
     out["waypoint_heatmaps"] = gaussian_heatmaps(
         wp[:, :2] / geometry.heatmap_downsample, geometry.heatmap_size
@@ -41,9 +40,6 @@ def sample_to_tensors(
     out["waypoint_visible"] = wp[:, 2]
     out["waypoint_traversed"] = wp[:, 3]
     out["waypoint_rc"] = wp[:, :2] / geometry.heatmap_downsample  # heatmap coords, for PCW
-    pose = sample["relative_pose"].astype(np.float64)
-    start_local = world_to_local(np.zeros(2), pose[:2], float(pose[2]))
-    out["start_heatmap"] = start_heatmap(start_local, geometry)
     out["instruction_ids"] = torch.from_numpy(episode["instruction_ids"].astype(np.int64))
     out["instruction_mask"] = torch.from_numpy(episode["instruction_mask"].astype(np.int64))
     return out
@@ -62,13 +58,18 @@ def collate(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
 
 
 class CM2SampleDataset(Dataset):
-    """Map-style dataset over every sample of the completed episodes of a store (fixed, sorted order)."""
+    """Map-style dataset over every sample of the completed episodes of a store (fixed, sorted order).
+
+    A store whose recorded map geometry differs from ``geometry`` is a ValueError naming both."""
 
     def __init__(self, path: str, geometry: MapGeometry, variant: str = "cm2") -> None:
         self.path, self.geometry, self.variant = path, geometry, variant
         store = SampleStore(path, readonly=True)
         self.index = store.index()
+        recorded = store_geometry(store.meta())
         store.close()
+        if recorded is not None:
+            check_geometry(recorded, geometry, f"sample store {path}", "the model's (cm2.model)")
         if not self.index:
             raise RuntimeError(f"sample store {path} has no completed episodes: run the collect stage first")
         self._store: SampleStore | None = None

@@ -25,6 +25,8 @@ from typing import Any
 import lmdb
 import numpy as np
 
+from habitat_extensions.conventions import DEFAULT_MAP
+
 _HEADER = struct.Struct("<I")
 # LMDB refuses to open one environment twice in a process: read-only handles are shared per (pid, path).
 _READONLY: dict[tuple[int, str], lmdb.Environment] = {}
@@ -175,6 +177,20 @@ class SampleStore:
 
     def __len__(self) -> int:
         return sum(r["num_samples"] for r in self.completed().values())
+
+
+def store_geometry(meta: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The map geometry record of a store's meta (``geometry``; older stores name only ``map_size``), or None
+    for a store that records none."""
+    if "geometry" in meta:
+        return dict(meta["geometry"])
+    if "map_size" not in meta:
+        return None
+    return {
+        "size": int(meta["map_size"]),
+        "cell_size": DEFAULT_MAP.cell_size,
+        "heatmap_downsample": DEFAULT_MAP.heatmap_downsample,
+    }
 
 
 def describe(path: str | Path) -> dict[str, Any]:

@@ -30,6 +30,7 @@ class CM2ModelConfig:
     trainable_bert_layers: how many of the last transformer blocks are fine-tuned (paper: 1).
     use_map_attention: False is the CM2-w/o-MapAttn ablation (map prediction ignores the instruction).
     use_start_heatmap: False is the appendix's "no P^0" ablation.
+    map_size / cell_size / heatmap_downsample: the map geometry (:attr:`geometry`).
     map_unet_widths / waypoint_unet_widths: channels of the four encoder blocks (the paper does not give them;
         the map UNets' are kept small for CPU speed at 192 x 192).
     num_heads / attention_depth: the paper does not give them.
@@ -41,6 +42,8 @@ class CM2ModelConfig:
     attention_depth: int = 1
     num_waypoints: int = NUM_WAYPOINTS
     map_size: int = DEFAULT_MAP.size
+    cell_size: float = DEFAULT_MAP.cell_size
+    heatmap_downsample: int = DEFAULT_MAP.heatmap_downsample
     text_encoder_name_or_path: str = "bert-base-uncased"
     trainable_bert_layers: int = 1
     use_map_attention: bool = True
@@ -55,10 +58,19 @@ class CM2ModelConfig:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.map_size % MAP_ENCODER_STRIDE:
             raise ValueError(f"map_size must be a multiple of {MAP_ENCODER_STRIDE}, got {self.map_size}")
+        if self.heatmap_downsample < 1 or self.map_size % self.heatmap_downsample:
+            raise ValueError(
+                f"heatmap_downsample must divide map_size {self.map_size}, got {self.heatmap_downsample}"
+            )
+        if not self.cell_size > 0:
+            raise ValueError(f"cell_size must be positive, got {self.cell_size}")
 
     @property
     def geometry(self) -> MapGeometry:
-        return MapGeometry(size=self.map_size)
+        """The egocentric map geometry: the maps' size and cells, the waypoint heatmaps' downsampling."""
+        return MapGeometry(
+            size=self.map_size, cell_size=self.cell_size, heatmap_downsample=self.heatmap_downsample
+        )
 
 
 class CM2(nn.Module):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES
+from habitat_extensions.conventions import DEFAULT_MAP, NUM_OCCUPANCY_CLASSES
 from habitat_extensions.semantics import NUM_CM2_CLASSES
 
 from .attention import CrossModalAttention
@@ -36,7 +36,7 @@ class MapPredictor(nn.Module):
         feature_dim: int = 128,
         num_heads: int = 4,
         attention_depth: int = 1,
-        map_size: int = 192,
+        map_size: int = DEFAULT_MAP.size,
         unet_widths: tuple[int, ...] = DEFAULT_MAP_UNET_WIDTHS,
         use_map_attention: bool = True,
         map_encoder_weights: str | None = None,

@@ -20,6 +20,7 @@ from habitat.core.registry import registry
 from habitat.core.simulator import Sensor, SensorTypes
 
 from habitat_extensions.conventions import (
+    DEFAULT_MAP,
     NUM_OCCUPANCY_CLASSES,
     NUM_WAYPOINTS,
     MapGeometry,
@@ -81,7 +82,8 @@ def _is_reset(kwargs: dict) -> bool:
 
 def _map_geometry(config: Any) -> MapGeometry:
     return MapGeometry(
-        size=int(config_get(config, "map_size", 192)), cell_size=float(config_get(config, "cell_size", 0.05))
+        size=int(config_get(config, "map_size", DEFAULT_MAP.size)),
+        cell_size=float(config_get(config, "cell_size", DEFAULT_MAP.cell_size)),
     )
 
 

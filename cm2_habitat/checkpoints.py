@@ -1,0 +1,202 @@
+"""CM2 checkpoint I/O: save, load, list, RNG state, and the map geometry a checkpoint was trained for.
+
+A checkpoint (``ckpt.<id>.pth``, habitat-baselines naming) is a dict:
+
+- ``state_dict``: the trainable weights and buffers, *without* the frozen part of the instruction encoder (its
+  pretrained transformer, which training never changes): 22.7M of 32.3M parameters of the default model;
+- ``text_encoder``: ``{"name", "sha256", "keys"}``, the frozen encoder's name and a hash of its weights, checked
+  against the encoder built from that name when the checkpoint is loaded;
+- ``geometry``: the map geometry (``size``, ``cell_size``, ``heatmap_downsample``) the model was trained on;
+- ``config``: the whole resolved config of the run; ``extra_state``: update, samples seen, checkpoint id, RNG
+  state of every rank (what resuming needs), world size, time;
+- ``optimizer``: only in the latest checkpoint of a training run (what resuming needs; older ones drop it).
+
+Checkpoints written before this layout (full state dict, optimizer in every file, no geometry record) still
+load: their frozen weights are checked against the built encoder's instead of a hash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from habitat_baselines.utils.common import get_checkpoint_id
+from omegaconf import OmegaConf
+from torch import nn
+
+from cm2_habitat.configs import model_config
+from cm2_habitat.models import CM2
+from habitat_extensions.conventions import DEFAULT_MAP
+from habitat_extensions.utils import atomic_path
+
+CHECKPOINT_KEYS = ("state_dict", "config", "extra_state")
+FROZEN_PREFIX = "text_encoder.transformer."
+
+
+# ---- atomic files, listing -----------------------------------------------------------------------------------
+def atomic_torch_save(obj: Any, path: str | Path) -> None:
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+
+
+def list_checkpoints(folder: str) -> list[str]:
+    """``ckpt.<id>.pth`` files of a folder, by id (habitat-baselines naming)."""
+    if not os.path.isdir(folder):
+        return []
+    found = []
+    for name in os.listdir(folder):
+        if name.startswith("ckpt.") and name.endswith(".pth"):
+            ckpt_id = get_checkpoint_id(name)
+            if ckpt_id is not None:
+                found.append((ckpt_id, os.path.join(folder, name)))
+    return [p for _, p in sorted(found)]
+
+
+# ---- RNG state -------------------------------------------------------------------------------------------------
+def rng_state() -> dict:
+    # The legacy global numpy RNG is what third-party code draws from, so it is the state to keep.
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}  # noqa: NPY002
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])  # noqa: NPY002
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# ---- map geometry ----------------------------------------------------------------------------------------------
+def checkpoint_geometry(checkpoint: dict) -> dict[str, Any]:
+    """The geometry record of a checkpoint; older checkpoints name only ``cm2.model.map_size``."""
+    if "geometry" in checkpoint:
+        return dict(checkpoint["geometry"])
+    model = checkpoint["config"].get("cm2", {}).get("model", {})
+    return {
+        "size": int(model.get("map_size", DEFAULT_MAP.size)),
+        "cell_size": float(model.get("cell_size", DEFAULT_MAP.cell_size)),
+        "heatmap_downsample": int(model.get("heatmap_downsample", DEFAULT_MAP.heatmap_downsample)),
+    }
+
+
+# ---- the frozen text encoder -----------------------------------------------------------------------------------
+def frozen_keys(model: nn.Module) -> list[str]:
+    """State-dict keys of the frozen instruction transformer (parameters that never train, and its buffers)."""
+    trainable = {name for name, p in model.named_parameters() if p.requires_grad}
+    return [k for k in model.state_dict() if k.startswith(FROZEN_PREFIX) and k not in trainable]
+
+
+def tensors_sha256(state: dict[str, torch.Tensor], keys: list[str]) -> str:
+    digest = hashlib.sha256()
+    for key in sorted(keys):
+        tensor = state[key].detach().cpu().contiguous()
+        digest.update(f"{key}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
+        digest.update(tensor.view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
+    return digest.hexdigest()
+
+
+def text_encoder_record(model: CM2) -> dict[str, Any]:
+    keys = frozen_keys(model)
+    return {
+        "name": model.config.text_encoder_name_or_path,
+        "sha256": tensors_sha256(model.state_dict(), keys),
+        "keys": len(keys),
+    }
+
+
+def trainable_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
+    """The model's state dict without the frozen instruction transformer."""
+    frozen = set(frozen_keys(model))
+    return {k: v for k, v in model.state_dict().items() if k not in frozen}
+
+
+# ---- save / load -----------------------------------------------------------------------------------------------
+def save_checkpoint(path: str | Path, checkpoint: dict, previous: str | None = None) -> None:
+    """Write ``checkpoint`` atomically; then drop the optimizer state from ``previous`` (the run's last
+    checkpoint until now), which only the latest checkpoint needs. A kill in between leaves both with it."""
+    atomic_torch_save(checkpoint, path)
+    if previous is not None and os.path.isfile(previous):
+        old = torch.load(previous, map_location="cpu", weights_only=False)
+        if isinstance(old, dict) and old.pop("optimizer", None) is not None:
+            atomic_torch_save(old, previous)
+
+
+def load_checkpoint_file(path: str) -> dict:
+    """A CM2 checkpoint, with an error that names the file and what is wrong with it."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"checkpoint {path!r} does not exist")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:
+        raise ValueError(f"checkpoint {path!r} is not a readable torch checkpoint: {err}") from err
+    if not isinstance(checkpoint, dict) or any(k not in checkpoint for k in CHECKPOINT_KEYS):
+        have = sorted(checkpoint) if isinstance(checkpoint, dict) else type(checkpoint).__name__
+        raise ValueError(
+            f"checkpoint {path!r} is not a CM2 checkpoint: needs keys {CHECKPOINT_KEYS}, has {have}"
+        )
+    return checkpoint
+
+
+def load_weights(model: CM2, checkpoint: dict, path: str) -> None:
+    """Load a checkpoint's weights into ``model`` (built with the checkpoint's ``cm2.model``).
+
+    The frozen encoder is the one ``model`` built from its name: its hash must be the recorded one. A checkpoint
+    of the older layout holds the frozen weights too; they are loaded as saved. A mismatch of keys or shapes is
+    a ValueError naming the file and ``cm2.model``.
+    """
+    state = checkpoint["state_dict"]
+    record = checkpoint.get("text_encoder")
+    if record is not None:
+        built = text_encoder_record(model)
+        if (record["name"], record["sha256"]) != (built["name"], built["sha256"]):
+            raise ValueError(
+                f"checkpoint {path!r} was trained with the frozen text encoder {record['name']!r} "
+                f"({record['keys']} frozen tensors, sha256 {record['sha256'][:12]}), but the model of this "
+                f"config (cm2.model) has {built['name']!r} ({built['keys']} frozen tensors, sha256 "
+                f"{built['sha256'][:12]}): text_encoder_name_or_path or trainable_bert_layers differ"
+            )
+        state = {**model.state_dict(), **state}
+        unknown = sorted(set(checkpoint["state_dict"]) - set(model.state_dict()))
+        if unknown:
+            raise ValueError(
+                f"checkpoint {path!r} does not match the model of this config (cm2.model): unexpected keys "
+                f"{unknown[:5]}"
+            )
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as err:
+        raise ValueError(
+            f"checkpoint {path!r} does not match the model of this config (cm2.model): {err}"
+        ) from err
+
+
+def model_from_checkpoint(path: str) -> CM2:
+    """The eval-mode :class:`~cm2_habitat.models.CM2` of a checkpoint, built with the checkpoint's own
+    ``cm2.model`` settings (for offline analysis: map metrics, figures)."""
+    checkpoint = load_checkpoint_file(path)
+    model = CM2(model_config(OmegaConf.create(checkpoint["config"]["cm2"])))
+    load_weights(model, checkpoint, path)
+    return model.eval()
+
+
+__all__ = [
+    "atomic_torch_save",
+    "checkpoint_geometry",
+    "list_checkpoints",
+    "load_checkpoint_file",
+    "load_weights",
+    "model_from_checkpoint",
+    "rng_state",
+    "save_checkpoint",
+    "set_rng_state",
+    "text_encoder_record",
+    "trainable_state_dict",
+]

@@ -1,0 +1,133 @@
+"""The one VectorEnv episode loop: collection, evaluation and inference each run every episode of a list once.
+
+:func:`run_episodes` owns the environments (construction, reset, stepping, pausing an env once its episodes are
+done, closing); what happens at each step is an :class:`EpisodeAgent`'s: it chooses the actions and keeps its
+own per-environment state, which the loop tells it to reset (``first``), finish (:meth:`EpisodeAgent.end_episode`)
+or drop (:meth:`EpisodeAgent.drop_env`, when an env is paused).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import tqdm
+from habitat import VectorEnv
+from habitat.config import read_write
+from habitat_baselines.utils.common import batch_obs
+from omegaconf import OmegaConf
+
+from cm2_habitat.envs import construct_envs, dataset_episodes
+from habitat_extensions.conventions import Action
+
+
+def split_config(config: Any, split: str) -> Any:
+    """A copy of ``config`` on ``split``, with a fixed, non-repeating episode order (no shuffling, no scene
+    switching by step count): collection and evaluation each run every episode exactly once."""
+    cfg = config.copy()
+    with read_write(cfg):
+        cfg.habitat.dataset.split = split
+        # Workers see only ``habitat.*`` (RLEnv takes that subtree): resolve ${cm2.*} interpolations here
+        # (after setting the split, which measures such as ndtw interpolate).
+        OmegaConf.resolve(cfg)
+        it = cfg.habitat.environment.iterator_options
+        it.shuffle = False
+        it.group_by_scene = True
+        it.max_scene_repeat_episodes = -1
+        it.max_scene_repeat_steps = -1
+        # habitat's InstructionSensor returns a raw string that batch_obs cannot batch; instruction_tokens
+        # carries the instruction instead.
+        cfg.habitat.task.lab_sensors = {
+            k: v for k, v in cfg.habitat.task.lab_sensors.items() if v.type != "InstructionSensor"
+        }
+    return cfg
+
+
+def split_episode_ids(cfg: Any, limit: int = -1) -> list[str]:
+    """The sorted episode ids of ``cfg``'s split (the first ``limit`` when > 0); an empty split is an error."""
+    ids = sorted(str(e.episode_id) for e in dataset_episodes(cfg))
+    if not ids:
+        raise ValueError(
+            f"split {cfg.habitat.dataset.split!r} of {cfg.habitat.dataset.data_path} has no episodes"
+        )
+    return ids[:limit] if limit > 0 else ids
+
+
+def action_of(action: Any) -> int:
+    """The discrete action of a step's action (an int, or habitat's ``{"action": a, "action_args": ...}``)."""
+    return int(action["action"] if isinstance(action, dict) else action)
+
+
+class EpisodeAgent:
+    """What :func:`run_episodes` calls; the defaults do nothing. Env indices are those of the running envs."""
+
+    def begin(self, envs: VectorEnv) -> None:
+        """Once, before the first reset."""
+
+    def act(
+        self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
+    ) -> list[Any]:
+        """The actions of every running env. observations: batched (``batch_obs``); episodes: each env's
+        current episode (all info); steps: the step index within it; first (B,) bool: an episode's first step."""
+        raise NotImplementedError
+
+    def should_stop(self) -> bool:
+        """True ends every running episode after this step's :meth:`act` (with an empty info)."""
+        return False
+
+    def after_step(self, infos: list[dict]) -> None:
+        """The step's info of every env (taken in the worker before an auto-reset)."""
+
+    def end_episode(self, i: int, episode: Any, info: dict, stopped: bool) -> None:
+        """Env ``i`` finished ``episode``; stopped: its last action was STOP."""
+
+    def drop_env(self, i: int) -> None:
+        """Env ``i`` is paused (all its episodes are done): drop its state; later envs shift down by one."""
+
+
+def _current_episodes(envs: VectorEnv) -> list[Any]:
+    return envs.call(["current_episode"] * envs.num_envs, [{"all_info": True}] * envs.num_envs)
+
+
+def run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: str) -> None:
+    """Run every episode of ``episode_ids`` once (``cfg``: a :func:`split_config`), stepping with ``agent``."""
+    envs = construct_envs(cfg, episode_ids=episode_ids, shuffle_scenes=False)
+    try:
+        agent.begin(envs)
+        remaining = list(envs.number_of_episodes)
+        observations = envs.reset()
+        episodes = _current_episodes(envs)
+        steps, first = [0] * envs.num_envs, [True] * envs.num_envs
+        bar = tqdm.tqdm(total=sum(remaining), desc=desc, dynamic_ncols=True)
+        while envs.num_envs > 0:
+            actions = agent.act(batch_obs(observations), episodes, steps, torch.tensor(first))
+            if agent.should_stop():
+                for i in range(envs.num_envs):
+                    agent.end_episode(i, episodes[i], {}, stopped=False)
+                break
+            results = envs.step(actions)
+            observations = [r[0] for r in results]
+            first = [bool(r[2]) for r in results]
+            infos = [r[3] for r in results]
+            agent.after_step(infos)
+            finished = [i for i, done in enumerate(first) if done]
+            for i in finished:
+                agent.end_episode(i, episodes[i], infos[i], action_of(actions[i]) == int(Action.STOP))
+                remaining[i] -= 1
+                bar.update(1)
+            steps = [0 if done else t + 1 for done, t in zip(first, steps)]
+            if not finished:
+                continue
+            new = _current_episodes(envs)
+            episodes = [new[i] if first[i] else episodes[i] for i in range(len(episodes))]
+            for i in sorted((i for i in finished if remaining[i] <= 0), reverse=True):
+                envs.pause_at(i)
+                agent.drop_env(i)
+                for per_env in (remaining, episodes, steps, first, observations):
+                    del per_env[i]
+        bar.close()
+    finally:
+        envs.close()
+
+
+__all__ = ["EpisodeAgent", "action_of", "run_episodes", "split_config", "split_episode_ids"]

@@ -1,0 +1,381 @@
+"""Training loops: the RGB segmenter's pretraining and CM2's joint map + path training.
+
+:func:`train_cm2` reads top to bottom: build, resume, then one update per loop turn (forward, finite check,
+backward, step, log, checkpoint). The pieces with state of their own are small classes: :class:`CheckpointWriter`
+(checkpoint ids and the optimizer state that only the latest checkpoint keeps), :class:`TrainMeters` (map and
+waypoint metrics between two log lines) and :class:`LossLog` (``losses.jsonl``, truncated on resume).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import tqdm
+from habitat import logger
+from habitat_baselines.common.tensorboard_utils import TensorboardWriter, get_writer
+from omegaconf import OmegaConf
+from torch.nn.parallel import DistributedDataParallel
+
+from cm2_habitat.checkpoints import (
+    atomic_torch_save,
+    checkpoint_geometry,
+    list_checkpoints,
+    load_checkpoint_file,
+    load_weights,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+    text_encoder_record,
+    trainable_state_dict,
+)
+from cm2_habitat.configs import (
+    check_geometry,
+    check_sensor_geometry,
+    geometry_record,
+    loss_config,
+    model_config,
+)
+from cm2_habitat.data.dataset import CM2SampleDataset, ResumableBatchSampler, collate
+from cm2_habitat.data.frames import FrameDataset
+from cm2_habitat.models import CM2, CM2Loss, ConfusionMatrix, PCWMeter, RGBSegmentationUNet, decode_waypoints
+from cm2_habitat.models.precision import autocast, resolve_precision
+from cm2_habitat.pictures import training_example_image
+from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES, MapGeometry
+from habitat_extensions.semantics import NUM_CM2_CLASSES
+from habitat_extensions.utils import atomic_write_text
+
+
+class NonFiniteLossError(FloatingPointError):
+    pass
+
+
+@dataclass(frozen=True)
+class Ranks:
+    """This process's place in a (possibly single-process) distributed run."""
+
+    rank: int = 0
+    world_size: int = 1
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002
+    torch.manual_seed(seed)
+
+
+def open_writer(config: Any, ranks: Ranks) -> TensorboardWriter:
+    if ranks.rank != 0:
+        return TensorboardWriter("")  # a no-op writer on other ranks
+    os.makedirs(config.habitat_baselines.tensorboard_dir, exist_ok=True)
+    return get_writer(config, flush_secs=30)
+
+
+# ---- segmenter pretraining -----------------------------------------------------------------------------------
+def train_segmenter(config: Any, device: torch.device) -> None:
+    """Pretrain the RGB segmentation UNet on the collected frames; writes ``cm2.segmenter.checkpoint``."""
+    seg = config.cm2.segmenter
+    seed_everything(int(config.cm2.seed))
+    dataset = FrameDataset(seg.frames_path, use_depth=seg.use_depth, downsample=seg.input_downsample)
+    net = RGBSegmentationUNet(use_depth=seg.use_depth, widths=tuple(seg.widths)).to(device)
+    optimizer = torch.optim.Adam(net.parameters(), lr=seg.lr)
+    train_dtype = resolve_precision(config.cm2.train.precision, device, "cm2.train.precision")
+    generator = torch.Generator().manual_seed(int(config.cm2.seed))
+    log_every = max(1, config.habitat_baselines.log_interval)
+    with open_writer(config, Ranks()) as writer:
+        for update in tqdm.trange(int(seg.num_updates), desc="segmenter", dynamic_ncols=True):
+            idx = torch.randint(len(dataset), (int(seg.batch_size),), generator=generator).tolist()
+            images, labels = dataset.batch(idx)
+            labels = labels.to(device)
+            with autocast(train_dtype, device):
+                logits = net(images.to(device))
+            logits = logits.float()
+            loss = torch.nn.functional.cross_entropy(logits, labels)
+            if not torch.isfinite(loss):
+                raise NonFiniteLossError(f"segmenter loss is {loss.item()} at update {update}")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            if update % log_every == 0:
+                accuracy = (logits.argmax(1) == labels).float().mean().item()
+                writer.add_scalar("segmenter/loss", loss.item(), update)
+                writer.add_scalar("segmenter/pixel_accuracy", accuracy, update)
+    atomic_torch_save(
+        {
+            "state_dict": net.state_dict(),
+            "use_depth": bool(seg.use_depth),
+            "widths": list(seg.widths),
+            "num_updates": int(seg.num_updates),
+        },
+        seg.checkpoint,
+    )
+    logger.info(f"segmenter saved to {seg.checkpoint}")
+
+
+# ---- CM2 training: the pieces with state ---------------------------------------------------------------------
+@dataclass
+class Progress:
+    """Where training stands: the next update, samples this rank has consumed, the next checkpoint id and the
+    checkpoint it resumed from (None: a fresh run)."""
+
+    update: int = 0
+    samples_seen: int = 0
+    next_checkpoint_id: int = 0
+    last_checkpoint: str | None = None
+
+
+def resume(folder: str, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ranks) -> Progress:
+    """Load the latest checkpoint of ``folder`` (weights, optimizer, this rank's RNG state), if there is one."""
+    checkpoints = list_checkpoints(folder)
+    if not checkpoints:
+        return Progress()
+    path = checkpoints[-1]
+    checkpoint = load_checkpoint_file(path)
+    check_geometry(
+        checkpoint_geometry(checkpoint), model.config.geometry, f"checkpoint {path!r}", "cm2.model's"
+    )
+    load_weights(model, checkpoint, path)
+    if "optimizer" not in checkpoint:
+        raise ValueError(f"checkpoint {path!r} has no optimizer state to resume from (not a run's latest)")
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    extra = checkpoint["extra_state"]
+    rng = extra["rng"]
+    set_rng_state(rng[ranks.rank] if isinstance(rng, list) and len(rng) > ranks.rank else rng)
+    logger.info(f"resuming from {path} at update {int(extra['update'])}")
+    return Progress(int(extra["update"]), int(extra["samples_seen"]), int(extra["checkpoint_id"]) + 1, path)
+
+
+class CheckpointWriter:
+    """Writes ``ckpt.<id>.pth`` (rank 0; the RNG states are gathered from every rank): the trainable weights, the
+    frozen encoder's record, the geometry, the config, the optimizer (dropped from the previous checkpoint)."""
+
+    def __init__(
+        self, config: Any, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ranks, progress: Progress
+    ):
+        self.folder = config.habitat_baselines.checkpoint_folder
+        self.config = OmegaConf.to_container(config, resolve=True)
+        self.model, self.optimizer, self.ranks = model, optimizer, ranks
+        self.next_id, self.previous = progress.next_checkpoint_id, progress.last_checkpoint
+        self.text_encoder = text_encoder_record(model)  # the frozen weights never change: hash them once
+
+    def _rng_states(self) -> Any:
+        states: Any = rng_state()
+        if self.ranks.world_size > 1:  # a collective: every rank calls save()
+            gathered: list[Any] = [None] * self.ranks.world_size
+            torch.distributed.all_gather_object(gathered, states)
+            states = gathered
+        return states
+
+    def save(self, update: int, samples_seen: int) -> str:
+        """Checkpoint the state after ``update`` updates; returns the path."""
+        checkpoint = {
+            "state_dict": trainable_state_dict(self.model),
+            "text_encoder": self.text_encoder,
+            "geometry": geometry_record(self.model.config.geometry),
+            "optimizer": self.optimizer.state_dict(),
+            "config": self.config,
+            "extra_state": {
+                "update": update,
+                "samples_seen": samples_seen,
+                "checkpoint_id": self.next_id,
+                "rng": self._rng_states(),
+                "world_size": self.ranks.world_size,
+                "time": time.time(),
+            },
+        }
+        path = os.path.join(self.folder, f"ckpt.{self.next_id}.pth")
+        if self.ranks.rank == 0:
+            save_checkpoint(path, checkpoint, previous=self.previous)
+        self.next_id, self.previous = self.next_id + 1, path
+        return path
+
+
+class LossLog:
+    """``losses.jsonl`` of the tensorboard folder: one line per update (rank 0)."""
+
+    def __init__(self, folder: str, resume_update: int, ranks: Ranks) -> None:
+        self.path, self.active = Path(folder) / "losses.jsonl", ranks.rank == 0
+        if self.active:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._truncate(resume_update - 1)
+
+    def _truncate(self, max_update: int) -> None:
+        """Drop log lines past the checkpoint a run resumes from (they are recomputed)."""
+        if not self.path.is_file():
+            return
+        lines = self.path.read_text().splitlines()
+        keep = [line for line in lines if line and json.loads(line)["update"] <= max_update]
+        atomic_write_text(self.path, "".join(line + "\n" for line in keep))
+
+    def append(self, record: dict) -> None:
+        if self.active:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+
+
+class TrainMeters:
+    """PCW of the decoded waypoints and, for CM2, occupancy / semantic IoU and F1, between two log lines."""
+
+    def __init__(self, num_waypoints: int, geometry: MapGeometry) -> None:
+        self.num_waypoints, self.geometry = num_waypoints, geometry
+        self.occupancy, self.semantic = (
+            ConfusionMatrix(NUM_OCCUPANCY_CLASSES),
+            ConfusionMatrix(NUM_CM2_CLASSES),
+        )
+        self.pcw = PCWMeter(num_waypoints, geometry)
+
+    @torch.no_grad()
+    def update(self, outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> None:
+        decoded = decode_waypoints(outputs["waypoint_heatmaps"].detach(), self.geometry)
+        self.pcw.update(decoded.heatmap_rc.cpu(), batch["waypoint_rc"].cpu(), batch["waypoint_visible"].cpu())
+        if "occupancy_logits" in outputs:
+            self.occupancy.update(outputs["occupancy_logits"].detach(), batch["occupancy_target"])
+            self.semantic.update(outputs["semantic_logits"].detach(), batch["semantic_target"])
+
+    def compute_and_reset(self, has_maps: bool) -> dict[str, float]:
+        metrics = {"pcw": float(self.pcw.compute()["pcw"])}
+        if has_maps:
+            occ, sem = self.occupancy.compute(), self.semantic.compute()
+            metrics.update(
+                {
+                    "occupancy_iou": float(occ["mean_iou"]),
+                    "occupancy_f1": float(occ["mean_f1"]),
+                    "semantic_iou": float(sem["mean_iou"]),
+                    "semantic_f1": float(sem["mean_f1"]),
+                }
+            )
+        self.occupancy.reset(), self.semantic.reset()
+        self.pcw = PCWMeter(self.num_waypoints, self.geometry)
+        return metrics
+
+
+# ---- CM2 training: the steps ---------------------------------------------------------------------------------
+def make_loader(
+    dataset: CM2SampleDataset, config: Any, ranks: Ranks, start_sample: int
+) -> torch.utils.data.DataLoader:
+    seed, tc = int(config.cm2.seed), config.cm2.train
+    sampler = ResumableBatchSampler(
+        len(dataset), int(tc.batch_size), seed, ranks.rank, ranks.world_size, start_sample=start_sample
+    )
+    return torch.utils.data.DataLoader(
+        dataset,
+        batch_sampler=sampler,
+        collate_fn=collate,
+        num_workers=int(tc.num_workers),
+        generator=torch.Generator().manual_seed(seed),
+    )
+
+
+def checkpoint_interval(hb: Any) -> int:
+    """Updates between checkpoints: ``checkpoint_interval``, or ``num_updates / num_checkpoints`` when <= 0."""
+    interval = int(hb.checkpoint_interval)
+    if interval <= 0:
+        interval = max(1, math.ceil(int(hb.num_updates) / max(1, int(hb.num_checkpoints))))
+    return interval
+
+
+def all_finite(loss: torch.Tensor, ranks: Ranks) -> bool:
+    """Whether the loss is finite on every rank (a collective under DDP)."""
+    finite = torch.isfinite(loss).float()
+    if ranks.world_size > 1:
+        torch.distributed.all_reduce(finite, op=torch.distributed.ReduceOp.MIN)
+    return finite.item() >= 1
+
+
+@torch.no_grad()
+def loss_record(update: int, losses: dict[str, torch.Tensor], ranks: Ranks) -> dict[str, float]:
+    """The update's loss terms, averaged over ranks."""
+    values = torch.stack([v.detach().float() for v in losses.values()])
+    if ranks.world_size > 1:
+        torch.distributed.all_reduce(values)
+        values /= ranks.world_size
+    return {"update": update, **{k: float(v) for k, v in zip(losses, values.tolist())}}
+
+
+def train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
+    """Joint map + path training on ``cm2.data.store_path``, resumed from the latest checkpoint if any."""
+    hb, tc = config.habitat_baselines, config.cm2.train
+    seed_everything(int(config.cm2.seed) + ranks.rank)
+    if tc.deterministic:
+        torch.use_deterministic_algorithms(True)
+    model = CM2(model_config(config.cm2)).to(device)
+    criterion = CM2Loss(loss_config(config.cm2)).to(device)
+    train_dtype = resolve_precision(tc.precision, device, "cm2.train.precision")
+    logger.info(f"training CM2 in {train_dtype} (cm2.train.precision={tc.precision!r})")
+    geometry = check_sensor_geometry(config)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=tc.lr, weight_decay=tc.weight_decay)
+    dataset = CM2SampleDataset(config.cm2.data.store_path, geometry, model.config.variant)
+    progress = resume(hb.checkpoint_folder, model, optimizer, ranks)
+    loss_log = LossLog(hb.tensorboard_dir, progress.update, ranks)
+    saver = CheckpointWriter(config, model, optimizer, ranks, progress)
+    ddp_model: torch.nn.Module = model
+    if ranks.world_size > 1:
+        ddp_model = DistributedDataParallel(model, device_ids=[device] if device.type == "cuda" else None)
+    loader = make_loader(dataset, config, ranks, progress.samples_seen)
+    num_updates, interval, batch_size = int(hb.num_updates), checkpoint_interval(hb), int(tc.batch_size)
+    log_every, image_every = max(1, int(hb.log_interval)), int(tc.image_interval)
+    meters = TrainMeters(model.config.num_waypoints, geometry)
+
+    model.train()
+    t0, samples_since_t0 = time.time(), 0
+    bar = tqdm.tqdm(
+        total=num_updates, initial=progress.update, desc="cm2", dynamic_ncols=True, disable=ranks.rank != 0
+    )
+    with open_writer(config, ranks) as writer:
+        batches = iter(loader)
+        for update in range(progress.update, num_updates):
+            batch = {k: v.to(device, non_blocking=True) for k, v in next(batches).items()}
+            with autocast(train_dtype, device):
+                outputs = ddp_model(batch)
+            outputs = {k: v.float() for k, v in outputs.items()}  # losses and metrics in fp32
+            losses = criterion(outputs, batch)
+            if not all_finite(losses["loss"], ranks):
+                # The state before this update, for inspection / resume with other settings.
+                path = saver.save(update, progress.samples_seen)
+                terms = {k: round(float(v.detach()), 4) for k, v in losses.items()}
+                raise NonFiniteLossError(
+                    f"non-finite CM2 loss at update {update} (terms {terms}); state saved as {path}. "
+                    "Lower cm2.train.lr or check the data."
+                )
+            optimizer.zero_grad(set_to_none=True)
+            losses[
+                "loss"
+            ].backward()  # one backward pass through map + path predictors: L = l_wp L_wp + l_m L_m
+            if tc.max_grad_norm > 0:
+                torch.nn.utils.clip_grad_norm_(params, tc.max_grad_norm)
+            optimizer.step()
+            progress.samples_seen += batch_size
+            samples_since_t0 += batch_size * ranks.world_size
+
+            record = loss_record(update, losses, ranks)
+            meters.update(outputs, batch)
+            if ranks.rank == 0:
+                loss_log.append(record)
+                for k, v in record.items():
+                    if k != "update":
+                        writer.add_scalar(f"train/{k}", v, update)
+                if (update + 1) % log_every == 0 or update + 1 == num_updates:
+                    metrics = meters.compute_and_reset("occupancy_logits" in outputs)
+                    metrics["samples_per_s"] = samples_since_t0 / max(time.time() - t0, 1e-9)
+                    for k, v in metrics.items():
+                        writer.add_scalar(f"train/{k}", v, update)
+                    bar.set_postfix(loss=f"{record['loss']:.3f}", pcw=f"{metrics['pcw']:.2f}")
+                if image_every > 0 and update % image_every == 0:
+                    image = training_example_image(batch, outputs, geometry)
+                    writer.add_image("train/example", image, update, dataformats="HWC")
+            bar.update(1)
+            if (update + 1) % interval == 0 or update + 1 == num_updates:
+                saver.save(update + 1, progress.samples_seen)
+    bar.close()
+
+
+__all__ = ["NonFiniteLossError", "Ranks", "train_cm2", "train_segmenter"]
