@@ -176,3 +176,23 @@ def test_fuzzed_dataset_files_fail_clearly_or_load(generated: Path, tmp_path: Pa
             assert len(episodes) == 3
             outcomes["loaded"] += 1
     assert outcomes["error"] >= 12  # every truncation at least
+
+
+def test_readme_split_override_parses_as_written() -> None:
+    """The README's example override, split as the shell splits it, composes to the literal pattern."""
+    import re
+    import shlex
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    example = re.search(r"needs two quotes.*?`('habitat.dataset.data_path=[^`]+)`", readme, re.S)
+    assert example is not None
+    (override,) = shlex.split(example.group(1))
+    config = compose_config("cm2", [override])
+    assert (
+        config.habitat.dataset.data_path
+        == "data/datasets/R2R_VLNCE_v1-3_preprocessed/{split}/{split}.json.gz"
+    )
+    from hydra.errors import OverrideParseException
+
+    with pytest.raises(OverrideParseException):  # the form the README showed before
+        compose_config("cm2", [override.replace('"', "")])
