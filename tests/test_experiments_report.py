@@ -9,7 +9,10 @@ import pytest
 
 from experiments import cm2_runs, report
 from experiments.common import atomic_write_json, config_hash
-from experiments.report import Results, fmt
+from experiments.reporting import tables, verdicts
+from experiments.reporting.cells import fmt
+from experiments.reporting.paper import PAPER_TABLE4
+from experiments.reporting.results import Results
 from experiments.variants import BUDGETS, closure, plan
 
 
@@ -158,12 +161,12 @@ def test_fmt_cells() -> None:
 
 def test_table1_cells_subset_and_full() -> None:
     res = fake_results()
-    t = report.table1(res, on_subset=True)
+    t = tables.table1(res, on_subset=True)
     # Random on the subset {1, 2}: successes [1, 0] -> SR 50 %, SPL 25 %, TL 8.00, NE (1 + 6) / 2 = 3.50.
     r = _row(t, "Random")
     assert r[1] == "2 / 2"
     assert r[2:9] == ["8.00", "3.50", "50.0", "50.0", "25.0", "50.0", "25.0"]
-    full = _row(report.table1(res, on_subset=False, paper=False), "Random")
+    full = _row(tables.table1(res, on_subset=False, paper=False), "Random")
     assert full[1] == "4 / 4" and full[2:7] == ["8.00", "4.75", "25.0", "25.0", "12.5"]
     cm2 = _row(t, "CM2")
     assert cm2[1] == "100 / 100" and cm2[2:9] == ["9.88", "3.21", "50.0", "40.0", "30.0", "60.0", "30.0"]
@@ -177,10 +180,10 @@ def test_table1_cells_subset_and_full() -> None:
 
 def test_table3_and_table4_cells() -> None:
     res = fake_results()
-    t3 = report.table3(res)
+    t3 = tables.table3(res)
     assert _row(t3, "CM2")[1:8] == ["28.3", "42.2", "76.5", "28.3", "42.2", "76.5", "77"]
     assert _row(t3, "CM2-w/o-MapAttn")[1:7] == ["30.0", "40.0", "70.0", "21.2", "33.2", "71.1"]
-    t4 = report.split_table(res, ("cm2_gt_tau1.5", "cm2_gt", "cm2_gt_384"), "val_seen", report.PAPER_TABLE4)
+    t4 = tables.split_table(res, ("cm2_gt_tau1.5", "cm2_gt", "cm2_gt_384"), "val_seen", PAPER_TABLE4)
     assert _row(t4, "CM2-GT, τ=1.5")[1:7] == ["100", "9.88", "3.21", "60.0", "50.0", "47.0"]
     assert _row(t4, "CM2-GT, τ=1.5")[9:14] == ["10.18", "5.01", "53.6", "49.5", "45.1"]
     assert _row(t4, "cm2_gt_384")[2:9] == ["failed"] * 7
@@ -188,24 +191,24 @@ def test_table3_and_table4_cells() -> None:
 
 def test_appendix_pcw_table_and_check() -> None:
     res = fake_results()
-    table = report.pcw_table(res)
+    table = tables.pcw_table(res)
     assert _row(table, "CM2-GT")[1:] == ["61.0", "50.0", "0.26", "0.46", "0.0", "9", "80", "val_seen"]
     assert _row(table, "w/o P0")[1:3] == ["55.0", "25.0"]
     assert _row(table, "map_cm2_gt_no_p0_no_xi")[1:] == ["–"] * 8  # not run
     # Runs from before the goal-confidence statistics: their cells are empty, the rest is shown.
-    assert _row(report.pcw_table(res, ("map_cm2",)), "CM2")[1:4] == ["76.5", "–", "–"]
-    checks = {e["name"].split(" (")[0]: e for e in report.check_expectations(res)}
+    assert _row(tables.pcw_table(res, ("map_cm2",)), "CM2")[1:4] == ["76.5", "–", "–"]
+    checks = {e["name"].split(" (")[0]: e for e in verdicts.check_expectations(res)}
     pcw = checks["Appendix: P⁰ and λξ help waypoint prediction"]
     # CM2-GT 61 % beats w/o P0 (55 %) but not lambda_xi = 0 (62 %).
     assert pcw["verdict"] == "not held"
     assert pcw["evidence"] == ["PCW: CM2-GT − w/o P0 = +6.0 pts", "PCW: CM2-GT − no xi = -1.0 pts"]
     del res.runs["map_cm2_gt_no_xi"]
-    checks = {e["name"].split(" (")[0]: e for e in report.check_expectations(res)}
+    checks = {e["name"].split(" (")[0]: e for e in verdicts.check_expectations(res)}
     assert checks["Appendix: P⁰ and λξ help waypoint prediction"]["verdict"] == "held"
 
 
 def test_expectations_verdicts() -> None:
-    checks = {e["name"].split(" (")[0]: e for e in report.check_expectations(fake_results())}
+    checks = {e["name"].split(" (")[0]: e for e in verdicts.check_expectations(fake_results())}
     assert checks["CM2-GT beats CM2"]["verdict"] == "held"
     # CM2 SR 40 % vs hand-crafted 2 % and random 50 % (subset of 2): random not beaten -> not held.
     assert checks["CM2 beats Random and Hand-crafted by a wide margin"]["verdict"].startswith("not held")
@@ -415,7 +418,7 @@ def test_scaling_section_and_checks() -> None:
     assert [c.strip() for c in pcw[0].strip("|").split("|")][1:] == [
         "70.0", "50.0", "0.55", "0.81", "45.5", "11", "80", "val_seen",
     ]  # fmt: skip
-    checks = {e["name"].split(" (")[0]: e for e in report.check_expectations(res)}
+    checks = {e["name"].split(" (")[0]: e for e in verdicts.check_expectations(res)}
     # Scaled SR 30 % < CM2-GT 55 % by 25 pts, beyond the noise of 100 episodes per side.
     assert checks["Data scaling: CM2-GT on scaled data beats CM2-GT"]["verdict"] == "not held"
     assert checks["Data scaling: larger τ trades SR for SPL"]["verdict"].startswith("held")
