@@ -118,6 +118,44 @@ def bench_eval(work: Path, map_size: int, steps: int) -> dict:
     }
 
 
+def checkpoint_bytes(map_size: int) -> dict:
+    """Serialized bytes of a checkpoint of the default model at ``map_size`` after one Adam step: the latest
+    (trainable weights + optimizer), an earlier one (trainable weights only) and the layout before (the whole
+    state dict, frozen text encoder included, and the optimizer, in every checkpoint)."""
+    import io
+
+    import torch
+
+    from cm2_habitat.checkpoints import text_encoder_record, trainable_state_dict
+    from cm2_habitat.configs import model_config
+    from cm2_habitat.models import CM2
+    from cm2_habitat.registration import compose_config
+
+    cfg = compose_config("cm2", [f"cm2.model.map_size={map_size}"])
+    model = CM2(model_config(cfg.cm2))
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=2e-4)
+    for p in params:
+        p.grad = torch.zeros_like(p)
+    optimizer.step()  # Adam's moments exist from the first step on
+
+    def size(obj: dict) -> int:
+        buf = io.BytesIO()
+        torch.save(obj, buf)
+        return buf.tell()
+
+    weights = {"state_dict": trainable_state_dict(model), "text_encoder": text_encoder_record(model)}
+    return {
+        "checkpoint_parameters_total": sum(p.numel() for p in model.parameters()),
+        "checkpoint_parameters_trainable": sum(p.numel() for p in params),
+        "checkpoint_bytes_latest": size({**weights, "optimizer": optimizer.state_dict()}),
+        "checkpoint_bytes_earlier": size(weights),
+        "checkpoint_bytes_before_every": size(
+            {"state_dict": model.state_dict(), "optimizer": optimizer.state_dict()}
+        ),
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--map-size", type=int, default=192)
@@ -172,6 +210,7 @@ def main() -> int:
             result["train_samples_per_s_cuda"] = bench_train(work, args.map_size, 20, args.batch_size, "cuda")
             result["cuda_device"] = torch.cuda.get_device_name()
         result.update(bench_eval(work, args.map_size, args.eval_steps))
+        result.update(checkpoint_bytes(args.map_size))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out, result, sort_keys=True)
