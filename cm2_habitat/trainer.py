@@ -18,6 +18,7 @@ from habitat_baselines.common.base_trainer import BaseTrainer
 from habitat_baselines.common.baseline_registry import baseline_registry
 from habitat_baselines.rl.ddppo.ddp_utils import get_distrib_size, init_distrib_slurm
 
+from cm2_habitat.config_checks import check_cm2_config
 from cm2_habitat.configs import STAGES
 from cm2_habitat.data.collect import collect_frames, collect_training_data
 from cm2_habitat.evaluation import evaluate_checkpoints
@@ -33,6 +34,7 @@ class CM2Trainer(BaseTrainer):
         super().__init__()
         if "cm2" not in config:
             raise KeyError("the config has no 'cm2' node: add '- /cm2: cm2_config_base' to its defaults list")
+        check_cm2_config(config.cm2)  # unknown keys and out-of-range values stop here, before any work
         self.config = config
         self.ranks = Ranks()
         self.local_rank = 0
