@@ -8,6 +8,7 @@ finite: goals are reachable, d0 >= 3 m).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -45,28 +46,31 @@ def scalar_metrics(info: Mapping[str, Any]) -> dict[str, float]:
     }
 
 
+def finite_mean(values: Sequence[float]) -> float:
+    """Mean of the finite values, summed in order (NaN when there are none)."""
+    good = [float(v) for v in values if math.isfinite(float(v))]
+    return sum(good) / len(good) if good else float("nan")
+
+
 def aggregate(
     episodes: Sequence[Mapping[str, Any]],
     names: Sequence[str] = tuple(EPISODE_KEYS),
     keep_absent: bool = False,
+    count_nonfinite: bool = True,
 ) -> dict[str, Any]:
-    """Means of the per-episode metrics ``names`` (NaN / inf values are excluded and counted as
-    ``<name>_nonfinite_episodes``, never averaged in). A name no episode carries is left out, or NaN with
-    ``keep_absent``."""
+    """``num_episodes`` and the mean of each metric of ``names`` over the episodes that carry it (NaN / inf
+    values are left out of the mean). A name no episode carries is omitted, or NaN with ``keep_absent`` (the
+    experiments' tables); with ``count_nonfinite``, ``<name>_nonfinite_episodes`` counts the left-out values."""
     stats: dict[str, Any] = {"num_episodes": len(episodes)}
     for name in names:
-        values = np.array([episode_value(e, name) for e in episodes], dtype=np.float64)
-        present = np.array([any(k in e for k in EPISODE_KEYS[name]) for e in episodes], dtype=bool)
-        values = values[present] if present.size else values
-        if values.size == 0:
-            if keep_absent:
-                stats[name] = float("nan")
+        values = [episode_value(e, name) for e in episodes if any(k in e for k in EPISODE_KEYS[name])]
+        if not values and not keep_absent:
             continue
-        finite = np.isfinite(values)
-        stats[name] = float(values[finite].mean()) if finite.any() else float("nan")
-        if (~finite).any():
-            stats[f"{name}_nonfinite_episodes"] = int((~finite).sum())
+        stats[name] = finite_mean(values)
+        nonfinite = sum(not math.isfinite(v) for v in values)
+        if count_nonfinite and nonfinite:
+            stats[f"{name}_nonfinite_episodes"] = nonfinite
     return stats
 
 
-__all__ = ["EPISODE_KEYS", "NAV_METRICS", "aggregate", "episode_value", "scalar_metrics"]
+__all__ = ["EPISODE_KEYS", "NAV_METRICS", "aggregate", "episode_value", "finite_mean", "scalar_metrics"]

@@ -27,7 +27,8 @@ from typing import Any, Optional
 
 import numpy as np
 
-from experiments.common import NAV_METRICS, episode_value, finite_mean
+from cm2_habitat import episode_metrics
+from cm2_habitat.episode_metrics import NAV_METRICS
 from habitat_extensions.conventions import FORWARD_STEP_M, TURN_ANGLE_DEG, Action
 from habitat_extensions.embedded.datasets.generate import DATASET_NAME, STOP_RADIUS_M, WAYPOINT_RADIUS_M
 from habitat_extensions.io import read_json_gz
@@ -270,11 +271,10 @@ def aggregate(
     if episode_ids is not None:
         wanted = {str(e) for e in episode_ids}
         episodes = [e for e in episodes if str(e["episode_id"]) in wanted]
-    stats: dict[str, Any] = {"num_episodes": len(episodes)}
-    for name in NAV_METRICS:
-        stats[name] = finite_mean([episode_value(e["metrics"], name) for e in episodes])
-    stats["steps"] = finite_mean([e["metrics"].get("steps_taken", float("nan")) for e in episodes])
-    return stats
+    metrics = [e["metrics"] for e in episodes]
+    return episode_metrics.aggregate(
+        metrics, (*NAV_METRICS, "steps"), keep_absent=True, count_nonfinite=False
+    )
 
 
 @dataclass
