@@ -1,13 +1,16 @@
 """The whole CM2 pipeline on the embedded world, through ``python -m habitat_baselines.run`` subprocesses:
 
-    python -m cm2_habitat.main_job [--budget small|full] [--workdir .]
+    python -m cm2_habitat.main_job [--budget check|defaults] [--workdir .]
 
 1. the dataset (``python -m habitat_extensions.embedded.datasets.generate``) if ``data/datasets/...`` is missing;
 2. segmenter pretraining (``--config-name=rgb_segmentation``);
 3. data collection along the train reference paths + CM2 training (``--config-name=cm2``);
 4. evaluation of the last checkpoint on val_unseen (``habitat_baselines.evaluate=True``);
 then prints the metrics table. Every step is resumable: rerunning skips what is done.
-The small budget (default model, 192 x 192 maps; 80 updates of 4 samples, 4 val_unseen episodes of at most
+Budgets: ``check`` (the default) is a pipeline check, ``defaults`` runs the yaml defaults. They are named apart from
+the experiments runner's budgets (``python -m experiments.run --budget smoke|small|medium|full``: reproductions
+of the paper's tables at growing scale), so a budget name means one thing. The check budget (default model,
+192 x 192 maps; 80 updates of 4 samples, 4 val_unseen episodes of at most
 100 steps) takes about 4 minutes on 2 idle CPU cores (measured 4.2 min from an empty folder); it is a pipeline
 check, not a trained agent.
 """
@@ -25,7 +28,7 @@ from pathlib import Path
 DATASET = "data/datasets/R2R_VLNCE_v1-3_embedded"
 
 BUDGETS: dict[str, dict[str, list[str]]] = {
-    "small": {
+    "check": {
         "generate": ["--scenes", "6", "--episodes-per-scene", "8"],
         "segmenter": [
             "cm2.segmenter.num_frames=240",
@@ -49,7 +52,7 @@ BUDGETS: dict[str, dict[str, list[str]]] = {
             "cm2.segmenter.input_downsample=4",
         ],
     },
-    "full": {
+    "defaults": {
         "generate": [],
         "segmenter": [],
         "train": [],
@@ -78,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m cm2_habitat.main_job", description=__doc__.split("\n")[0]
     )
-    parser.add_argument("--budget", choices=sorted(BUDGETS), default="small")
+    parser.add_argument("--budget", choices=sorted(BUDGETS), default="check")
     parser.add_argument(
         "--workdir", default=".", help="folder whose data/ holds datasets, stores, checkpoints"
     )
