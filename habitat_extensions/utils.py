@@ -1,15 +1,20 @@
-"""Small helpers shared across the project: config access and atomic file writes."""
+"""Small helpers shared across the project: config access, atomic file writes and output-folder locks."""
 
 from __future__ import annotations
 
+import fcntl
 import json
+import logging
 import os
+import socket
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Union
 
 PathLike = Union[str, os.PathLike]
+logger = logging.getLogger(__name__)
 
 
 def config_get(config: Any, key: str, default: Any) -> Any:
@@ -52,4 +57,69 @@ def atomic_write_json(path: PathLike, obj: Any, **dumps_kwargs: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, **dumps_kwargs) + "\n")
 
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_json", "atomic_write_text", "config_get"]
+class FolderLockedError(RuntimeError):
+    """Another live run holds the lock of an output folder."""
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@contextmanager
+def folder_lock(lock_file: PathLike, what: str) -> Iterator[None]:
+    """Hold an exclusive lock on ``lock_file`` (the lock of one output folder) for the duration.
+
+    The lock is an ``flock`` on the file, so the kernel drops it when its holder dies: a killed run's lock is
+    stale from that moment and the next run takes it over (and says so). While a live run holds it, another
+    gets a :class:`FolderLockedError` naming ``what``, the holder's pid, host and start time. The file stays
+    (removing it would race with a run opening it); a clean end empties it.
+    """
+    lock_file = Path(lock_file)
+    lock_file.parent.mkdir(parents=True, exist_ok=True)
+    handle = open(lock_file, "a+")
+    try:
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "unknown holder"
+            raise FolderLockedError(
+                f"{what} is in use by another run ({holder}); wait for it to finish or stop it "
+                f"(lock: {lock_file})"
+            ) from None
+        handle.seek(0)
+        previous = handle.read().strip()
+        if previous:
+            pid = int(previous.split()[1]) if previous.startswith("pid ") else -1
+            if pid != os.getpid() and not (pid > 0 and _pid_alive(pid)):
+                logger.warning(f"{what}: taking over the stale lock of a run that stopped ({previous})")
+        handle.seek(0)
+        handle.truncate()
+        handle.write(
+            f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n"
+        )
+        handle.flush()
+        try:
+            yield
+        finally:
+            handle.seek(0)
+            handle.truncate()  # a clean end leaves an empty file: a holder named in it was killed
+    finally:
+        handle.close()  # closing releases the flock
+
+
+__all__ = [
+    "FolderLockedError",
+    "atomic_path",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "atomic_write_text",
+    "config_get",
+    "folder_lock",
+]

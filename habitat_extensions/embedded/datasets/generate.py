@@ -49,6 +49,7 @@ from habitat_extensions.conventions import (
 )
 from habitat_extensions.embedded.datasets import instructions as instr
 from habitat_extensions.io import DatasetError, read_json_gz, write_json, write_json_gz
+from habitat_extensions.utils import FolderLockedError, folder_lock
 
 GENERATOR_VERSION = "1.0"
 # The manifest's generator identity: the module path of the first layout, kept so that datasets generated
@@ -111,6 +112,10 @@ class Layout:
     @property
     def staging_dir(self) -> Path:
         return self.out / "datasets" / f".{self.name}.staging"
+
+    @property
+    def lock_file(self) -> Path:
+        return self.out / "datasets" / f".{self.name}.lock"
 
     def shard(self, scene: str) -> Path:
         return self.work_dir / "shards" / f"{scene}.json.gz"
@@ -478,13 +483,30 @@ def generate(
     progress: bool = True,
     keep_work: bool = False,
 ) -> dict[str, Any]:
-    """Build (or resume, or confirm) the dataset under ``out``; returns the final manifest."""
+    """Build (or resume, or confirm) the dataset under ``out``; returns the final manifest.
+
+    One run at a time per dataset folder: a second run into the same ``--out`` / ``--name`` while the first
+    is alive gets a :class:`~habitat_extensions.utils.FolderLockedError`; after a killed run the next one takes
+    the lock over, resumes from the shards and removes the staging folder the killed run left.
+    """
+    layout = Layout(Path(out), name)
+    with folder_lock(layout.lock_file, f"dataset {layout.dataset_dir}"):
+        return _generate_locked(layout, params, workers, progress, keep_work)
+
+
+def _generate_locked(
+    layout: Layout, params: GenerationParams, workers: int, progress: bool, keep_work: bool
+) -> dict[str, Any]:
     from tqdm import tqdm
 
-    layout = Layout(Path(out), name)
+    name = layout.name
     core = _manifest_core(params, name)
     final_manifest = layout.dataset_dir / "manifest.json"
     if _check_manifest(final_manifest, core):
+        # Leftovers of a run killed after the split folder was in place.
+        shutil.rmtree(layout.staging_dir, ignore_errors=True)
+        if not keep_work:
+            shutil.rmtree(layout.work_dir, ignore_errors=True)
         manifest = read_json_gz(final_manifest)
         # In case scene_datasets/ was deleted: the scenes this dataset names (its own names, whatever they are).
         _restore_scene_files(sorted(manifest.get("scene_splits", {})), params, layout)
@@ -600,7 +622,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             progress=not args.no_progress,
             keep_work=args.keep_work,
         )
-    except (ManifestMismatchError, DatasetError) as err:
+    except (ManifestMismatchError, DatasetError, FolderLockedError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     stats = manifest["statistics"]

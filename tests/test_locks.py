@@ -1,0 +1,83 @@
+"""Output folders are held by one run at a time: a second live run gets a clear error, a killed run's lock is
+taken over by the next run, which also removes what the killed run left behind."""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from habitat_extensions.embedded.datasets import generate as gen
+from habitat_extensions.utils import FolderLockedError, folder_lock
+
+
+def _hold(lock_file: str, ready: mp.Event) -> None:
+    with folder_lock(lock_file, "the test folder"):
+        ready.set()
+        time.sleep(60)
+
+
+def test_second_holder_is_refused_and_a_killed_holders_lock_is_taken_over(tmp_path: Path, caplog) -> None:
+    lock_file = tmp_path / "out" / ".lock"
+    ctx = mp.get_context("spawn")
+    ready = ctx.Event()
+    holder = ctx.Process(target=_hold, args=(str(lock_file), ready))
+    holder.start()
+    try:
+        assert ready.wait(60)
+        with pytest.raises(FolderLockedError) as err:
+            with folder_lock(lock_file, "the test folder"):
+                pass
+        assert f"pid {holder.pid}" in str(err.value) and "the test folder is in use by another run" in str(
+            err.value
+        )
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.join()
+    with caplog.at_level(logging.WARNING, logger="habitat_extensions.utils"):
+        with folder_lock(lock_file, "the test folder"):
+            assert lock_file.read_text().startswith(f"pid {os.getpid()} ")
+    assert "taking over the stale lock" in caplog.text and f"pid {holder.pid}" in caplog.text
+    assert lock_file.read_text() == ""  # a clean end leaves no holder named
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="habitat_extensions.utils"):
+        with folder_lock(lock_file, "the test folder"):
+            pass
+    assert "stale" not in caplog.text
+
+
+def _generate_cmd(out: Path) -> list[str]:
+    return [sys.executable, "-m", "habitat_extensions.embedded.datasets.generate", "--out", str(out),
+            "--scenes", "4", "--episodes-per-scene", "3", "--no-progress"]  # fmt: skip
+
+
+def test_concurrent_generation_is_refused_and_a_killed_one_is_cleaned_up(tmp_path: Path) -> None:
+    out = tmp_path / "data"
+    layout = gen.Layout(out)
+    first = subprocess.Popen(_generate_cmd(out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not (layout.lock_file.is_file() and layout.lock_file.read_text()):
+            time.sleep(0.05)
+        second = subprocess.run(_generate_cmd(out), capture_output=True, text=True, timeout=120)
+        assert second.returncode == 2
+        assert f"dataset {layout.dataset_dir} is in use by another run (pid {first.pid}" in second.stderr
+    finally:
+        first.send_signal(signal.SIGKILL)
+        first.wait()
+    layout.staging_dir.mkdir(
+        parents=True, exist_ok=True
+    )  # as a run killed while writing the splits leaves it
+    (layout.staging_dir / "partial.json.gz").write_bytes(b"\x1f\x8b")
+    third = subprocess.run(_generate_cmd(out), capture_output=True, text=True, timeout=300)
+    assert third.returncode == 0, third.stderr[-2000:]
+    assert (layout.dataset_dir / "manifest.json").is_file()
+    assert not layout.staging_dir.exists() and not layout.work_dir.exists()
+    assert layout.lock_file.read_text() == ""
