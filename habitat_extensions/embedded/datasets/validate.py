@@ -7,10 +7,10 @@ Usage::
         --scenes-dir data/scene_datasets --split val_seen [--split val_unseen ...]
 
 The checks are :mod:`habitat_extensions.task.dataset_checks` (each problem names the file and the episode
-id); this command line adds the embedded world's navigability checks (importing :mod:`habitat_extensions.embedded`
-registers its house pathfinders): start, goal and reference nodes are checked where the scene is an embedded
-house (its ``.json`` beside the ``.glb``); a real MP3D scene has no navmesh here (no habitat-sim), so only its
-file is checked. The ``_gt`` file is checked when present.
+id) plus the embedded world's navigability checks: this module is part of :mod:`habitat_extensions.embedded`,
+whose import registers the house pathfinders. Start, goal and reference nodes are checked where the scene is
+an embedded house (its ``.json`` beside the ``.glb``); a real MP3D scene has no navmesh here (no habitat-sim),
+so only its file is checked. The ``_gt`` file is checked when present.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import sys
 from collections.abc import Sequence
 from typing import Optional
 
-import habitat_extensions.embedded  # noqa: F401  (registers the embedded houses' pathfinders)
 from habitat_extensions.io import DatasetError, read_json_gz
 from habitat_extensions.task.dataset_checks import (
     Problem,
