@@ -18,13 +18,14 @@ PACKAGE = Path(__file__).resolve().parents[1] / "cm2_habitat"
 
 # Module -> layer; a module may import only modules of a lower layer (models/ imports itself freely).
 LAYERS: dict[str, int] = {
-    "cm2_habitat": 0,  # the package's (empty) __init__
+    "cm2_habitat": 0,  # the packages' __init__ (exact names only)
     "cm2_habitat.data": 0,
     "cm2_habitat.models": 0,
     "cm2_habitat.episode_metrics": 0,
     "cm2_habitat.configs": 1,
     "cm2_habitat.data.store": 1,
     "cm2_habitat.checkpoints": 2,
+    "cm2_habitat.config_checks": 2,
     "cm2_habitat.observations": 2,
     "cm2_habitat.pictures": 2,
     "cm2_habitat.planner": 2,
@@ -51,9 +52,12 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
+PACKAGES = ("cm2_habitat", "cm2_habitat.data")
+
+
 def _layer(module: str) -> int:
     for name in sorted(LAYERS, key=len, reverse=True):
-        if module == name or module.startswith(name + "."):
+        if module == name or (module.startswith(name + ".") and name not in PACKAGES):
             return LAYERS[name]
     raise KeyError(f"{module} has no layer in tests/test_cm2_layers.py: add it to LAYERS")
 
@@ -108,6 +112,8 @@ def test_the_layer_check_can_fail() -> None:
     assert layer_violations(upward, "cm2_habitat.policy") == [
         "cm2_habitat.policy (layer 4) imports cm2_habitat.trainer (layer 7)"
     ]
+    with pytest.raises(KeyError, match=r"cm2_habitat\.newcomer has no layer"):
+        layer_violations("", "cm2_habitat.newcomer")
     hidden = "def f():\n    from habitat_extensions.conventions import Action\n"
     assert layer_violations(hidden, "cm2_habitat.policy") == [
         "cm2_habitat.policy: imports habitat_extensions.conventions inside a function"

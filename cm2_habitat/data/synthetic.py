@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from habitat_extensions.conventions import NUM_WAYPOINTS
+from cm2_habitat.configs import geometry_record
+from habitat_extensions.conventions import NUM_WAYPOINTS, MapGeometry
 from habitat_extensions.semantics import NUM_CM2_CLASSES
 
 from .store import SampleStore
@@ -50,5 +51,5 @@ def write_synthetic_store(
         items.append((f"synthetic{e:03d}", episode, samples, {"synthetic": True}))
     with SampleStore(path) as store:
         store.write_episodes(items)
-        store.write_meta({"synthetic": True, "map_size": s})
+        store.write_meta({"synthetic": True, "map_size": s, "geometry": geometry_record(MapGeometry(size=s))})
     return episodes * steps
