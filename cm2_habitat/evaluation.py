@@ -28,6 +28,7 @@ from habitat_baselines.common.tensorboard_utils import TensorboardWriter, get_wr
 from omegaconf import OmegaConf
 
 from cm2_habitat.checkpoints import list_checkpoints, load_checkpoint_file
+from cm2_habitat.configs import check_sensor_geometry
 from cm2_habitat.envs import AGENT_STATE_KEY, dataset_episodes
 from cm2_habitat.episode_metrics import EPISODE_KEYS, aggregate, scalar_metrics
 from cm2_habitat.episodes import EpisodeAgent, run_episodes, split_config, split_episode_ids
@@ -203,6 +204,7 @@ def evaluate_checkpoint(
         return json.loads(stats_path.read_text())
     config = with_checkpoint_model(config, checkpoint)
     cfg = eval_config(config, split, policy_only=not config.cm2.eval.save_frames)
+    check_sensor_geometry(cfg)
     wanted = split_episode_ids(cfg, int(hb.test_episode_count))
     done = read_jsonl(episodes_path, "metrics")
     todo = [e for e in wanted if e not in done]

@@ -15,6 +15,7 @@ from habitat import logger
 from habitat.config import read_write
 
 from cm2_habitat.checkpoints import list_checkpoints, load_checkpoint_file
+from cm2_habitat.configs import check_sensor_geometry
 from cm2_habitat.episodes import run_episodes, split_episode_ids
 from cm2_habitat.evaluation import PolicyAgent, eval_config, read_jsonl, with_checkpoint_model
 from cm2_habitat.policy import CM2Policy
@@ -48,6 +49,7 @@ def run_inference(config: Any, device: torch.device) -> str:
     checkpoint = load_checkpoint_file(ckpt_path)
     config = with_checkpoint_model(config, checkpoint)
     cfg = eval_config(config, inf.split, policy_only=True)
+    check_sensor_geometry(cfg)
     with read_write(cfg):
         # Test episodes have no goals: keep only measures that do not need them.
         cfg.habitat.task.measurements = {

@@ -27,11 +27,17 @@ _BANDS = HeightBands()
 
 # ----------------------------------------------------------------------------------------------- sensors
 @dataclass
-class _MapSensorConfig(LabSensorConfig):
-    """Egocentric map geometry and the height bands (metres above the agent's floor)."""
+class _MapGeometryConfig(LabSensorConfig):
+    """The egocentric map geometry (one default: ``habitat_extensions.conventions.DEFAULT_MAP``)."""
 
     map_size: int = DEFAULT_MAP.size
     cell_size: float = DEFAULT_MAP.cell_size
+
+
+@dataclass
+class _MapSensorConfig(_MapGeometryConfig):
+    """Egocentric map geometry and the height bands (metres above the agent's floor)."""
+
     floor_min_height: float = _BANDS.floor_min
     obstacle_min_height: float = _BANDS.obstacle_min
     obstacle_max_height: float = _BANDS.obstacle_max
@@ -88,11 +94,9 @@ class InstructionTokensSensorConfig(LabSensorConfig):
 
 
 @dataclass
-class ReferenceWaypointsSensorConfig(LabSensorConfig):
+class ReferenceWaypointsSensorConfig(_MapGeometryConfig):
     type: str = "ReferenceWaypointsSensor"
     num_waypoints: int = NUM_WAYPOINTS
-    map_size: int = DEFAULT_MAP.size
-    cell_size: float = DEFAULT_MAP.cell_size
 
 
 # ---------------------------------------------------------------------------------------------- measures
