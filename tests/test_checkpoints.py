@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from habitat_baselines.common.tensorboard_utils import TensorboardWriter
 from tiny_config import TINY_MODEL
 
 from cm2_habitat.checkpoints import (
@@ -20,6 +21,7 @@ from cm2_habitat.checkpoints import (
 from cm2_habitat.configs import check_sensor_geometry
 from cm2_habitat.data.dataset import CM2SampleDataset
 from cm2_habitat.data.synthetic import write_synthetic_store
+from cm2_habitat.evaluation import evaluate_checkpoint
 from cm2_habitat.policy import CM2Policy
 from cm2_habitat.registration import compose_config, register_all
 from cm2_habitat.trainer import CM2Trainer
@@ -150,3 +152,15 @@ def test_sensors_of_another_geometry_are_an_error_naming_both(tmp_path: Path) ->
         ValueError, match=r"lab_sensors\.reference_waypoints\.map_size is 96.*cm2\.model\.map_size\) is 64"
     ):
         check_sensor_geometry(bad)
+
+
+def test_evaluation_refuses_sensors_of_another_geometry(trained: Path, tmp_path: Path) -> None:
+    config = make_config(
+        tmp_path,
+        f"cm2.eval.output_dir={tmp_path / 'eval'}",
+        "habitat.task.lab_sensors.projected_semantics.map_size=96",  # the policy reads it (use_gt_semantics)
+    )
+    with pytest.raises(ValueError, match=r"projected_semantics\.map_size is 96.*is 64"):
+        evaluate_checkpoint(
+            config, str(trained / "ckpt" / "ckpt.1.pth"), TensorboardWriter(""), torch.device("cpu")
+        )
