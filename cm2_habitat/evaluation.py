@@ -37,6 +37,7 @@ from cm2_habitat.observations import (
     POLICY_SENSORS,
     PROJECTED_SEMANTICS,
     REFERENCE_WAYPOINTS,
+    RELATIVE_POSE,
     RGB,
 )
 from cm2_habitat.pictures import EpisodeFrames, step_picture
@@ -112,7 +113,7 @@ class PolicyAgent(EpisodeAgent):
                     "action_args": {"predicted_waypoints": world.astype(np.float32)},
                 }
             )
-            self.trajectories[i].append(observations["relative_pose"][i, :2].cpu().numpy())
+            self.trajectories[i].append(observations[RELATIVE_POSE][i, :2].cpu().numpy())
             if self.frames is not None and RGB in observations:
                 self._picture(observations, out, i, str(episode.episode_id))
         return actions
