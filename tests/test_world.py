@@ -188,6 +188,10 @@ def test_furniture_recipes_are_named_data_and_relative_ones_sit_on_their_parent(
         Recipe("cushion", (0.4, 0.5), (0.15, 0.2), (0.4, 0.45), Placement.ON, 1.0, (1, 2))
     with pytest.raises(ValueError, match=r"recipe 'bed': placement 'wall' takes no relative_to \('sofa'\)"):
         Recipe("bed", (1.4, 1.8), (1.9, 2.1), (0.5, 0.6), Placement.WALL, 1.0, (1, 1), relative_to="sofa")
+    with pytest.raises(ValueError, match=r"recipe 'bed': mount_height is for mounted pieces, not 'wall'"):
+        Recipe(
+            "bed", (1.4, 1.8), (1.9, 2.1), (0.5, 0.6), Placement.WALL, 1.0, (1, 1), mount_height=(0.8, 1.0)
+        )
     # Placement.ON puts a cushion on top of its room's sofa / bed: its bottom is the parent's top, inside its
     # footprint (where the connectivity repair kept the parent: it may drop a bed and leave the cushion).
     on_parent = 0
@@ -205,3 +209,10 @@ def test_furniture_recipes_are_named_data_and_relative_ones_sit_on_their_parent(
             ), (seed, cushion.name)
             on_parent += 1
     assert on_parent >= 10
+    # Towels hang lower than pictures (their recipe's mount_height), every mounted piece within its range.
+    objects = [o for seed in range(12) for o in generate_house(seed).objects]
+    towels = [o for o in objects if o.category == "towel"]
+    pictures = [o for o in objects if o.category == "picture"]
+    assert towels and pictures
+    assert all(0.8 <= o.bbox_min[1] <= 1.0 for o in towels)
+    assert all(1.2 <= o.bbox_min[1] <= 1.5 for o in pictures)

@@ -48,6 +48,9 @@ class Recipe:
     probability: float
     count: tuple[int, int]
     relative_to: Optional[str] = None  # the category a relative placement refers to
+    # Mounted pieces hang with their bottom 1.2-1.5 m up; a recipe may lower that range (towels). The default
+    # range is drawn first either way, so a recipe's draws stay in the order the generator has always used.
+    mount_height: Optional[Vec2] = None
 
     def __post_init__(self) -> None:
         if (self.placement in RELATIVE_PLACEMENTS) != (self.relative_to is not None):
@@ -58,6 +61,10 @@ class Recipe:
                     if self.relative_to is None
                     else f"takes no relative_to ({self.relative_to!r})"
                 )
+            )
+        if self.mount_height is not None and self.placement is not Placement.MOUNTED:
+            raise ValueError(
+                f"recipe {self.category!r}: mount_height is for mounted pieces, not {self.placement.value!r}"
             )
 
 
@@ -78,7 +85,7 @@ RECIPES: dict[str, tuple[Recipe, ...]] = {
         Recipe('sink', width=(0.5, 0.7), depth=(0.42, 0.5), height=(0.82, 0.88), placement=Placement.WALL, probability=1.0, count=(1, 1)),
         Recipe('bathtub', width=(1.5, 1.7), depth=(0.7, 0.8), height=(0.5, 0.6), placement=Placement.WALL, probability=0.5, count=(1, 1)),
         Recipe('shower', width=(0.8, 0.95), depth=(0.8, 0.95), height=(1.9, 2.1), placement=Placement.CORNER, probability=0.6, count=(1, 1)),
-        Recipe('towel', width=(0.4, 0.6), depth=(0.05, 0.05), height=(0.5, 0.7), placement=Placement.MOUNTED, probability=0.9, count=(1, 2)),
+        Recipe('towel', width=(0.4, 0.6), depth=(0.05, 0.05), height=(0.5, 0.7), placement=Placement.MOUNTED, probability=0.9, count=(1, 2), mount_height=(0.8, 1.0)),
         Recipe('mirror', width=(0.5, 0.8), depth=(0.03, 0.03), height=(0.6, 0.8), placement=Placement.MOUNTED, probability=0.6, count=(1, 1)),
     ),
     'kitchen': (
@@ -141,7 +148,7 @@ RECIPES: dict[str, tuple[Recipe, ...]] = {
         Recipe('appliances', width=(0.6, 0.6), depth=(0.6, 0.65), height=(0.85, 0.9), placement=Placement.WALL, probability=1.0, count=(1, 2)),
         Recipe('sink', width=(0.5, 0.6), depth=(0.45, 0.5), height=(0.85, 0.9), placement=Placement.WALL, probability=0.5, count=(1, 1)),
         Recipe('cabinet', width=(0.6, 1.0), depth=(0.35, 0.45), height=(0.85, 1.9), placement=Placement.WALL, probability=0.6, count=(1, 1)),
-        Recipe('towel', width=(0.4, 0.5), depth=(0.05, 0.05), height=(0.5, 0.6), placement=Placement.MOUNTED, probability=0.5, count=(1, 1)),
+        Recipe('towel', width=(0.4, 0.5), depth=(0.05, 0.05), height=(0.5, 0.6), placement=Placement.MOUNTED, probability=0.5, count=(1, 1), mount_height=(0.8, 1.0)),
     ),
 }
 # fmt: on
@@ -198,7 +205,7 @@ class Placer:
         self, rng: np.random.Generator, room: str, recipe: Recipe, w: float, d: float, h: float
     ) -> Optional[Box]:
         """A free box of size (w, h, d) for ``recipe`` in ``room`` (30 tries), or None."""
-        category, how = recipe.category, recipe.placement
+        how = recipe.placement
         x0, z0, x1, z1 = self.rects[room]
         half = WALL_THICKNESS / 2 + 0.01
         ix0, iz0, ix1, iz1 = x0 + half, z0 + half, x1 - half, z1 - half
@@ -215,8 +222,8 @@ class Placer:
                 else:
                     a = rng.uniform(along_lo, along_hi - w)
                 y0 = rng.uniform(1.2, 1.5) if mounted else 0.0
-                if mounted and category == "towel":
-                    y0 = rng.uniform(0.8, 1.0)
+                if mounted and recipe.mount_height is not None:
+                    y0 = rng.uniform(*recipe.mount_height)
                 y1 = y0 + h
                 if side == 0:
                     box = ((a, y0, iz0), (a + w, y1, iz0 + d))
