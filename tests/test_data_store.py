@@ -13,6 +13,7 @@ import torch
 from cm2_habitat.data.dataset import CM2SampleDataset, ResumableBatchSampler, collate
 from cm2_habitat.data.store import SampleStore, pack_arrays, unpack_arrays
 from cm2_habitat.data.synthetic import write_synthetic_store
+from cm2_habitat.observations import model_inputs
 from habitat_extensions.conventions import MapGeometry
 
 
@@ -110,3 +111,29 @@ def test_batch_order_resumes_and_splits_ranks() -> None:
     assert len(r0.order(0)) == len(r1.order(0)) == 5
     assert not set(r0.order(0)) & set(r1.order(0))
     assert r0.order(0) != r0.order(1)  # a new permutation every epoch
+
+
+@pytest.mark.parametrize("variant", ["cm2", "cm2_gt"])
+def test_training_inputs_are_the_policys_transform_of_the_stored_maps(tmp_path, variant: str) -> None:
+    """The dataset and the policy share one transform: a batch of stored maps through model_inputs (the
+    policy's call, batched, on the device tensors) equals the dataset's per-sample inputs, bit for bit."""
+    path = tmp_path / "store"
+    write_synthetic_store(str(path), episodes=2, steps=3, map_size=64, seed=3)
+    geometry = MapGeometry(size=64)
+    dataset = CM2SampleDataset(str(path), geometry, variant)
+    with SampleStore(path, readonly=True) as store:
+        samples = [store.get_sample(k, t) for k, t in store.index()]
+    maps = {
+        "occupancy_input": torch.from_numpy(np.stack([s["occupancy_input"] for s in samples])),
+        "semantic_projection": torch.from_numpy(np.stack([s["semantic_projection"] for s in samples])),
+        "gt_semantic": torch.from_numpy(np.stack([s["gt_semantic"] for s in samples])),
+    }
+    pose = torch.from_numpy(np.stack([s["relative_pose"] for s in samples]))
+    served = model_inputs(maps, pose, geometry, variant)
+    trained = collate([dataset[i] for i in range(len(dataset))])
+    keys = {"cm2": ["occupancy_input", "semantic_projection"], "cm2_gt": ["semantic_map_gt"]}[variant]
+    for key in [*keys, "start_heatmap"]:
+        assert torch.equal(served[key], trained[key]), key
+    assert served["start_heatmap"].shape == (6, 1, 8, 8) and served["start_heatmap"].amax() > 0.5
+    with pytest.raises(KeyError, match="gt_semantic_map"):
+        model_inputs({**maps, "gt_semantic": None}, pose, geometry, "cm2_gt")
