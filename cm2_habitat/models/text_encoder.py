@@ -96,8 +96,9 @@ class InstructionEncoder(nn.Module):
     Only the last ``trainable_layers`` transformer blocks are fine-tuned (the paper fine-tunes the last one);
     embeddings, earlier blocks and the pooler are frozen and kept in eval mode so their features are
     deterministic. ``trainable_layers=0`` freezes the whole transformer (only the projection trains).
-    With ``cache_frozen=True`` the frozen blocks run once per distinct instruction (see the module docstring);
-    the result equals the uncached path, which ``cache_frozen=False`` keeps.
+    With ``cache_frozen=True`` the frozen blocks run once per distinct instruction, on its real tokens alone
+    (see :meth:`frozen_features`); the result equals the uncached path up to float rounding (the uncached path,
+    ``cache_frozen=False``, runs them on the padded batch, whose reductions round differently).
 
     Shapes:
         token_ids: (B, M) int64; attention_mask: (B, M), 1 / True = real token, 0 = padding.
@@ -171,20 +172,38 @@ class InstructionEncoder(nn.Module):
 
     def frozen_features(self, token_ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """The hidden states (B, M, hidden) that enter the first trainable block (the last hidden states when
-        nothing trains), from the cache where present; the missing rows are computed in one batch."""
+        nothing trains); zero at padding.
+
+        Each instruction's features are computed alone, on its real tokens only, and cached by those tokens: so
+        they are a function of the instruction, not of its batch-mates or the batch's padding length (a resumed
+        run, whose first batches meet an empty cache, computes the same numbers as the run it resumes).
+        """
         context = self._cache_context(token_ids)
-        keys = [
-            (context, ids.shape[0], ids.numpy().tobytes(), m.numpy().tobytes())
-            for ids, m in zip(token_ids.cpu(), mask.cpu())
-        ]
-        rows: list[torch.Tensor | None] = [self.frozen_cache.get(key) for key in keys]
-        missing = [i for i, row in enumerate(rows) if row is None]
-        if missing:
-            computed = self._run_frozen(token_ids[missing], mask[missing])
-            for i, row in zip(missing, computed):
-                rows[i] = row
-                self.frozen_cache.put(keys[i], row)
-        return torch.stack(rows)  # type: ignore[arg-type]
+        lengths = mask.sum(dim=1).tolist()
+        if not bool(
+            torch.all(mask == (torch.arange(mask.shape[1], device=mask.device) < mask.sum(1, keepdim=True)))
+        ):
+            raise ValueError("instruction masks must be right-padded (ones, then zeros)")
+        rows: list[torch.Tensor | None] = []
+        for ids, n in zip(token_ids, lengths):
+            if n == 0:  # an empty instruction (all padding) has no features to compute
+                rows.append(None)
+                continue
+            tokens = ids[:n]
+            key = (context, tokens.cpu().numpy().tobytes())
+            row = self.frozen_cache.get(key)
+            if row is None:
+                row = self._run_frozen(tokens[None], torch.ones_like(tokens[None], dtype=torch.bool))[0]
+                self.frozen_cache.put(key, row)
+            rows.append(row)
+        dtype = next((r.dtype for r in rows if r is not None), self.projection.weight.dtype)
+        out = torch.zeros(
+            len(rows), token_ids.shape[1], self.hidden_size, dtype=dtype, device=token_ids.device
+        )
+        for i, row in enumerate(rows):
+            if row is not None:
+                out[i, : row.shape[0]] = row
+        return out
 
     @torch.no_grad()
     def _run_frozen(self, token_ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
