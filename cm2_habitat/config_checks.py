@@ -82,6 +82,7 @@ RANGES: dict[str, Rule] = {
     "segmenter.input_downsample": AT_LEAST_ONE,
     "data.num_episodes": Rule(lambda v: v == -1 or v >= 1, "-1 (all) or >= 1"),
     "data.path_source": _one_of("gt_actions", "follower"),
+    "data.source": _one_of("auto", "store", "ground_truth"),
     "data.every_n_steps": AT_LEAST_ONE,
     "data.max_steps_per_episode": AT_LEAST_ONE,
     "data.episodes_per_commit": AT_LEAST_ONE,

@@ -83,6 +83,10 @@ class DataConfig:
     """Training-data collection along the reference paths (LMDB store)."""
 
     store_path: str = "data/cm2/train_lmdb"
+    # Where training reads its samples: store (the collected LMDB store) | ground_truth (cm2_gt only: made from
+    # the houses' ground truth at the replayed reference poses, no rendering, no store) | auto (ground_truth
+    # for cm2_gt, store for cm2, which needs camera inputs).
+    source: str = "auto"
     split: str = "train"
     num_episodes: int = -1  # -1: all episodes of the split
     # "gt_actions": replay the actions of {split}_gt.json.gz; "follower": the greedy geodesic follower.
@@ -192,6 +196,14 @@ def loss_config(cfg: Any) -> CM2LossConfig:
         lambda_traversed=cfg.loss.lambda_traversed,
         map_reduction=cfg.loss.map_reduction,
     )
+
+
+def data_source(cfg: Any) -> str:
+    """``cm2.data.source`` with ``auto`` resolved (``cfg``: the ``cm2`` node): store | ground_truth."""
+    source = str(cfg.data.source)
+    if source == "auto":
+        return "ground_truth" if cfg.model.variant == "cm2_gt" else "store"
+    return source
 
 
 def map_geometry(cfg: Any) -> MapGeometry:

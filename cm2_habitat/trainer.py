@@ -19,7 +19,7 @@ from habitat_baselines.common.baseline_registry import baseline_registry
 from habitat_baselines.rl.ddppo.ddp_utils import get_distrib_size, init_distrib_slurm
 
 from cm2_habitat.config_checks import check_cm2_config
-from cm2_habitat.configs import STAGES
+from cm2_habitat.configs import STAGES, data_source
 from cm2_habitat.data.collect import collect_frames, collect_training_data
 from cm2_habitat.evaluation import evaluate_checkpoints
 from cm2_habitat.inference import run_inference
@@ -83,7 +83,7 @@ class CM2Trainer(BaseTrainer):
             collect_training_data(self.config)
         else:  # cm2 (collect what is missing, then train) | train
             self._init_distributed()
-            if self.ranks.rank == 0 and stage == "cm2":
+            if self.ranks.rank == 0 and stage == "cm2" and data_source(self.cm2) == "store":
                 collect_training_data(self.config)  # no-op when the store is complete
             if self.ranks.world_size > 1:
                 torch.distributed.barrier()

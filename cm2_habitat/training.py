@@ -40,12 +40,14 @@ from cm2_habitat.checkpoints import (
 from cm2_habitat.configs import (
     check_geometry,
     check_sensor_geometry,
+    data_source,
     geometry_record,
     loss_config,
     model_config,
 )
 from cm2_habitat.data.dataset import CM2SampleDataset, ResumableBatchSampler, collate
 from cm2_habitat.data.frames import FrameDataset
+from cm2_habitat.data.ground_truth import GroundTruthSampleDataset
 from cm2_habitat.models import CM2, CM2Loss, ConfusionMatrix, PCWMeter, RGBSegmentationUNet, decode_waypoints
 from cm2_habitat.models.precision import autocast, resolve_precision
 from cm2_habitat.pictures import training_example_image
@@ -259,7 +261,7 @@ class TrainMeters:
 
 # ---- CM2 training: the steps ---------------------------------------------------------------------------------
 def make_loader(
-    dataset: CM2SampleDataset, config: Any, ranks: Ranks, start_sample: int
+    dataset: torch.utils.data.Dataset, config: Any, ranks: Ranks, start_sample: int
 ) -> torch.utils.data.DataLoader:
     seed, tc = int(config.cm2.seed), config.cm2.train
     sampler = ResumableBatchSampler(
@@ -301,7 +303,8 @@ def loss_record(update: int, losses: dict[str, torch.Tensor], ranks: Ranks) -> d
 
 
 def train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
-    """Joint map + path training on ``cm2.data.store_path``, resumed from the latest checkpoint if any."""
+    """Joint map + path training on ``cm2.data.store_path`` (or on samples made from the ground truth,
+    ``cm2.data.source``), resumed from the latest checkpoint if any."""
     hb, tc = config.habitat_baselines, config.cm2.train
     seed_everything(int(config.cm2.seed) + ranks.rank)
     if tc.deterministic:
@@ -313,7 +316,10 @@ def train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
     geometry = check_sensor_geometry(config)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=tc.lr, weight_decay=tc.weight_decay)
-    dataset = CM2SampleDataset(config.cm2.data.store_path, geometry, model.config.variant)
+    if data_source(config.cm2) == "ground_truth":
+        dataset: torch.utils.data.Dataset = GroundTruthSampleDataset(config, geometry, model.config.variant)
+    else:
+        dataset = CM2SampleDataset(config.cm2.data.store_path, geometry, model.config.variant)
     progress = resume(hb.checkpoint_folder, model, optimizer, ranks)
     loss_log = LossLog(hb.tensorboard_dir, progress.update, ranks)
     saver = CheckpointWriter(config, model, optimizer, ranks, progress)

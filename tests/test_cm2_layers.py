@@ -36,6 +36,7 @@ LAYERS: dict[str, int] = {
     "cm2_habitat.data.dataset": 3,
     "cm2_habitat.episodes": 3,
     "cm2_habitat.policy": 4,
+    "cm2_habitat.data.ground_truth": 4,
     "cm2_habitat.evaluation": 5,
     "cm2_habitat.training": 5,
     "cm2_habitat.data.collect": 5,

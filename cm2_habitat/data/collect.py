@@ -10,10 +10,7 @@ killed collection resumes where it stopped. Also: RGB + semantic frames for the 
 
 from __future__ import annotations
 
-import gzip
-import json
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,24 +32,9 @@ from cm2_habitat.observations import (
 )
 from habitat_extensions.conventions import Action, MapGeometry
 
+from .dataset import gt_sample_arrays, instruction_arrays
+from .ground_truth import load_gt_actions, reference_action
 from .store import SampleStore, describe, store_geometry
-
-
-def gt_file_path(config: Any, split: str) -> Path:
-    data_path = config.habitat.dataset.data_path.format(split=split)
-    return Path(data_path.replace(".json.gz", "_gt.json.gz"))
-
-
-def load_gt_actions(config: Any, split: str) -> dict[str, list[int]]:
-    path = gt_file_path(config, split)
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"{path} (the reference actions of split {split!r}) does not exist; use "
-            "cm2.data.path_source=follower to follow the reference paths with the greedy follower instead"
-        )
-    with gzip.open(path, "rt") as f:
-        gt = json.load(f)
-    return {str(k): [int(a) for a in v["actions"]] for k, v in gt.items()}
 
 
 class ReferencePathDriver:
@@ -70,9 +52,10 @@ class ReferencePathDriver:
             out = envs.call(["follower_action"] * envs.num_envs)
         else:
             out = []
-            for episode, t in zip(episodes, steps):
-                acts = self.gt[str(episode.episode_id)]
-                out.append(acts[t] if t < len(acts) else int(Action.STOP))
+            return [
+                reference_action(self.gt[str(e.episode_id)], t, self.max_steps)
+                for e, t in zip(episodes, steps)
+            ]
         return [int(Action.STOP) if t + 1 >= self.max_steps else a for a, t in zip(out, steps)]
 
 
@@ -114,7 +97,9 @@ class SampleCollector(EpisodeAgent):
         )
         self.per_env = [{"samples": [], "episode": None} for _ in range(envs.num_envs)]
 
-    def act(self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor) -> list[Any]:
+    def act(
+        self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
+    ) -> list[Any]:
         if self.mapper.num_envs != len(episodes):  # paused envs' state is dropped in drop_env
             raise RuntimeError("mapping state out of sync with the vector env")
         maps = self.mapper.step(observations, first)
@@ -127,20 +112,15 @@ class SampleCollector(EpisodeAgent):
 
     @staticmethod
     def _episode_arrays(observations: dict, i: int) -> dict[str, np.ndarray]:
-        tokens = observations[INSTRUCTION][i].cpu().numpy()
-        n = int(tokens[1].sum())
-        return {
-            "instruction_ids": tokens[0, :n].astype(np.int64),
-            "instruction_mask": tokens[1, :n].astype(np.uint8),
-        }
+        return instruction_arrays(observations[INSTRUCTION][i].cpu().numpy())
 
     def _sample(self, observations: dict, maps: dict, i: int) -> dict[str, np.ndarray]:
-        sample = {
-            "gt_semantic": observations[GT_SEMANTIC_MAP][i].cpu().numpy().astype(np.uint8),
-            "gt_occupancy": observations[GT_OCCUPANCY_MAP][i].cpu().numpy().astype(np.uint8),
-            "waypoints": observations[REFERENCE_WAYPOINTS][i].cpu().numpy().astype(np.float32),
-            "relative_pose": observations[RELATIVE_POSE][i].cpu().numpy().astype(np.float32),
-        }
+        sample = gt_sample_arrays(
+            *(
+                observations[k][i].cpu().numpy()
+                for k in (GT_SEMANTIC_MAP, GT_OCCUPANCY_MAP, REFERENCE_WAYPOINTS, RELATIVE_POSE)
+            )
+        )
         if self.variant == "cm2":
             sample["occupancy_input"] = maps["occupancy_input"][i].cpu().numpy()
             sample["semantic_projection"] = maps["semantic_projection"][i].cpu().numpy()
@@ -240,9 +220,13 @@ class FrameCollector(EpisodeAgent):
         envs.call(["enable_semantic_frames"] * envs.num_envs)
         self.envs, self.per_env = envs, [[] for _ in range(envs.num_envs)]
 
-    def act(self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor) -> list[Any]:
+    def act(
+        self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
+    ) -> list[Any]:
         if SEMANTIC_FRAME not in observations:
-            raise KeyError(f"segmenter frames need the {SEMANTIC_FRAME!r} observation (cm2_habitat.envs.CM2Env)")
+            raise KeyError(
+                f"segmenter frames need the {SEMANTIC_FRAME!r} observation (cm2_habitat.envs.CM2Env)"
+            )
         for i, t in enumerate(steps):
             if first[i]:
                 self.per_env[i] = []

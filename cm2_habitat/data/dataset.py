@@ -21,6 +21,28 @@ from habitat_extensions.conventions import MapGeometry
 from .store import SampleStore, store_geometry
 
 
+def instruction_arrays(tokens: np.ndarray) -> dict[str, np.ndarray]:
+    """An episode's stored instruction: the (2, max_length) instruction_tokens observation cut to its mask."""
+    tokens = np.asarray(tokens)
+    n = int(tokens[1].sum())
+    return {
+        "instruction_ids": tokens[0, :n].astype(np.int64),
+        "instruction_mask": tokens[1, :n].astype(np.uint8),
+    }
+
+
+def gt_sample_arrays(
+    gt_semantic: np.ndarray, gt_occupancy: np.ndarray, waypoints: np.ndarray, relative_pose: np.ndarray
+) -> dict[str, np.ndarray]:
+    """The ground-truth part of a stored sample (all of a cm2_gt sample) from the lab sensors' observations."""
+    return {
+        "gt_semantic": np.asarray(gt_semantic).astype(np.uint8),
+        "gt_occupancy": np.asarray(gt_occupancy).astype(np.uint8),
+        "waypoints": np.asarray(waypoints).astype(np.float32),
+        "relative_pose": np.asarray(relative_pose).astype(np.float32),
+    }
+
+
 def sample_to_tensors(
     sample: dict[str, np.ndarray], episode: dict[str, np.ndarray], geometry: MapGeometry, variant: str = "cm2"
 ) -> dict[str, torch.Tensor]:

@@ -285,9 +285,13 @@ class _GTMapSensor(Sensor):
         s = self._geometry.size
         return spaces.Box(low=0, high=self._num_classes - 1, shape=(s, s), dtype=np.uint8)
 
-    def get_observation(self, observations: dict, episode: Any, *args: Any, **kwargs: Any) -> np.ndarray:
+    def scene_map(self, episode: Any) -> tuple[Any, np.ndarray]:
+        """(the scene map under the agent, the agent's world pose [x, z, yaw]): what an observation crops."""
         position, pose = agent_world_pose(self._sim)
-        scene_map = self._provider.get(self._sim, _episode_key(episode)[0], float(position[1]))
+        return self._provider.get(self._sim, _episode_key(episode)[0], float(position[1])), pose
+
+    def get_observation(self, observations: dict, episode: Any, *args: Any, **kwargs: Any) -> np.ndarray:
+        scene_map, pose = self.scene_map(episode)
         return scene_map.egocentric_crop(pose, self._geometry, self._layer)
 
 

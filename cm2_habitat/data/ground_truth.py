@@ -1,0 +1,262 @@
+"""CM2-GT training samples made straight from the houses' ground truth: no camera renders, no sample store.
+
+A cm2_gt sample -- the egocentric GT semantic / occupancy crops, the reference waypoints [row, col, visible,
+traversed], the relative pose and the instruction tokens -- depends only on the agent's pose along the
+replayed reference actions. :func:`replay_reference_poses` replays every episode's ``{split}_gt.json.gz``
+actions through the task's own simulator built without any camera (the motion, sliding along walls included,
+is the simulator's; nothing renders) and reads the task's own lab sensors the way habitat's task calls them
+(waypoints at every step, so that their monotone progress is the collector's). It keeps the steps the
+collector keeps (every ``cm2.data.every_n_steps``, up to the reference STOP or a step limit: the same
+:func:`reference_action` drives both). :class:`GroundTruthSampleDataset` is then a map-style dataset over those
+samples in the store's order, whose DataLoader workers crop the scene maps (built once per scene and floor by
+the GT map sensors, kept in memory) at the recorded poses with the sensors' own crop; with
+:class:`~cm2_habitat.data.dataset.ResumableBatchSampler` its batches are seeded and resumable like the store's,
+and equal to them (tests/test_ground_truth_data.py).
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from habitat import logger
+from habitat.config import read_write
+from habitat.core.registry import registry
+from habitat.sims import make_sim
+from torch.utils.data import Dataset
+
+from cm2_habitat.envs import dataset_episodes
+from cm2_habitat.episodes import split_config, split_episode_ids
+from habitat_extensions.conventions import Action, MapGeometry
+from habitat_extensions.registration import register_all
+from habitat_extensions.task.gt_maps import SceneMap
+
+from .dataset import gt_sample_arrays, instruction_arrays, sample_to_tensors
+
+# The lab sensors a cm2_gt sample reads, by their config ``type``.
+_SENSOR_TYPES = {
+    "gt_semantic": "GTSemanticMapSensor",
+    "gt_occupancy": "GTOccupancyMapSensor",
+    "waypoints": "ReferenceWaypointsSensor",
+    "relative_pose": "RelativePoseSensor",
+    "instruction": "InstructionTokensSensor",
+}
+
+
+def gt_file_path(config: Any, split: str) -> Path:
+    data_path = config.habitat.dataset.data_path.format(split=split)
+    return Path(data_path.replace(".json.gz", "_gt.json.gz"))
+
+
+def load_gt_actions(config: Any, split: str) -> dict[str, list[int]]:
+    path = gt_file_path(config, split)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path} (the reference actions of split {split!r}) does not exist; use "
+            "cm2.data.path_source=follower to follow the reference paths with the greedy follower instead"
+        )
+    with gzip.open(path, "rt") as f:
+        gt = json.load(f)
+    return {str(k): [int(a) for a in v["actions"]] for k, v in gt.items()}
+
+
+def reference_action(actions: list[int], t: int, max_steps: int) -> int:
+    """The replayed action at step ``t``: the reference's, STOP past its end or once ``t + 1 >= max_steps``."""
+    if t + 1 >= max_steps:
+        return int(Action.STOP)
+    return actions[t] if t < len(actions) else int(Action.STOP)
+
+
+def last_step(actions: list[int], max_steps: int, max_episode_steps: int) -> int:
+    """The last step at which a replayed episode is observed: its STOP, or habitat's step limit before it."""
+    t = 0
+    while reference_action(actions, t, max_steps) != int(Action.STOP):
+        if 0 < max_episode_steps <= t + 1:  # habitat.Env ends the episode after this step
+            break
+        t += 1
+    return t
+
+
+@dataclass
+class ReplayedPoses:
+    """The kept samples of the replayed episodes, in the store's order (episode id, then step).
+
+    keys[i] / steps[i]: episode id and sample index within it; map_index[i]: the scene map (of ``scene_maps``)
+    under the agent; world_pose[i]: [x, z, yaw] (float64, what the GT map sensors crop at); waypoints[i]
+    (k, 4) and relative_pose[i] (3,): the sensors' observations; episodes[key]: the instruction arrays;
+    collisions: how many replayed forward steps the simulator shortened (slid along an obstacle)."""
+
+    keys: list[str]
+    steps: np.ndarray
+    map_index: np.ndarray
+    world_pose: np.ndarray
+    waypoints: np.ndarray
+    relative_pose: np.ndarray
+    episodes: dict[str, dict[str, np.ndarray]]
+    scene_maps: list[SceneMap]
+    collisions: int = 0
+
+
+def _lab_sensors(config: Any, sim: Any) -> dict[str, Any]:
+    """The task's own lab sensors of a cm2_gt sample, built on ``sim`` (a KeyError names a missing one)."""
+    by_type = {v.type: v for v in config.habitat.task.lab_sensors.values()}
+    sensors = {}
+    for name, sensor_type in _SENSOR_TYPES.items():
+        if sensor_type not in by_type:
+            raise KeyError(
+                f"cm2.data.source=ground_truth needs the {sensor_type} lab sensor in habitat.task.lab_sensors"
+            )
+        sensors[name] = registry.get_sensor(sensor_type)(sim=sim, config=by_type[sensor_type])
+    return sensors
+
+
+def _cameraless_sim_config(config: Any) -> Any:
+    sim_cfg = config.habitat.simulator.copy()
+    with read_write(sim_cfg):
+        for agent in sim_cfg.agents.values():
+            agent.sim_sensors = {}
+    return sim_cfg
+
+
+def _start(sim: Any, sim_cfg: Any, episode: Any) -> None:
+    """What habitat.Env.reset does to the simulator (NavigationTask.overwrite_sim_config, reconfigure, reset)."""
+    with read_write(sim_cfg):
+        sim_cfg.scene = episode.scene_id
+        agent = sim_cfg.agents[sim_cfg.agents_order[sim_cfg.default_agent_id]]
+        agent.start_position = list(episode.start_position)
+        agent.start_rotation = [float(k) for k in episode.start_rotation]
+        agent.is_set_start_state = True
+    sim.reconfigure(sim_cfg, episode)
+    sim.reset()
+
+
+def replay_reference_poses(config: Any) -> ReplayedPoses:
+    """Replay the reference actions of ``cm2.data.split`` (``num_episodes`` of it) without rendering."""
+    dc = config.cm2.data
+    if dc.path_source != "gt_actions":
+        raise ValueError(
+            f"cm2.data.source=ground_truth replays the reference actions (cm2.data.path_source=gt_actions), "
+            f"got path_source={dc.path_source!r}"
+        )
+    register_all()
+    cfg = split_config(config, dc.split)
+    wanted = set(split_episode_ids(cfg, int(dc.num_episodes)))
+    episodes = sorted(
+        (e for e in dataset_episodes(cfg) if str(e.episode_id) in wanted), key=lambda e: str(e.episode_id)
+    )
+    gt = load_gt_actions(config, dc.split)
+    every, max_steps = int(dc.every_n_steps), int(dc.max_steps_per_episode)
+    max_episode_steps = int(cfg.habitat.environment.max_episode_steps)
+    sim_cfg = _cameraless_sim_config(cfg)
+    # Scene by scene (each loads once), the records sorted into the store's order afterwards.
+    order = sorted(
+        range(len(episodes)), key=lambda i: (str(episodes[i].scene_id), str(episodes[i].episode_id))
+    )
+    with read_write(sim_cfg):
+        sim_cfg.scene = episodes[order[0]].scene_id
+    sim = make_sim(id_sim=sim_cfg.type, config=sim_cfg)
+    records: dict[str, list[tuple]] = {}
+    instructions: dict[str, dict[str, np.ndarray]] = {}
+    maps: dict[int, int] = {}
+    scene_maps: list[SceneMap] = []
+    collisions = 0
+    try:
+        sensors = _lab_sensors(cfg, sim)
+        for i in order:
+            episode = episodes[i]
+            key, actions = str(episode.episode_id), gt[str(episode.episode_id)]
+            end = last_step(actions, max_steps, max_episode_steps)
+            _start(sim, sim_cfg, episode)
+            instructions[key] = instruction_arrays(sensors["instruction"].get_observation({}, episode))
+            kept = []
+            for t in range(end + 1):
+                if t > 0:
+                    action = reference_action(actions, t - 1, max_steps)
+                    sim.step(action)
+                    collisions += bool(getattr(sim, "previous_step_collided", False))
+                    waypoints = sensors["waypoints"].get_observation({}, episode, action={"action": action})
+                else:
+                    waypoints = sensors["waypoints"].get_observation({}, episode)
+                if t % every:
+                    continue
+                scene_map, pose = sensors["gt_semantic"].scene_map(episode)
+                m = maps.setdefault(id(scene_map), len(scene_maps))
+                if m == len(scene_maps):
+                    scene_maps.append(scene_map)
+                relative = sensors["relative_pose"].get_observation({}, episode)
+                kept.append((m, pose, waypoints, relative))
+            records[key] = kept
+    finally:
+        sim.close()
+    keys, steps, rows = [], [], []
+    for key in sorted(records):
+        for t, row in enumerate(records[key]):
+            keys.append(key)
+            steps.append(t)
+            rows.append(row)
+    logger.info(
+        f"replayed {len(records)} episodes ({collisions} forward steps slid along obstacles): {len(rows)} "
+        f"ground-truth samples, {len(scene_maps)} scene maps"
+    )
+    return ReplayedPoses(
+        keys=keys,
+        steps=np.asarray(steps, dtype=np.int64),
+        map_index=np.asarray([r[0] for r in rows], dtype=np.int64),
+        world_pose=np.stack([r[1] for r in rows]).astype(np.float64),
+        waypoints=np.stack([r[2] for r in rows]).astype(np.float32),
+        relative_pose=np.stack([r[3] for r in rows]).astype(np.float32),
+        episodes=instructions,
+        scene_maps=scene_maps,
+        collisions=collisions,
+    )
+
+
+class GroundTruthSampleDataset(Dataset):
+    """Map-style dataset of the cm2_gt samples of :func:`replay_reference_poses` (the store's order and
+    tensors, :func:`~cm2_habitat.data.dataset.sample_to_tensors`); item i crops the scene maps at its pose."""
+
+    def __init__(self, config: Any, geometry: MapGeometry, variant: str = "cm2_gt") -> None:
+        if variant != "cm2_gt":
+            raise ValueError(
+                f"cm2.data.source=ground_truth makes cm2_gt samples only (variant {variant!r} needs camera "
+                "inputs: use cm2.data.source=store)"
+            )
+        self.geometry, self.variant = geometry, variant
+        self.poses = replay_reference_poses(config)
+        if not self.poses.keys:
+            raise RuntimeError(f"split {config.cm2.data.split!r} gave no ground-truth samples")
+        self.index = list(zip(self.poses.keys, self.poses.steps.tolist()))
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def sample(self, i: int) -> dict[str, np.ndarray]:
+        """Item ``i`` as the collector stores it (uint8 maps, float32 waypoints and pose)."""
+        p = self.poses
+        scene_map, pose = p.scene_maps[int(p.map_index[i])], p.world_pose[i]
+        return gt_sample_arrays(
+            scene_map.egocentric_crop(pose, self.geometry, "semantic"),
+            scene_map.egocentric_crop(pose, self.geometry, "occupancy"),
+            p.waypoints[i],
+            p.relative_pose[i],
+        )
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        key = self.index[i][0]
+        return sample_to_tensors(self.sample(i), self.poses.episodes[key], self.geometry, self.variant)
+
+
+__all__ = [
+    "GroundTruthSampleDataset",
+    "ReplayedPoses",
+    "gt_file_path",
+    "last_step",
+    "load_gt_actions",
+    "reference_action",
+    "replay_reference_poses",
+]

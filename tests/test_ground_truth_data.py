@@ -1,0 +1,138 @@
+"""CM2-GT samples made from the ground truth (cm2.data.source=ground_truth) equal the collected ones bit for bit:
+same episodes, steps, poses (the simulator's own motion, replayed without cameras), maps, waypoints, tokens;
+training on either source gives the same losses, with or without DataLoader workers."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tiny_config import TINY_MODEL
+
+from cm2_habitat.configs import check_sensor_geometry
+from cm2_habitat.data.collect import collect_training_data
+from cm2_habitat.data.dataset import CM2SampleDataset
+from cm2_habitat.data.ground_truth import GroundTruthSampleDataset, last_step, replay_reference_poses
+from cm2_habitat.data.store import SampleStore
+from cm2_habitat.registration import compose_config, register_all
+from cm2_habitat.trainer import CM2Trainer
+from habitat_extensions.conventions import Action
+
+register_all()
+
+CAMERAS = [
+    f"habitat.simulator.agents.main_agent.sim_sensors.{n}_sensor.{d}=64"
+    for n in ("rgb", "depth", "semantic")
+    for d in ("width", "height")
+]
+
+
+def gt_config(work: Path, *overrides: str, store: Path | None = None):
+    return compose_config(
+        "cm2_gt",
+        [
+            *TINY_MODEL,
+            *CAMERAS,
+            "cm2.data.every_n_steps=2",
+            f"cm2.data.store_path={store or work / 'store'}",
+            "habitat_baselines.num_environments=2",
+            f"habitat_baselines.checkpoint_folder={work / 'ckpt'}",
+            f"habitat_baselines.tensorboard_dir={work / 'tb'}",
+            "cm2.train.batch_size=2",
+            "cm2.train.image_interval=0",
+            *overrides,
+        ],
+    )
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A generated dataset (2 houses, 4 episodes each) and the cm2_gt store collected from its train split."""
+    work = tmp_path_factory.mktemp("gt_data")
+    gen = subprocess.run(
+        [sys.executable, "-m", "habitat_extensions.embedded.datasets.generate", "--out", str(work / "data"),
+         "--scenes", "2", "--episodes-per-scene", "4", "--no-progress"],
+        cwd=work, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert gen.returncode == 0, gen.stderr[-3000:]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(work)
+        collect_training_data(gt_config(work))
+    return work
+
+
+@pytest.fixture
+def in_work(work: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    monkeypatch.chdir(work)
+    return work
+
+
+def test_last_step_follows_the_collectors_rules() -> None:
+    fwd, stop = int(Action.MOVE_FORWARD), int(Action.STOP)
+    assert last_step([fwd, fwd, stop], max_steps=500, max_episode_steps=500) == 2  # observed at its STOP
+    assert last_step([fwd, fwd], max_steps=500, max_episode_steps=500) == 2  # STOP past the end
+    assert last_step([fwd] * 10 + [stop], max_steps=4, max_episode_steps=500) == 3  # driver's limit
+    assert last_step([fwd] * 10 + [stop], max_steps=500, max_episode_steps=5) == 4  # habitat's limit
+
+
+def test_synthesised_samples_equal_the_collected_ones_bitwise(in_work: Path) -> None:
+    config = gt_config(in_work)
+    geometry = check_sensor_geometry(config)
+    synth = GroundTruthSampleDataset(config, geometry)
+    store = SampleStore(str(in_work / "store"), readonly=True)
+    try:
+        assert synth.index == store.index() and len(synth) > 50
+        for i, (key, t) in enumerate(synth.index):
+            collected, made = store.get_sample(key, t), synth.sample(i)
+            assert sorted(collected) == sorted(made), key
+            for name in collected:
+                assert made[name].dtype == collected[name].dtype, (key, t, name)
+                assert np.array_equal(made[name], collected[name]), (key, t, name)
+        for key in {k for k, _ in synth.index}:
+            episode = store.get_episode(key)
+            for name, value in synth.poses.episodes[key].items():
+                assert value.dtype == episode[name].dtype and np.array_equal(value, episode[name])
+    finally:
+        store.close()
+    # The model's tensors, through the one transform: equal too.
+    stored = CM2SampleDataset(str(in_work / "store"), geometry, "cm2_gt")
+    for i in (0, len(synth) // 2, len(synth) - 1):
+        a, b = stored[i], synth[i]
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    # Real maps, real motion: the houses are seen, waypoints move, and the replay slid along obstacles.
+    assert synth.poses.collisions > 0
+    assert synth.sample(0)["gt_semantic"].any() and len({tuple(p) for p in synth.poses.relative_pose}) > 10
+
+
+def test_training_on_either_source_gives_the_same_losses(in_work: Path) -> None:
+    runs = {
+        "store": ["cm2.data.source=store"],
+        "ground_truth": ["cm2.data.source=auto"],  # auto is ground_truth for cm2_gt
+        "ground_truth_workers": ["cm2.data.source=ground_truth", "cm2.train.num_workers=2"],
+    }
+    losses = {}
+    for name, overrides in runs.items():
+        out = in_work / name
+        CM2Trainer(
+            gt_config(
+                out, "cm2.stage=train", "habitat_baselines.num_updates=3", *overrides, store=in_work / "store"
+            )
+        ).train()
+        losses[name] = [
+            json.loads(line)["loss"] for line in (out / "tb" / "losses.jsonl").read_text().splitlines()
+        ]
+    assert len(losses["store"]) == 3 and len(set(losses["store"])) > 1
+    assert losses["ground_truth"] == losses["store"] == losses["ground_truth_workers"]
+
+
+def test_ground_truth_source_refuses_what_it_cannot_make(in_work: Path) -> None:
+    config = gt_config(in_work)
+    with pytest.raises(ValueError, match=r"variant 'cm2' needs camera inputs"):
+        GroundTruthSampleDataset(config, check_sensor_geometry(config), "cm2")
+    with pytest.raises(ValueError, match=r"path_source=gt_actions"):
+        replay_reference_poses(gt_config(in_work, "cm2.data.path_source=follower"))
