@@ -9,7 +9,10 @@ A checkpoint (``ckpt.<id>.pth``, habitat-baselines naming) is a dict:
 - ``geometry``: the map geometry (``size``, ``cell_size``, ``heatmap_downsample``) the model was trained on;
 - ``config``: the whole resolved config of the run; ``extra_state``: update, samples seen, checkpoint id, RNG
   state of every rank (what resuming needs), world size, time;
-- ``optimizer``: only in the latest checkpoint of a training run (what resuming needs; older ones drop it).
+- ``optimizer``: only in the latest checkpoint of a training run (what resuming needs; older ones drop it);
+- ``content_sha256``: a hash of every tensor above (weights, optimizer state), written by
+  :func:`save_checkpoint` and checked by :func:`load_checkpoint_file`, so a damaged file is an error naming it
+  instead of a model that loads and evaluates with garbage weights.
 
 Checkpoints written before this layout (full state dict, optimizer in every file, no geometry record) still
 load: their frozen weights are checked against the built encoder's instead of a hash.
@@ -25,6 +28,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from habitat import logger
 from habitat_baselines.utils.common import get_checkpoint_id
 from omegaconf import OmegaConf
 from torch import nn
@@ -36,6 +40,11 @@ from habitat_extensions.utils import atomic_path
 
 CHECKPOINT_KEYS = ("state_dict", "config", "extra_state")
 FROZEN_PREFIX = "text_encoder.transformer."
+HASHED_KEYS = ("state_dict", "optimizer")  # the tensors of a checkpoint that content_sha256 covers
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that is missing its parts, unreadable, or whose content no longer matches its hash."""
 
 
 # ---- atomic files, listing -----------------------------------------------------------------------------------
@@ -99,7 +108,7 @@ def tensors_sha256(state: dict[str, torch.Tensor], keys: list[str]) -> str:
     for key in sorted(keys):
         tensor = state[key].detach().cpu().contiguous()
         digest.update(f"{key}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
-        digest.update(tensor.view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
     return digest.hexdigest()
 
 
@@ -119,14 +128,43 @@ def trainable_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
 
 
 # ---- save / load -----------------------------------------------------------------------------------------------
+def _tensor_leaves(value: Any, prefix: str) -> dict[str, torch.Tensor]:
+    """Every tensor inside nested dicts / lists (an optimizer state), keyed by its path."""
+    if isinstance(value, torch.Tensor):
+        return {prefix: value}
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    out: dict[str, torch.Tensor] = {}
+    for key, child in items:
+        out.update(_tensor_leaves(child, f"{prefix}/{key}"))
+    return out
+
+
+def content_sha256(checkpoint: dict) -> str:
+    """sha256 of the checkpoint's tensors (:data:`HASHED_KEYS`), independent of how torch lays out the file."""
+    leaves: dict[str, torch.Tensor] = {}
+    for key in HASHED_KEYS:
+        if key in checkpoint:
+            leaves.update(_tensor_leaves(checkpoint[key], key))
+    return tensors_sha256(leaves, list(leaves))
+
+
+def _save_hashed(checkpoint: dict, path: str | Path) -> None:
+    atomic_torch_save({**checkpoint, "content_sha256": content_sha256(checkpoint)}, path)
+
+
 def save_checkpoint(path: str | Path, checkpoint: dict, previous: str | None = None) -> None:
-    """Write ``checkpoint`` atomically; then drop the optimizer state from ``previous`` (the run's last
-    checkpoint until now), which only the latest checkpoint needs. A kill in between leaves both with it."""
-    atomic_torch_save(checkpoint, path)
+    """Write ``checkpoint`` atomically with its content hash; then drop the optimizer state from ``previous``
+    (the run's last checkpoint until now), which only the latest checkpoint needs. A kill in between leaves
+    both with it."""
+    _save_hashed(checkpoint, path)
     if previous is not None and os.path.isfile(previous):
-        old = torch.load(previous, map_location="cpu", weights_only=False)
-        if isinstance(old, dict) and old.pop("optimizer", None) is not None:
-            atomic_torch_save(old, previous)
+        try:
+            old = load_checkpoint_file(previous)
+        except CheckpointError as err:  # a damaged earlier checkpoint must not stop training: leave it
+            logger.warning(f"not slimming {previous}: {err}")
+            return
+        if old.pop("optimizer", None) is not None:
+            _save_hashed(old, previous)
 
 
 def load_checkpoint_file(path: str) -> dict:
@@ -136,11 +174,17 @@ def load_checkpoint_file(path: str) -> dict:
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as err:
-        raise ValueError(f"checkpoint {path!r} is not a readable torch checkpoint: {err}") from err
+        raise CheckpointError(f"checkpoint {path!r} is not a readable torch checkpoint: {err}") from err
     if not isinstance(checkpoint, dict) or any(k not in checkpoint for k in CHECKPOINT_KEYS):
         have = sorted(checkpoint) if isinstance(checkpoint, dict) else type(checkpoint).__name__
-        raise ValueError(
+        raise CheckpointError(
             f"checkpoint {path!r} is not a CM2 checkpoint: needs keys {CHECKPOINT_KEYS}, has {have}"
+        )
+    recorded = checkpoint.pop("content_sha256", None)  # checkpoints written before the hash have none
+    if recorded is not None and (actual := content_sha256(checkpoint)) != recorded:
+        raise CheckpointError(
+            f"checkpoint {path!r} is damaged: the sha256 of its tensors is {actual[:16]}..., but it was saved "
+            f"with {recorded[:16]}... (a partial copy or corrupted bytes); use another checkpoint"
         )
     return checkpoint
 
@@ -188,8 +232,10 @@ def model_from_checkpoint(path: str) -> CM2:
 
 
 __all__ = [
+    "CheckpointError",
     "atomic_torch_save",
     "checkpoint_geometry",
+    "content_sha256",
     "list_checkpoints",
     "load_checkpoint_file",
     "load_weights",

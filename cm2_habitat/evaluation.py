@@ -4,8 +4,13 @@
 ``ckpt.<id>.pth`` (every one is evaluated, in id order; with ``cm2.eval.poll_new_checkpoints`` the loop waits for
 new ones until ``habitat_baselines.num_checkpoints`` are done, else it exits when none is left). Resumable:
 per-episode metrics are appended to ``episodes_ckpt<id>_<split>.jsonl`` as episodes finish (a restart skips them)
-and a checkpoint whose ``stats_ckpt<id>_<split>.json`` exists is skipped. Aggregates (TL, NE, OS, SR, SPL, nDTW,
-SDTW, PCW; :mod:`cm2_habitat.episode_metrics`) go to that JSON (atomic) and to TensorBoard.
+and a checkpoint whose ``stats_ckpt<id>_<split>.json`` exists *for the same settings* is skipped. The settings are
+everything that changes the numbers (:func:`evaluation_settings`: the checkpoint's content, split, episode count
+and cap, controller, precision, model, semantics source); the stats file and every episode record carry their
+key, so a rerun with other settings evaluates again (the earlier stats file is kept beside, renamed with its key).
+Aggregates (TL, NE, OS, SR, SPL, nDTW, SDTW, PCW; :mod:`cm2_habitat.episode_metrics`) go to that JSON (atomic) and
+to TensorBoard. A folder evaluation reports a damaged checkpoint and goes on with the next, then fails at the end
+naming every one it skipped. One evaluation at a time per output folder (:func:`~habitat_extensions.utils.folder_lock`).
 
 :class:`PolicyAgent` drives the policy in :func:`~cm2_habitat.episodes.run_episodes`; evaluation and leaderboard
 inference (:mod:`cm2_habitat.inference`) each subclass it for what they keep of a finished episode.
@@ -13,6 +18,7 @@ inference (:mod:`cm2_habitat.inference`) each subclass it for what they keep of 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -27,11 +33,12 @@ from habitat.config import read_write
 from habitat_baselines.common.tensorboard_utils import TensorboardWriter, get_writer
 from omegaconf import OmegaConf
 
-from cm2_habitat.checkpoints import list_checkpoints, load_checkpoint_file
+from cm2_habitat.checkpoints import CheckpointError, content_sha256, list_checkpoints, load_checkpoint_file
 from cm2_habitat.configs import check_sensor_geometry
 from cm2_habitat.envs import AGENT_STATE_KEY, dataset_episodes
 from cm2_habitat.episode_metrics import EPISODE_KEYS, aggregate, scalar_metrics
 from cm2_habitat.episodes import EpisodeAgent, run_episodes, split_config, split_episode_ids
+from cm2_habitat.models.precision import resolve_precision
 from cm2_habitat.observations import (
     GT_SEMANTIC_MAP,
     POLICY_SENSORS,
@@ -42,7 +49,7 @@ from cm2_habitat.observations import (
 )
 from cm2_habitat.pictures import EpisodeFrames, step_picture
 from cm2_habitat.policy import CM2Policy, episode_to_world_xyz
-from habitat_extensions.utils import atomic_write_json
+from habitat_extensions.utils import atomic_write_json, folder_lock
 
 
 def with_checkpoint_model(config: Any, checkpoint: dict) -> Any:
@@ -164,29 +171,75 @@ class EvaluationAgent(PolicyAgent):
         writer: TensorboardWriter,
         ckpt_id: int,
         video_option: list[str],
+        settings_key: str,
     ) -> None:
         super().__init__(policy, frames)
-        self.episodes_path, self.done = episodes_path, done
+        self.episodes_path, self.done, self.settings_key = episodes_path, done, settings_key
         self.writer, self.ckpt_id, self.video_option = writer, ckpt_id, video_option
 
     def finished(self, episode_id: str, info: dict, states: list[dict], stopped: bool) -> None:
         metrics = scalar_metrics(info)
         self.done[episode_id] = metrics
+        record = {"episode_id": episode_id, "metrics": metrics, "settings_key": self.settings_key}
         with open(self.episodes_path, "a") as f:
-            f.write(json.dumps({"episode_id": episode_id, "metrics": metrics}) + "\n")
+            f.write(json.dumps(record) + "\n")
         if self.frames is not None:
             self.frames.finish(episode_id, self.writer, self.ckpt_id, self.video_option)
 
 
-def read_jsonl(path: Path, key: str) -> dict[str, Any]:
-    """``{record["episode_id"]: record[key]}`` of a per-episode jsonl file (empty when it does not exist)."""
+def read_jsonl(path: Path, key: str, settings_key: str | None = None) -> dict[str, Any]:
+    """``{record["episode_id"]: record[key]}`` of a per-episode jsonl file (empty when it does not exist); with
+    ``settings_key`` only the records written under those settings."""
     out: dict[str, Any] = {}
     if path.is_file():
         for line in path.read_text().splitlines():
             if line.strip():
                 record = json.loads(line)
-                out[record["episode_id"]] = record[key]
+                if settings_key is None or record.get("settings_key") == settings_key:
+                    out[record["episode_id"]] = record[key]
     return out
+
+
+def _file_sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def evaluation_settings(config: Any, checkpoint_path: str, checkpoint: dict, device: torch.device) -> dict:
+    """Everything an evaluation's numbers depend on besides the dataset (``config`` has the checkpoint's
+    model merged in). Its hash (:func:`settings_key`) keys the stats file and the per-episode records."""
+    hb, cm2 = config.habitat_baselines, config.cm2
+    gt_semantics = bool(cm2.segmenter.use_gt_semantics) or cm2.model.variant == "cm2_gt"
+    semantics: Any = "ground truth"
+    if not gt_semantics and os.path.isfile(cm2.segmenter.checkpoint):
+        semantics = {"segmenter_sha256": _file_sha256(cm2.segmenter.checkpoint)}
+    return {
+        "checkpoint": {"file": os.path.basename(checkpoint_path), "sha256": content_sha256(checkpoint)},
+        "split": str(hb.eval.split),
+        "test_episode_count": int(hb.test_episode_count),
+        "max_episode_steps": int(config.habitat.environment.max_episode_steps),
+        "controller": OmegaConf.to_container(cm2.controller, resolve=True),
+        "precision": str(resolve_precision(cm2.eval.precision, device, "cm2.eval.precision")),
+        "model": OmegaConf.to_container(cm2.model, resolve=True),
+        "semantics": semantics,
+    }
+
+
+def settings_key(settings: dict) -> str:
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _set_aside(stats_path: Path, stats: dict) -> None:
+    """Keep the stats of other settings beside, under their own key, before they are evaluated again."""
+    aside = stats_path.with_name(f"{stats_path.stem}.settings-{stats.get('settings_key', 'unknown')}.json")
+    os.replace(stats_path, aside)
+    changed = sorted(k for k in stats.get("settings", {}) if k in ("controller", "max_episode_steps"))
+    logger.info(
+        f"{stats_path}: other evaluation settings than before; the earlier stats are in {aside} ({changed})"
+    )
 
 
 def evaluate_checkpoint(
@@ -200,14 +253,19 @@ def evaluate_checkpoint(
     out_dir = Path(config.cm2.eval.output_dir)
     stats_path = out_dir / f"stats_ckpt{ckpt_id}_{split}.json"
     episodes_path = out_dir / f"episodes_ckpt{ckpt_id}_{split}.jsonl"
-    if stats_path.is_file():
-        logger.info(f"{checkpoint_path}: already evaluated ({stats_path})")
-        return json.loads(stats_path.read_text())
     config = with_checkpoint_model(config, checkpoint)
+    settings = evaluation_settings(config, checkpoint_path, checkpoint, device)
+    key = settings_key(settings)
+    if stats_path.is_file():
+        previous = json.loads(stats_path.read_text())
+        if previous.get("settings_key") == key:
+            logger.info(f"{checkpoint_path}: already evaluated ({stats_path})")
+            return previous
+        _set_aside(stats_path, previous)
     cfg = eval_config(config, split, policy_only=not config.cm2.eval.save_frames)
     check_sensor_geometry(cfg)
     wanted = split_episode_ids(cfg, int(hb.test_episode_count))
-    done = read_jsonl(episodes_path, "metrics")
+    done = read_jsonl(episodes_path, "metrics", key)
     todo = [e for e in wanted if e not in done]
     out_dir.mkdir(parents=True, exist_ok=True)
     if todo:
@@ -222,7 +280,7 @@ def evaluate_checkpoint(
                 int(hb.video_fps),
             )
         agent = EvaluationAgent(
-            policy, episodes_path, done, frames, writer, ckpt_id, list(hb.eval.video_option)
+            policy, episodes_path, done, frames, writer, ckpt_id, list(hb.eval.video_option), key
         )
         t0 = time.time()
         run_episodes(cfg, todo, agent, desc=f"eval ckpt {ckpt_id}")
@@ -234,6 +292,8 @@ def evaluate_checkpoint(
             "checkpoint_id": ckpt_id,
             "update": int(extra.get("update", 0)),
             "split": split,
+            "settings": settings,
+            "settings_key": key,
         }
     )
     atomic_write_json(stats_path, stats, sort_keys=True)
@@ -249,6 +309,12 @@ def evaluate_checkpoint(
 
 
 def evaluate_checkpoints(config: Any, device: torch.device) -> list[dict[str, Any]]:
+    out_dir = Path(config.cm2.eval.output_dir)
+    with folder_lock(out_dir / ".lock", f"evaluation output folder {out_dir} (cm2.eval.output_dir)"):
+        return _evaluate_checkpoints_locked(config, device)
+
+
+def _evaluate_checkpoints_locked(config: Any, device: torch.device) -> list[dict[str, Any]]:
     hb = config.habitat_baselines
     path = hb.eval_ckpt_path_dir
     results = []
@@ -261,10 +327,15 @@ def evaluate_checkpoints(config: Any, device: torch.device) -> list[dict[str, An
                 "folder of checkpoints"
             )
         evaluated: set[str] = set()
+        damaged: list[str] = []
         while True:
             pending = [p for p in list_checkpoints(path) if p not in evaluated]
             for p in pending:
-                results.append(evaluate_checkpoint(config, p, writer, device))
+                try:
+                    results.append(evaluate_checkpoint(config, p, writer, device))
+                except CheckpointError as err:  # one bad file must not cost the others their evaluation
+                    logger.error(f"skipping {p}: {err}")
+                    damaged.append(str(err))
                 evaluated.add(p)
             if not config.cm2.eval.poll_new_checkpoints or len(evaluated) >= int(hb.num_checkpoints):
                 break
@@ -272,6 +343,11 @@ def evaluate_checkpoints(config: Any, device: torch.device) -> list[dict[str, An
         if not evaluated:
             raise FileNotFoundError(
                 f"no ckpt.<id>.pth checkpoints in {path!r} (habitat_baselines.eval_ckpt_path_dir)"
+            )
+        if damaged:
+            raise CheckpointError(
+                f"{len(damaged)} of {len(evaluated)} checkpoints in {path!r} were skipped, the others were "
+                "evaluated:\n  " + "\n  ".join(damaged)
             )
     return results
 
@@ -282,5 +358,7 @@ __all__ = [
     "eval_config",
     "evaluate_checkpoint",
     "evaluate_checkpoints",
+    "evaluation_settings",
+    "settings_key",
     "with_checkpoint_model",
 ]

@@ -12,7 +12,9 @@ import torch
 from habitat_baselines.common.tensorboard_utils import TensorboardWriter
 from tiny_config import TINY_MODEL
 
+import cm2_habitat.evaluation as evaluation
 from cm2_habitat.checkpoints import (
+    CheckpointError,
     frozen_keys,
     list_checkpoints,
     load_checkpoint_file,
@@ -164,3 +166,52 @@ def test_evaluation_refuses_sensors_of_another_geometry(trained: Path, tmp_path:
         evaluate_checkpoint(
             config, str(trained / "ckpt" / "ckpt.1.pth"), TensorboardWriter(""), torch.device("cpu")
         )
+
+
+def test_a_damaged_checkpoint_is_an_error_naming_it(trained: Path, tmp_path: Path) -> None:
+    """1 MiB of random bytes in the middle of a checkpoint: an error naming the file, never garbage weights."""
+    blob = bytearray((trained / "ckpt" / "ckpt.1.pth").read_bytes())
+    middle = len(blob) // 2
+    blob[middle : middle + (1 << 20)] = (
+        torch.randint(0, 256, (1 << 20,), generator=torch.Generator().manual_seed(0))
+        .to(torch.uint8)
+        .numpy()
+        .tobytes()
+    )
+    path = tmp_path / "ckpt.1.pth"
+    path.write_bytes(bytes(blob))
+    with pytest.raises(CheckpointError, match=r"ckpt\.1\.pth.* (damaged|not a readable)"):
+        load_checkpoint_file(str(path))
+    # Corrupted tensor bytes that still unpickle are caught by the content hash.
+    checkpoint = torch.load(trained / "ckpt" / "ckpt.1.pth", map_location="cpu", weights_only=False)
+    assert len(checkpoint["content_sha256"]) == 64
+    name = next(iter(checkpoint["state_dict"]))
+    checkpoint["state_dict"][name].view(-1)[0] += 1.0
+    torch.save(checkpoint, path)
+    with pytest.raises(CheckpointError, match=r"ckpt\.1\.pth' is damaged"):
+        load_checkpoint_file(str(path))
+
+
+def test_folder_evaluation_skips_a_damaged_checkpoint_and_says_so(
+    trained: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    folder = tmp_path / "ckpts"
+    folder.mkdir()
+    (folder / "ckpt.0.pth").write_bytes(
+        (trained / "ckpt" / "ckpt.0.pth").read_bytes()[:1000]
+    )  # truncated copy
+    evaluated: list[str] = []
+
+    def fake_evaluate(config, path, writer, device):  # the evaluation itself is tested end to end elsewhere
+        load_checkpoint_file(path)
+        evaluated.append(Path(path).name)
+        return {"checkpoint": path}
+
+    shutil.copy(trained / "ckpt" / "ckpt.1.pth", folder / "ckpt.1.pth")
+    config = make_config(
+        tmp_path, f"habitat_baselines.eval_ckpt_path_dir={folder}", f"cm2.eval.output_dir={tmp_path / 'eval'}"
+    )
+    monkeypatch.setattr(evaluation, "evaluate_checkpoint", fake_evaluate)
+    with pytest.raises(CheckpointError, match=r"(?s)1 of 2 checkpoints .* were skipped.*ckpt\.0\.pth"):
+        evaluation.evaluate_checkpoints(config, torch.device("cpu"))
+    assert evaluated == ["ckpt.1.pth"]

@@ -107,8 +107,20 @@ def test_train_eval_inference_end_to_end(workdir: Path) -> None:
         for key in ("TL", "NE", "OS", "SR", "SPL", "nDTW", "SDTW", "PCW"):
             assert math.isfinite(stats[key]), key
         assert 0.0 <= stats["PCW"] <= 1.0 and stats["steps"] <= 12
-    proc = run(workdir, "habitat_baselines.evaluate=True", "habitat_baselines.test_episode_count=1")
-    assert "already evaluated" in proc.stdout + proc.stderr
+    # Again with the same settings: nothing left to do. With another stop rule: evaluated again, the earlier
+    # stats kept beside under their settings key.
+    same = ("habitat_baselines.evaluate=True", "habitat_baselines.test_episode_count=1",
+            "habitat.environment.max_episode_steps=12")  # fmt: skip
+    proc = run(workdir, *same)
+    assert (proc.stdout + proc.stderr).count("already evaluated") == 2
+    first = json.loads((workdir / "data/cm2/cm2/eval/stats_ckpt1_val_unseen.json").read_text())
+    assert first["settings"]["controller"]["gamma"] == 0.6 and first["settings"]["max_episode_steps"] == 12
+    proc = run(workdir, *same, "cm2.controller.gamma=0.9")
+    assert "already evaluated" not in proc.stdout + proc.stderr
+    again = json.loads((workdir / "data/cm2/cm2/eval/stats_ckpt1_val_unseen.json").read_text())
+    assert again["settings"]["controller"]["gamma"] == 0.9 and again["settings_key"] != first["settings_key"]
+    aside = workdir / f"data/cm2/cm2/eval/stats_ckpt1_val_unseen.settings-{first['settings_key']}.json"
+    assert json.loads(aside.read_text()) == first
     # 4. Leaderboard inference on the test split (no goals).
     run(
         workdir,
