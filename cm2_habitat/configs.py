@@ -110,6 +110,11 @@ class TrainConfig:
     deterministic: bool = False
     # CM2 and segmenter training: float32 | bfloat16 (autocast) | auto (bf16 on AMX CPUs / bf16 GPUs, else fp32).
     precision: str = "auto"
+    # CM2's weights and map batches in the channels_last memory format (cuDNN's / oneDNN's convolution layout).
+    # Off by default: no measurable gain on the 2-core CPU (benchmarks/bench_trainer.py), and the same math
+    # rounds differently, which on one-hot maps re-breaks max-pool ties: the first loss matches to float
+    # rounding, the gradients are other (equally valid) subgradients (tests/test_training_speedups.py).
+    channels_last: bool = False
 
 
 @dataclass
