@@ -49,7 +49,7 @@ from cm2_habitat.observations import (
 )
 from cm2_habitat.pictures import EpisodeFrames, step_picture
 from cm2_habitat.policy import CM2Policy, episode_to_world_xyz
-from habitat_extensions.utils import atomic_write_json, folder_lock
+from habitat_extensions.utils import atomic_write_json, file_sha256, folder_lock
 
 
 def with_checkpoint_model(config: Any, checkpoint: dict) -> Any:
@@ -200,14 +200,6 @@ def read_jsonl(path: Path, key: str, settings_key: str | None = None) -> dict[st
     return out
 
 
-def _file_sha256(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def evaluation_settings(config: Any, checkpoint_path: str, checkpoint: dict, device: torch.device) -> dict:
     """Everything an evaluation's numbers depend on besides the dataset (``config`` has the checkpoint's
     model merged in). Its hash (:func:`settings_key`) keys the stats file and the per-episode records."""
@@ -215,7 +207,7 @@ def evaluation_settings(config: Any, checkpoint_path: str, checkpoint: dict, dev
     gt_semantics = bool(cm2.segmenter.use_gt_semantics) or cm2.model.variant == "cm2_gt"
     semantics: Any = "ground truth"
     if not gt_semantics and os.path.isfile(cm2.segmenter.checkpoint):
-        semantics = {"segmenter_sha256": _file_sha256(cm2.segmenter.checkpoint)}
+        semantics = {"segmenter_sha256": file_sha256(cm2.segmenter.checkpoint)}
     return {
         "checkpoint": {"file": os.path.basename(checkpoint_path), "sha256": content_sha256(checkpoint)},
         "split": str(hb.eval.split),

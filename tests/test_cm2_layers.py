@@ -32,6 +32,7 @@ LAYERS: dict[str, int] = {
     "cm2_habitat.envs": 2,
     "cm2_habitat.data.synthetic": 2,
     "cm2_habitat.data.frames": 2,
+    "cm2_habitat.data.store_settings": 2,
     "cm2_habitat.controller": 3,
     "cm2_habitat.data.dataset": 3,
     "cm2_habitat.episodes": 3,

@@ -35,6 +35,7 @@ from habitat_extensions.conventions import Action, MapGeometry
 from .dataset import gt_sample_arrays, instruction_arrays
 from .ground_truth import load_gt_actions, reference_action
 from .store import SampleStore, describe, store_geometry
+from .store_settings import check_store_for_collection
 
 
 class ReferencePathDriver:
@@ -147,7 +148,7 @@ class SampleCollector(EpisodeAgent):
             self.pending.clear()
 
 
-def _store_meta(config: Any, geometry: MapGeometry, use_gt: bool) -> dict[str, Any]:
+def _store_meta(config: Any, geometry: MapGeometry, use_gt: bool, settings: dict[str, Any]) -> dict[str, Any]:
     dc = config.cm2.data
     return {
         "split": dc.split,
@@ -157,6 +158,7 @@ def _store_meta(config: Any, geometry: MapGeometry, use_gt: bool) -> dict[str, A
         "geometry": geometry_record(geometry),
         "path_source": dc.path_source,
         "every_n_steps": int(dc.every_n_steps),
+        "settings": settings,
     }
 
 
@@ -168,13 +170,15 @@ def collect_training_data(config: Any) -> dict[str, Any]:
     store = SampleStore(
         dc.store_path, map_size_gb=float(dc.lmdb_map_size_gb), compression_level=int(dc.compression_level)
     )
-    recorded = store_geometry(store.meta())
-    if recorded is not None:  # resuming: never append samples of another geometry
-        try:
+    meta = store.meta()
+    recorded = store_geometry(meta)
+    try:  # resuming: never append samples of another geometry or other settings
+        if recorded is not None:
             check_geometry(recorded, geometry, f"sample store {dc.store_path}", "cm2.model's")
-        except ValueError:
-            store.close()
-            raise
+        settings = check_store_for_collection(meta.get("settings"), config, dc.store_path)
+    except ValueError:
+        store.close()
+        raise
     done = store.completed()
     todo = [e for e in wanted if e not in done]
     if not todo:
@@ -185,7 +189,7 @@ def collect_training_data(config: Any) -> dict[str, Any]:
     use_gt = bool(config.cm2.segmenter.use_gt_semantics) or config.cm2.model.variant == "cm2_gt"
     device = torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
     segmenter = None if use_gt else load_segmenter(config.cm2, device)
-    store.write_meta(_store_meta(config, geometry, use_gt))
+    store.write_meta(_store_meta(config, geometry, use_gt, settings))
     logger.info(f"collecting {len(todo)} episodes ({len(done)} already stored) into {dc.store_path}")
     collector = SampleCollector(config, geometry, store, segmenter, use_gt, device)
     t0 = time.time()

@@ -7,9 +7,13 @@ Layout (keys are ASCII):
 - ``d/<episode>``: the completion record ``{"num_samples": n, ...}`` (JSON), written in the *same* transaction as
   the episode's samples. A killed collection therefore leaves only complete episodes behind; a restart skips
   the episodes that have a ``d/`` record and redoes the rest;
-- ``meta``: JSON about the store (what collected it, with which settings).
+- ``meta``: JSON about the store: what collected it, with which settings (the ``settings`` record: every
+  setting its samples depend on, checked by :func:`check_store_settings` before a collection appends to the
+  store and before training reads it).
 
-LMDB grows its memory map on demand in steps of ``map_size_gb``.
+LMDB grows its memory map on demand in steps of ``map_size_gb``. Opening a store checks that ``data.mdb`` holds
+every page LMDB has written (a truncated copy would otherwise crash the reader with a bus error much later), and
+every record is checked as it is read (zlib's checksum): damage is a :class:`StoreError` naming the store.
 """
 
 from __future__ import annotations
@@ -28,6 +32,13 @@ import numpy as np
 from habitat_extensions.conventions import DEFAULT_MAP
 
 _HEADER = struct.Struct("<I")
+
+
+class StoreError(ValueError):
+    """A sample store that is damaged (truncated file, corrupted record) or whose settings differ from the
+    config's."""
+
+
 # LMDB refuses to open one environment twice in a process: read-only handles are shared per (pid, path).
 _READONLY: dict[tuple[int, str], lmdb.Environment] = {}
 
@@ -57,6 +68,42 @@ def unpack_arrays(blob: bytes) -> dict[str, np.ndarray]:
     return out
 
 
+def _open_lmdb(path: Path, **kwargs: Any) -> lmdb.Environment:
+    try:
+        return lmdb.open(str(path), **kwargs)
+    except lmdb.Error as err:
+        raise StoreError(f"sample store {path} cannot be opened (damaged data.mdb?): {err}") from err
+
+
+def _check_pages(env: lmdb.Environment, path: Path) -> None:
+    """data.mdb must hold every page up to the last one LMDB wrote; a shorter file is a truncated copy."""
+    data = path / "data.mdb"
+    if not data.is_file():
+        return
+    needed = (env.info()["last_pgno"] + 1) * env.stat()["psize"]
+    size = data.stat().st_size
+    if size < needed:
+        env.close()
+        raise StoreError(
+            f"sample store {path} is damaged: data.mdb has {size} bytes, but its pages reach {needed} bytes "
+            "(a truncated copy?); collect it again or restore it"
+        )
+
+
+def _json(raw: bytes, what: str, path: Path) -> Any:
+    try:
+        return json.loads(raw)
+    except (ValueError, UnicodeDecodeError) as err:
+        raise StoreError(f"sample store {path} is damaged: {what} is not JSON ({err})") from err
+
+
+def _unpack(blob: bytes, what: str, path: Path) -> dict[str, np.ndarray]:
+    try:
+        return unpack_arrays(blob)
+    except (zlib.error, ValueError, struct.error, UnicodeDecodeError) as err:
+        raise StoreError(f"sample store {path} is damaged: {what} cannot be decoded ({err})") from err
+
+
 class SampleStore:
     """Read/write access to one LMDB store directory."""
 
@@ -74,13 +121,14 @@ class SampleStore:
                 )
             key = (os.getpid(), str(self.path.resolve()))
             if key not in _READONLY:
-                _READONLY[key] = lmdb.open(
-                    str(self.path), readonly=True, lock=False, readahead=False, max_readers=512
-                )
+                env = _open_lmdb(self.path, readonly=True, lock=False, readahead=False, max_readers=512)
+                _check_pages(env, self.path)
+                _READONLY[key] = env
             self.env = _READONLY[key]
         else:
             self.path.mkdir(parents=True, exist_ok=True)
-            self.env = lmdb.open(str(self.path), map_size=self._grow, max_dbs=0, readahead=False)
+            self.env = _open_lmdb(self.path, map_size=self._grow, max_dbs=0, readahead=False)
+            _check_pages(self.env, self.path)
             # Reopening an existing, larger store: start from its current size.
             current = self.env.info()["map_size"]
             used = (self.path / "data.mdb").stat().st_size if (self.path / "data.mdb").exists() else 0
@@ -138,7 +186,7 @@ class SampleStore:
     def meta(self) -> dict:
         with self.env.begin() as txn:
             raw = txn.get(b"meta")
-        return json.loads(raw) if raw else {}
+        return _json(raw, "the meta record", self.path) if raw else {}
 
     def completed(self) -> dict[str, dict]:
         """Completion records of every finished episode: key -> {"num_samples", "sample_bytes", ...}."""
@@ -149,7 +197,9 @@ class SampleStore:
                 for k, v in cursor:
                     if not k.startswith(b"d/"):
                         break
-                    out[k[2:].decode()] = json.loads(v)
+                    out[k[2:].decode()] = _json(
+                        v, f"completion record {k.decode(errors='replace')}", self.path
+                    )
         return out
 
     def index(self) -> list[tuple[str, int]]:
@@ -161,14 +211,14 @@ class SampleStore:
             blob = txn.get(f"s/{key}/{t:05d}".encode())
         if blob is None:
             raise KeyError(f"sample {key}/{t} not in store {self.path}")
-        return unpack_arrays(blob)
+        return _unpack(blob, f"sample {key}/{t}", self.path)
 
     def get_episode(self, key: str) -> dict[str, np.ndarray]:
         with self.env.begin() as txn:
             blob = txn.get(f"e/{key}".encode())
         if blob is None:
             raise KeyError(f"episode {key} not in store {self.path}")
-        return unpack_arrays(blob)
+        return _unpack(blob, f"episode {key}", self.path)
 
     def bytes_per_sample(self) -> float:
         records = self.completed().values()
@@ -203,3 +253,19 @@ def describe(path: str | Path) -> dict[str, Any]:
             "bytes_per_sample": store.bytes_per_sample(),
             "disk_bytes": (Path(path) / "data.mdb").stat().st_size,
         }
+
+
+def check_store_settings(
+    recorded: Mapping[str, Any] | None, expected: Mapping[str, Any], path: str | Path
+) -> None:
+    """A :class:`StoreError` naming every setting whose recorded value (a store's ``meta["settings"]``)
+    differs from ``expected``; a store that records none (an older one) is not checked."""
+    if not recorded:
+        return
+    differ = {k: (recorded[k], v) for k, v in expected.items() if k in recorded and recorded[k] != v}
+    if differ:
+        listed = "; ".join(f"{k}: store {a!r}, config {b!r}" for k, (a, b) in sorted(differ.items()))
+        raise StoreError(
+            f"sample store {path} was collected with other settings than this config's ({listed}): use another "
+            "cm2.data.store_path, or the settings it was collected with"
+        )
