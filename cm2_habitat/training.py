@@ -277,6 +277,19 @@ def make_loader(
     )
 
 
+def to_device(
+    batch: dict[str, torch.Tensor], device: torch.device, channels_last: bool
+) -> dict[str, torch.Tensor]:
+    """A collated batch on ``device``; its maps (4-D) channels_last when the model is."""
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    return {
+        k: v.to(device, non_blocking=True, memory_format=fmt)
+        if v.dim() == 4
+        else v.to(device, non_blocking=True)
+        for k, v in batch.items()
+    }
+
+
 def checkpoint_interval(hb: Any) -> int:
     """Updates between checkpoints: ``checkpoint_interval``, or ``num_updates / num_checkpoints`` when <= 0."""
     interval = int(hb.checkpoint_interval)
@@ -311,6 +324,8 @@ def train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
     if tc.deterministic:
         torch.use_deterministic_algorithms(True)
     model = CM2(model_config(config.cm2)).to(device)
+    if tc.channels_last:
+        model = model.to(memory_format=torch.channels_last)
     criterion = CM2Loss(loss_config(config.cm2)).to(device)
     train_dtype = resolve_precision(tc.precision, device, "cm2.train.precision")
     logger.info(f"training CM2 in {train_dtype} (cm2.train.precision={tc.precision!r})")
@@ -341,7 +356,7 @@ def train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
     with open_writer(config, ranks) as writer:
         batches = iter(loader)
         for update in range(progress.update, num_updates):
-            batch = {k: v.to(device, non_blocking=True) for k, v in next(batches).items()}
+            batch = to_device(next(batches), device, bool(tc.channels_last))
             with autocast(train_dtype, device):
                 outputs = ddp_model(batch)
             outputs = {k: v.float() for k, v in outputs.items()}  # losses and metrics in fp32
@@ -386,4 +401,4 @@ def train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
     bar.close()
 
 
-__all__ = ["NonFiniteLossError", "Ranks", "train_cm2", "train_segmenter"]
+__all__ = ["NonFiniteLossError", "Ranks", "make_loader", "to_device", "train_cm2", "train_segmenter"]
