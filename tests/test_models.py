@@ -23,7 +23,8 @@ from habitat_extensions.semantics import NUM_CM2_CLASSES
 from habitat_extensions.text import EMBEDDED_TEXT_MODEL, TextModelNotFoundError
 
 # Small enough to train on one CPU core in seconds; every architectural piece is still there.
-SMALL = CM2ModelConfig(
+SMALL = CM2ModelConfig.from_preset(
+    "cpu_small",
     text_encoder_name_or_path=EMBEDDED_TEXT_MODEL,
     feature_dim=32,
     num_heads=2,
@@ -62,7 +63,7 @@ def full_model() -> CM2:
     return CM2(FULL).eval()
 
 
-@pytest.mark.parametrize("batch_size", [1, 8])
+@pytest.mark.parametrize("batch_size", [1, 2])
 def test_full_model_output_shapes(full_model: CM2, batch_size: int) -> None:
     batch = make_batch(FULL, batch_size)
     with torch.no_grad():

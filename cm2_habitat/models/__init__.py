@@ -1,7 +1,7 @@
 """CM2 networks (tensor level), losses, training targets and metrics."""
 
 from .attention import CrossModalAttention, CrossModalLayer, MapPositionalEmbedding
-from .cm2 import CM2, CM2ModelConfig
+from .cm2 import CM2, MODEL_PRESETS, CM2ModelConfig
 from .losses import CM2Loss, CM2LossConfig
 from .map_encoder import MAP_ENCODER_STRIDE, MapEncoder
 from .map_predictor import MapPredictor
@@ -13,6 +13,7 @@ from .metrics import (
     decode_waypoints,
     waypoints_correct,
 )
+from .resnet_unet import ResNetUNet, TraversedHead
 from .segmentation import RGBSegmentationUNet
 from .text_encoder import InstructionEncoder
 from .unet import ConvBlock, UNet
@@ -21,6 +22,7 @@ from .waypoint_predictor import WaypointPredictor
 __all__ = [
     "CM2",
     "MAP_ENCODER_STRIDE",
+    "MODEL_PRESETS",
     "CM2Loss",
     "CM2LossConfig",
     "CM2ModelConfig",
@@ -36,6 +38,8 @@ __all__ = [
     "MapPredictor",
     "PCWMeter",
     "RGBSegmentationUNet",
+    "ResNetUNet",
+    "TraversedHead",
     "UNet",
     "WaypointPredictor",
     "decode_waypoints",

@@ -37,18 +37,27 @@ class FeedForward(nn.Sequential):
 
 
 class CrossModalLayer(nn.Module):
-    """One layer: self-attention in each modality, then map->instruction cross-attention and feed-forward.
+    """One layer of each stack: an instruction (encoder) layer, self-attention + feed-forward, and a map
+    (decoder) layer, self-attention, map->instruction cross-attention and feed-forward.
 
-    Every sub-block is residual + post-LayerNorm (as in the transformer / LXMERT). The instruction branch
-    (self-attention + feed-forward) runs before the cross-attention so all its parameters feed the map output.
+    Every sub-block is residual + post-LayerNorm (as in the transformer / LXMERT). ``ffn_dim`` is the
+    feed-forward width (None: 4 x feature_dim).
 
     Shapes: map_tokens (B, N, d), text_tokens (B, M, d), text_padding (B, M) bool, True = padding.
-    Returns (map_tokens (B, N, d), text_tokens (B, M, d), cross-attention weights (B, N, M), head-averaged).
+    :meth:`encode_text` -> text_tokens (B, M, d); :meth:`attend_map` -> (map_tokens (B, N, d), cross-attention
+    weights (B, N, M), head-averaged); ``forward`` runs both, the map attending to this layer's text output.
     """
 
-    def __init__(self, feature_dim: int, num_heads: int, dropout: float = 0.1, ffn_ratio: int = 4) -> None:
+    def __init__(
+        self,
+        feature_dim: int,
+        num_heads: int,
+        dropout: float = 0.1,
+        ffn_ratio: int = 4,
+        ffn_dim: int | None = None,
+    ) -> None:
         super().__init__()
-        hidden = ffn_ratio * feature_dim
+        hidden = ffn_dim or ffn_ratio * feature_dim
 
         def attention() -> nn.MultiheadAttention:
             return nn.MultiheadAttention(feature_dim, num_heads, dropout=dropout, batch_first=True)
@@ -69,12 +78,20 @@ class CrossModalLayer(nn.Module):
     def forward(
         self, map_tokens: torch.Tensor, text_tokens: torch.Tensor, text_padding: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        text_tokens = self.encode_text(text_tokens, text_padding)
+        map_tokens, weights = self.attend_map(map_tokens, text_tokens, text_padding)
+        return map_tokens, text_tokens, weights
+
+    def encode_text(self, text_tokens: torch.Tensor, text_padding: torch.Tensor) -> torch.Tensor:
         attended, _ = self.text_self_attention(
             text_tokens, text_tokens, text_tokens, key_padding_mask=text_padding, need_weights=False
         )
         text_tokens = self.text_norm1(text_tokens + self.dropout(attended))
-        text_tokens = self.text_norm2(text_tokens + self.dropout(self.text_feed_forward(text_tokens)))
+        return self.text_norm2(text_tokens + self.dropout(self.text_feed_forward(text_tokens)))
 
+    def attend_map(
+        self, map_tokens: torch.Tensor, text_tokens: torch.Tensor, text_padding: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         attended, _ = self.map_self_attention(map_tokens, map_tokens, map_tokens, need_weights=False)
         map_tokens = self.map_norm1(map_tokens + self.dropout(attended))
         # Eq. 1-2: Q from the map, K and V from the instruction; padded words are masked out as keys.
@@ -83,11 +100,15 @@ class CrossModalLayer(nn.Module):
         )
         map_tokens = self.map_norm2(map_tokens + self.dropout(attended))
         map_tokens = self.map_norm3(map_tokens + self.dropout(self.map_feed_forward(map_tokens)))
-        return map_tokens, text_tokens, weights
+        return map_tokens, weights
 
 
 class CrossModalAttention(nn.Module):
     """H = CrossModalAttention(Y, X): instruction-attended map features, ``depth`` stacked layers.
+
+    Encoder-decoder order (the transformer's): the instruction runs through all ``depth`` encoder layers first,
+    and every map (decoder) layer's cross-attention reads the last encoder layer's output. With depth 1 this is
+    the same as one layer's ``forward``.
 
     Shapes:
         map_tokens: (B, N, d) from a :class:`MapEncoder`, row-major over ``grid`` = (h, w), N = h * w.
@@ -103,12 +124,15 @@ class CrossModalAttention(nn.Module):
         depth: int = 1,
         max_grid: int = 24,
         dropout: float = 0.1,
+        ffn_dim: int | None = None,
     ) -> None:
         super().__init__()
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}")
         self.positional_embedding = MapPositionalEmbedding(feature_dim, max_grid)
-        self.layers = nn.ModuleList(CrossModalLayer(feature_dim, num_heads, dropout) for _ in range(depth))
+        self.layers = nn.ModuleList(
+            CrossModalLayer(feature_dim, num_heads, dropout, ffn_dim=ffn_dim) for _ in range(depth)
+        )
 
     def forward(
         self,
@@ -119,7 +143,9 @@ class CrossModalAttention(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         text_padding = ~text_mask.bool()
         map_tokens = self.positional_embedding(map_tokens, grid)
+        for layer in self.layers:
+            text_features = layer.encode_text(text_features, text_padding)
         weights = map_tokens.new_zeros(())
         for layer in self.layers:
-            map_tokens, text_features, weights = layer(map_tokens, text_features, text_padding)
+            map_tokens, weights = layer.attend_map(map_tokens, text_features, text_padding)
         return map_tokens, weights

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -11,17 +12,51 @@ from habitat_extensions.conventions import DEFAULT_MAP, NUM_WAYPOINTS, MapGeomet
 from habitat_extensions.semantics import NUM_CM2_CLASSES
 
 from .attention import CrossModalAttention
-from .map_encoder import MAP_ENCODER_STRIDE, MapEncoder
-from .map_predictor import DEFAULT_MAP_UNET_WIDTHS, MapPredictor
+from .map_encoder import MAP_ENCODER_STRIDE, MAP_ENCODER_TRUNCATIONS, MapEncoder
+from .map_predictor import DEFAULT_MAP_UNET_WIDTHS, UNET_KINDS, MapPredictor
 from .text_encoder import InstructionEncoder
 from .waypoint_predictor import DEFAULT_WAYPOINT_UNET_WIDTHS, WaypointPredictor
 
 VARIANTS = ("cm2", "cm2_gt")
 
+# Architecture presets (docs/fidelity.md). "faithful": the paper where it speaks, the authors' public code where
+# it is silent: ResNet18-encoder UNets for g^o, g^s and f, 4 encoder / 4 decoder attention layers of 8 heads with
+# a 64-wide feed-forward, no dropout, the map encoder truncated after layer2 plus a stride-2 conv.
+# "cpu_small": the smaller network this plugin started with, for 2-core CPU budgets: plain UNets of widths
+# 8/16/32/64 (maps) and 64/64/128/128 (waypoints), one attention layer of 4 heads.
+MODEL_PRESETS: dict[str, dict[str, Any]] = {
+    "faithful": {
+        "num_heads": 8,
+        "attention_depth": 4,
+        "attention_ffn_dim": 64,
+        "dropout": 0.0,
+        "map_encoder": "layer2",
+        "map_unet": "resnet18",
+        "waypoint_unet": "resnet18",
+        "map_unet_widths": DEFAULT_MAP_UNET_WIDTHS,
+        "waypoint_unet_widths": DEFAULT_WAYPOINT_UNET_WIDTHS,
+    },
+    "cpu_small": {
+        "num_heads": 4,
+        "attention_depth": 1,
+        "attention_ffn_dim": None,
+        "dropout": 0.1,
+        "map_encoder": "layer3",
+        "map_unet": "plain",
+        "waypoint_unet": "plain",
+        "map_unet_widths": DEFAULT_MAP_UNET_WIDTHS,
+        "waypoint_unet_widths": DEFAULT_WAYPOINT_UNET_WIDTHS,
+    },
+}
+PRESET_KEYS: tuple[str, ...] = tuple(MODEL_PRESETS["faithful"])
+
 
 @dataclass
 class CM2ModelConfig:
-    """Hyper-parameters of :class:`CM2`; defaults follow the paper where it gives a value.
+    """Hyper-parameters of :class:`CM2`; the defaults are the ``faithful`` preset (see :data:`MODEL_PRESETS`).
+
+    ``CM2ModelConfig.from_preset(name, **overrides)`` starts from a preset; ``preset`` records which one (for
+    reports and checkpoints) and :meth:`preset_overrides` lists what differs from it.
 
     variant: "cm2" (map predictor + path predictor) or "cm2_gt" (path prediction from a ground-truth
         semantic map; no map predictor).
@@ -30,31 +65,77 @@ class CM2ModelConfig:
     trainable_bert_layers: how many of the last transformer blocks are fine-tuned (paper: 1).
     use_map_attention: False is the CM2-w/o-MapAttn ablation (map prediction ignores the instruction).
     use_start_heatmap: False is the appendix's "no P^0" ablation.
-    map_unet_widths / waypoint_unet_widths: channels of the four encoder blocks (the paper does not give them;
-        the map UNets' are kept small for CPU speed at 192 x 192).
-    num_heads / attention_depth: the paper does not give them.
+    num_heads / attention_depth / attention_ffn_dim: heads, layers per stack and feed-forward width of both
+        cross-modal attention modules (ffn None: 4 x feature_dim).
+    map_encoder: "layer2" or "layer3", where the ResNet18 of Enc is truncated (both give stride 16).
+    map_unet / waypoint_unet: "resnet18" (ResNet18-encoder UNets) or "plain" (:class:`UNet`, whose four encoder
+        block widths are map_unet_widths / waypoint_unet_widths; unused by "resnet18").
+    imagenet_weights: a local torchvision resnet18 state dict initialising every ResNet18 (map encoders and
+        ResNet UNets); None = random initialisation. Nothing is downloaded.
     """
 
+    preset: str = "faithful"
     variant: str = "cm2"
     feature_dim: int = 128
-    num_heads: int = 4
-    attention_depth: int = 1
+    num_heads: int = 8
+    attention_depth: int = 4
+    attention_ffn_dim: int | None = 64
     num_waypoints: int = NUM_WAYPOINTS
     map_size: int = DEFAULT_MAP.size
     text_encoder_name_or_path: str = "bert-base-uncased"
     trainable_bert_layers: int = 1
     use_map_attention: bool = True
     use_start_heatmap: bool = True
+    map_encoder: str = "layer2"
+    map_unet: str = "resnet18"
+    waypoint_unet: str = "resnet18"
     map_unet_widths: tuple[int, ...] = DEFAULT_MAP_UNET_WIDTHS
     waypoint_unet_widths: tuple[int, ...] = DEFAULT_WAYPOINT_UNET_WIDTHS
-    map_encoder_weights: str | None = None  # local torchvision resnet18 state dict; None = from scratch
-    dropout: float = 0.1
+    imagenet_weights: str | None = None
+    dropout: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.preset not in MODEL_PRESETS:
+            raise ValueError(f"model preset must be one of {tuple(MODEL_PRESETS)}, got {self.preset!r}")
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.map_size % MAP_ENCODER_STRIDE:
             raise ValueError(f"map_size must be a multiple of {MAP_ENCODER_STRIDE}, got {self.map_size}")
+        if self.map_encoder not in MAP_ENCODER_TRUNCATIONS:
+            raise ValueError(
+                f"map_encoder must be one of {MAP_ENCODER_TRUNCATIONS}, got {self.map_encoder!r}"
+            )
+        for key in ("map_unet", "waypoint_unet"):
+            if getattr(self, key) not in UNET_KINDS:
+                raise ValueError(f"{key} must be one of {UNET_KINDS}, got {getattr(self, key)!r}")
+
+    @classmethod
+    def from_preset(cls, preset: str, **overrides: Any) -> CM2ModelConfig:
+        """The named preset's architecture with ``overrides`` (any field) on top."""
+        if preset not in MODEL_PRESETS:
+            raise ValueError(f"model preset must be one of {tuple(MODEL_PRESETS)}, got {preset!r}")
+        return cls(**{**MODEL_PRESETS[preset], **overrides, "preset": preset})
+
+    def preset_overrides(self) -> dict[str, Any]:
+        """The architecture fields whose value differs from this config's preset (widths of a UNet kind
+        that is not used are left out)."""
+        base = MODEL_PRESETS[self.preset]
+        differ = {k: getattr(self, k) for k in PRESET_KEYS if getattr(self, k) != base[k]}
+        if self.map_unet != "plain":
+            differ.pop("map_unet_widths", None)
+        if self.waypoint_unet != "plain":
+            differ.pop("waypoint_unet_widths", None)
+        return differ
+
+    @property
+    def initialisation(self) -> str:
+        """Either "imagenet" (every ResNet18 from ``imagenet_weights``) or "random"."""
+        return "random" if self.imagenet_weights is None else "imagenet"
+
+    def describe(self) -> str:
+        """One line for reports and model cards, e.g. ``cpu_small (random init)``."""
+        extra = ", ".join(f"{k}={v}" for k, v in self.preset_overrides().items())
+        return f"{self.preset}{f' + {extra}' if extra else ''} ({self.initialisation} init)"
 
     @property
     def geometry(self) -> MapGeometry:
@@ -90,16 +171,22 @@ class CM2(nn.Module):
                 config.map_size,
                 config.map_unet_widths,
                 config.use_map_attention,
-                config.map_encoder_weights,
-                config.dropout,
+                imagenet_weights=config.imagenet_weights,
+                dropout=config.dropout,
+                unet=config.map_unet,
+                attention_ffn_dim=config.attention_ffn_dim,
+                map_encoder_truncation=config.map_encoder,
             )
-        self.semantic_encoder = MapEncoder(NUM_CM2_CLASSES, config.feature_dim, config.map_encoder_weights)
+        self.semantic_encoder = MapEncoder(
+            NUM_CM2_CLASSES, config.feature_dim, config.imagenet_weights, config.map_encoder
+        )
         self.path_attention = CrossModalAttention(
             config.feature_dim,
             config.num_heads,
             config.attention_depth,
             max_grid=config.map_size // MAP_ENCODER_STRIDE,
             dropout=config.dropout,
+            ffn_dim=config.attention_ffn_dim,
         )
         self.waypoint_predictor = WaypointPredictor(
             config.feature_dim,
@@ -107,6 +194,8 @@ class CM2(nn.Module):
             config.num_waypoints,
             config.waypoint_unet_widths,
             config.use_start_heatmap,
+            unet=config.waypoint_unet,
+            imagenet_weights=config.imagenet_weights,
         )
 
     def encode_instruction(

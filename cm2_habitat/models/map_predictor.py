@@ -10,10 +10,14 @@ from habitat_extensions.semantics import NUM_CM2_CLASSES
 
 from .attention import CrossModalAttention
 from .map_encoder import MAP_ENCODER_STRIDE, MapEncoder
+from .resnet_unet import ResNetUNet
 from .unet import UNet
 
-# The paper does not give the UNets' widths; these keep each 192 x 192 UNet at ~20 ms on one CPU core.
+# The plain UNets' widths (cpu_small preset): each 192 x 192 UNet at ~20 ms on one CPU core.
 DEFAULT_MAP_UNET_WIDTHS: tuple[int, ...] = (8, 16, 32, 64)
+# The ResNet18 UNets' decoder (the authors' public code): 256 / 256 / 128 / 64 channels.
+RESNET_MAP_DECODER_WIDTHS: tuple[int, ...] = (256, 256, 128, 64)
+UNET_KINDS = ("plain", "resnet18")
 
 
 class MapPredictor(nn.Module):
@@ -22,6 +26,8 @@ class MapPredictor(nn.Module):
     H^o (the instruction-attended occupancy tokens, a 12 x 12 grid for 192 maps) is reshaped to (d, 12, 12)
     and concatenated at the bottleneck of both UNets. ``use_map_attention=False`` is the paper's
     CM2-w/o-MapAttn ablation: no map encoder, no attention, no instruction input; the UNets are plain.
+    ``unet`` picks g^o and g^s: "plain" (:class:`UNet` of ``unet_widths``) or "resnet18" (:class:`ResNetUNet`,
+    ImageNet-initialised from ``imagenet_weights`` when given, like the map encoder).
 
     Shapes:
         occupancy_input: (B, 3, H, W) per-class probabilities / one-hot of the ground-projected depth o_t.
@@ -39,27 +45,50 @@ class MapPredictor(nn.Module):
         map_size: int = 192,
         unet_widths: tuple[int, ...] = DEFAULT_MAP_UNET_WIDTHS,
         use_map_attention: bool = True,
-        map_encoder_weights: str | None = None,
+        imagenet_weights: str | None = None,
         dropout: float = 0.1,
+        unet: str = "plain",
+        attention_ffn_dim: int | None = None,
+        map_encoder_truncation: str = "layer3",
     ) -> None:
         super().__init__()
+        if unet not in UNET_KINDS:
+            raise ValueError(f"map predictor unet must be one of {UNET_KINDS}, got {unet!r}")
         self.use_map_attention = use_map_attention
         bottleneck_channels = feature_dim if use_map_attention else 0
         if use_map_attention:
-            self.occupancy_encoder = MapEncoder(NUM_OCCUPANCY_CLASSES, feature_dim, map_encoder_weights)
+            self.occupancy_encoder = MapEncoder(
+                NUM_OCCUPANCY_CLASSES, feature_dim, imagenet_weights, map_encoder_truncation
+            )
             self.attention = CrossModalAttention(
                 feature_dim,
                 num_heads,
                 attention_depth,
                 max_grid=map_size // MAP_ENCODER_STRIDE,
                 dropout=dropout,
+                ffn_dim=attention_ffn_dim,
             )
-        self.occupancy_unet = UNet(
-            NUM_OCCUPANCY_CLASSES, NUM_OCCUPANCY_CLASSES, unet_widths, bottleneck_channels
-        )
-        self.semantic_unet = UNet(
-            NUM_OCCUPANCY_CLASSES + NUM_CM2_CLASSES, NUM_CM2_CLASSES, unet_widths, bottleneck_channels
-        )
+        semantic_in = NUM_OCCUPANCY_CLASSES + NUM_CM2_CLASSES
+        if unet == "plain":
+            self.occupancy_unet = UNet(
+                NUM_OCCUPANCY_CLASSES, NUM_OCCUPANCY_CLASSES, unet_widths, bottleneck_channels
+            )
+            self.semantic_unet = UNet(semantic_in, NUM_CM2_CLASSES, unet_widths, bottleneck_channels)
+        else:
+            self.occupancy_unet = ResNetUNet(
+                NUM_OCCUPANCY_CLASSES,
+                NUM_OCCUPANCY_CLASSES,
+                decoder_widths=RESNET_MAP_DECODER_WIDTHS,
+                bottleneck_channels=bottleneck_channels,
+                imagenet_weights=imagenet_weights,
+            )
+            self.semantic_unet = ResNetUNet(
+                semantic_in,
+                NUM_CM2_CLASSES,
+                decoder_widths=RESNET_MAP_DECODER_WIDTHS,
+                bottleneck_channels=bottleneck_channels,
+                imagenet_weights=imagenet_weights,
+            )
 
     def forward(
         self,

@@ -29,6 +29,7 @@ habitat_baselines:
 
 cm2:
   model:
+    preset: faithful  # ResNet18 UNets, 4 x 8-head attention (docs/fidelity.md); cm2.model.imagenet_weights=<file>
     text_encoder_name_or_path: bert-base-uncased  # paper (d' = 768); needs a local copy (HF cache)
   data:
     store_path: data/cm2_mp3d/${cm2.model.variant}/train_lmdb
