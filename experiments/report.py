@@ -549,6 +549,10 @@ def render(
     ]
     if getattr(budget, "notes", ""):
         L += [f"Budget: {budget.notes}", ""]
+    L += [
+        f"Model preset: `{budget.model_preset}` (docs/fidelity.md compares it with the paper's network).",
+        "",
+    ]
     if dataset_stats:
         params = dataset_stats.get("params", budget.dataset.to_dict())
         eps = dataset_stats.get("episodes", {})

@@ -33,7 +33,16 @@ from typing import Any, Callable, Optional
 from experiments import baselines as bl
 from experiments import cm2_runs
 from experiments.common import atomic_write_json, config_hash
-from experiments.variants import BUDGETS, MODEL_SPECS, STORE_SPECS, Budget, Variant, closure, plan
+from experiments.variants import (
+    BUDGETS,
+    MODEL_SPECS,
+    STORE_SPECS,
+    Budget,
+    Variant,
+    closure,
+    model_overrides,
+    plan,
+)
 
 RESULT_VERSION = 1  # bump when a result's meaning changes: every cached run is redone
 logger = logging.getLogger("experiments")
@@ -259,7 +268,7 @@ class Runner:
 
     def _model_overrides(self, model: str) -> dict[str, Any]:
         spec = MODEL_SPECS[model]
-        o = dict(spec["overrides"])
+        o = model_overrides(self.budget, model)
         if spec["config_name"] == "cm2":
             o["cm2.segmenter.checkpoint"] = self._segmenter_ckpt()
         return o

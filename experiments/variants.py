@@ -46,6 +46,8 @@ class Budget:
     segmenter_downsample: int = 1
     qualitative_episodes: int = 1
     checkpoints: int = 2  # checkpoints per training (the last is evaluated)
+    # cm2.model.preset of every CM2 model (docs/fidelity.md): the CPU budgets train the small network.
+    model_preset: str = "cpu_small"
     # What a plain ``--budget <name>`` runs (None: every variant); the rest still runs with ``--only``.
     default_variants: Optional[tuple[str, ...]] = None
     notes: str = ""
@@ -211,7 +213,8 @@ BUDGETS: dict[str, Budget] = {
         map_eval_samples=-1,
         num_environments=8,
         checkpoints=10,
-        notes="GPU machine; the paper's sample counts.",
+        model_preset="faithful",
+        notes="GPU machine; the paper's sample counts and architecture (faithful preset).",
     ),
 }
 
@@ -277,6 +280,18 @@ MODEL_SPECS: dict[str, dict[str, Any]] = {
         "store": "cm2_gt",
     },
 }
+# The embedded configs' preset: not named in the overrides, so the CPU budgets' hashes stay as they were.
+CONFIG_MODEL_PRESET = "cpu_small"
+
+
+def model_overrides(budget: Budget, model: str) -> dict[str, Any]:
+    """The overrides that make ``model`` under ``budget``: the spec's, plus the budget's model preset."""
+    overrides = dict(MODEL_SPECS[model]["overrides"])
+    if budget.model_preset != CONFIG_MODEL_PRESET:
+        overrides["cm2.model.preset"] = budget.model_preset
+    return overrides
+
+
 # The store a training collects into: keyed by what the samples depend on (variant inputs, map size, episodes:
 # the budget field naming how many train episodes, train_episodes unless given).
 STORE_SPECS: dict[str, dict[str, Any]] = {
@@ -486,7 +501,7 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
         updates = int(getattr(budget, spec["updates"]))
         cfg = {
             "config_name": spec["config_name"],
-            "overrides": spec["overrides"],
+            "overrides": model_overrides(budget, model),
             "updates": updates,
             "batch_size": budget.batch_size,
             "samples": updates * budget.batch_size,

@@ -196,6 +196,21 @@ def test_presets_and_explicit_keys_compose() -> None:
         model_config(compose_config("mp3d/cm2", ("cm2.model.map_unet_widths=[4,8,8,16]",)).cm2)
 
 
+def test_the_full_budget_trains_the_faithful_preset_and_the_cpu_budgets_keep_their_hashes() -> None:
+    from experiments.variants import BUDGETS, MODEL_SPECS, model_overrides, plan
+
+    for name in ("smoke", "small", "medium"):
+        assert BUDGETS[name].model_preset == "cpu_small"
+        variants = plan(BUDGETS[name])
+        for model, spec in MODEL_SPECS.items():
+            # Exactly the spec's overrides, as before presets: the cached results' hashes are unchanged.
+            assert variants[f"model_{model}"].config["overrides"] == spec["overrides"], (name, model)
+    full = plan(BUDGETS["full"])
+    for model in MODEL_SPECS:
+        assert full[f"model_{model}"].config["overrides"]["cm2.model.preset"] == "faithful"
+        assert model_overrides(BUDGETS["full"], model)["cm2.model.preset"] == "faithful"
+
+
 def test_a_checkpoint_config_from_before_presets_builds_cpu_small() -> None:
     old = OmegaConf.structured(CM2Config).model
     old = {k: v for k, v in OmegaConf.to_container(old).items() if k not in MODEL_PRESETS["faithful"]}
