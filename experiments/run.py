@@ -18,6 +18,7 @@ under ``--work`` (default ``<data root>/experiments/<budget>``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -446,6 +447,12 @@ def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
         metavar="NAME",
         help="rerun these from scratch even if cached (their work folder is moved to <folder>.previous)",
     )
+    p.add_argument(
+        "--model-preset",
+        choices=("faithful", "cpu_small"),
+        default=None,
+        help="cm2.model.preset of every CM2 model (default: the budget's); give another --out",
+    )
     p.add_argument("--report-only", action="store_true", help="only re-render the report from cached runs")
     p.add_argument("--list", action="store_true", help="print the plan and exit")
     p.add_argument(
@@ -458,6 +465,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = _parse(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     budget = BUDGETS[args.budget]
+    if args.model_preset:  # other model hashes, the same stores: an equal-budget comparison of the presets
+        budget = dataclasses.replace(budget, model_preset=args.model_preset)
     out = Path(args.out)
     data_root = Path(args.data_root) if args.data_root else bl.REPO / budget.data_root
     work = Path(args.work) if args.work else data_root / "experiments" / budget.name

@@ -211,6 +211,20 @@ def test_the_full_budget_trains_the_faithful_preset_and_the_cpu_budgets_keep_the
         assert model_overrides(BUDGETS["full"], model)["cm2.model.preset"] == "faithful"
 
 
+def test_the_runner_compares_presets_on_the_same_stores(tmp_path, capsys) -> None:
+    from experiments import run
+
+    def plan_lines(*extra: str) -> dict[str, str]:
+        args = ["--budget", "small", "--list", "--out", str(tmp_path), "--work", str(tmp_path), *extra]
+        assert run.main([*args, "--data-root", str(tmp_path), "--only", "map_cm2_gt"]) == 0
+        return {line.split()[0]: line.split()[2] for line in capsys.readouterr().out.splitlines()}
+
+    small, faithful = plan_lines(), plan_lines("--model-preset", "faithful")
+    assert small["store_cm2_gt"] == faithful["store_cm2_gt"]  # the same training samples
+    assert small["model_cm2_gt"] != faithful["model_cm2_gt"]
+    assert plan_lines("--model-preset", "cpu_small") == small
+
+
 def test_a_checkpoint_config_from_before_presets_builds_cpu_small() -> None:
     old = OmegaConf.structured(CM2Config).model
     old = {k: v for k, v in OmegaConf.to_container(old).items() if k not in MODEL_PRESETS["faithful"]}
