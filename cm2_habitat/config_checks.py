@@ -15,9 +15,10 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from cm2_habitat.configs import STAGES, CM2Config
-from cm2_habitat.models.cm2 import VARIANTS
-from cm2_habitat.models.map_encoder import MAP_ENCODER_STRIDE
+from cm2_habitat.configs import STAGES, CM2Config, model_config
+from cm2_habitat.models.cm2 import MODEL_PRESETS, VARIANTS
+from cm2_habitat.models.map_encoder import MAP_ENCODER_STRIDE, MAP_ENCODER_TRUNCATIONS
+from cm2_habitat.models.map_predictor import UNET_KINDS
 
 PRECISIONS = ("auto", "float32", "bfloat16")
 
@@ -46,6 +47,11 @@ def _one_of(*choices: Any) -> Rule:
     return Rule(lambda v: v in choices, f"one of {list(choices)}")
 
 
+def _or_preset(rule: Rule) -> Rule:
+    """An architecture key that may stay None: the model preset fills it."""
+    return Rule(lambda v: v is None or rule.test(v), f"{rule.wants} (or null: the preset's)")
+
+
 POSITIVE = Rule(_positive, "> 0")
 NON_NEGATIVE = Rule(_non_negative, ">= 0")
 AT_LEAST_ONE = Rule(_at_least_one, ">= 1")
@@ -55,10 +61,15 @@ POSITIVE_LIST = Rule(lambda v: len(v) > 0 and all(w > 0 for w in v), "a non-empt
 # One rule per limited setting (paths under ``cm2``); a test keeps every path in the schema.
 RANGES: dict[str, Rule] = {
     "stage": _one_of(*STAGES),
+    "model.preset": _one_of(*MODEL_PRESETS),
     "model.variant": _one_of(*VARIANTS),
     "model.feature_dim": POSITIVE,
-    "model.num_heads": AT_LEAST_ONE,
-    "model.attention_depth": AT_LEAST_ONE,
+    "model.num_heads": _or_preset(AT_LEAST_ONE),
+    "model.attention_depth": _or_preset(AT_LEAST_ONE),
+    "model.attention_ffn_dim": _or_preset(NON_NEGATIVE),
+    "model.map_encoder": _or_preset(_one_of(*MAP_ENCODER_TRUNCATIONS)),
+    "model.map_unet": _or_preset(_one_of(*UNET_KINDS)),
+    "model.waypoint_unet": _or_preset(_one_of(*UNET_KINDS)),
     "model.num_waypoints": AT_LEAST_ONE,
     "model.map_size": Rule(
         lambda v: v > 0 and v % MAP_ENCODER_STRIDE == 0, f"a positive multiple of {MAP_ENCODER_STRIDE}"
@@ -66,9 +77,9 @@ RANGES: dict[str, Rule] = {
     "model.cell_size": POSITIVE,
     "model.heatmap_downsample": AT_LEAST_ONE,
     "model.trainable_bert_layers": NON_NEGATIVE,
-    "model.map_unet_widths": POSITIVE_LIST,
-    "model.waypoint_unet_widths": POSITIVE_LIST,
-    "model.dropout": Rule(lambda v: 0 <= v < 1, "in [0, 1)"),
+    "model.map_unet_widths": _or_preset(POSITIVE_LIST),
+    "model.waypoint_unet_widths": _or_preset(POSITIVE_LIST),
+    "model.dropout": _or_preset(Rule(lambda v: 0 <= v < 1, "in [0, 1)")),
     "loss.lambda_waypoint": NON_NEGATIVE,
     "loss.lambda_map": NON_NEGATIVE,
     "loss.lambda_traversed": NON_NEGATIVE,
@@ -146,10 +157,16 @@ def range_violations(cm2: DictConfig) -> list[str]:
         if not ok:
             messages.append(f"cm2.{path} must be {rule.wants}, got {value!r}")
     model = cm2.model
-    if model.feature_dim % model.num_heads:
-        messages.append(
-            f"cm2.model.feature_dim ({model.feature_dim}) must be a multiple of cm2.model.num_heads ({model.num_heads})"
-        )
+    if not messages:  # the preset resolved with the keys given (only once each key is in range)
+        try:
+            heads = model_config(cm2).num_heads
+        except ValueError as err:
+            messages.append(str(err))
+        else:
+            if model.feature_dim % heads:
+                messages.append(
+                    f"cm2.model.feature_dim ({model.feature_dim}) must be a multiple of cm2.model.num_heads ({heads})"
+                )
     if model.map_size % model.heatmap_downsample:
         messages.append(
             f"cm2.model.map_size ({model.map_size}) must be a multiple of cm2.model.heatmap_downsample "
