@@ -239,12 +239,8 @@ class GroundTruthSampleDataset(Dataset):
         """Item ``i`` as the collector stores it (uint8 maps, float32 waypoints and pose)."""
         p = self.poses
         scene_map, pose = p.scene_maps[int(p.map_index[i])], p.world_pose[i]
-        return gt_sample_arrays(
-            scene_map.egocentric_crop(pose, self.geometry, "semantic"),
-            scene_map.egocentric_crop(pose, self.geometry, "occupancy"),
-            p.waypoints[i],
-            p.relative_pose[i],
-        )
+        semantic, occupancy = scene_map.egocentric_crops(pose, self.geometry, ("semantic", "occupancy"))
+        return gt_sample_arrays(semantic, occupancy, p.waypoints[i], p.relative_pose[i])
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         key = self.index[i][0]

@@ -17,6 +17,7 @@ Sources:
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import itertools
@@ -74,17 +75,23 @@ class SceneMap:
         Nearest-neighbour sampling at the egocentric cell centres; outside the scene map is void (0). The crop
         cells must be the scene map's (``geometry.cell_size`` is used for the egocentric grid).
         """
+        return self.egocentric_crops(pose, geometry, (layer,))[0]
+
+    def egocentric_crops(
+        self, pose: np.ndarray, geometry: MapGeometry, layers: tuple[str, ...]
+    ) -> list[np.ndarray]:
+        """:meth:`egocentric_crop` of several layers at one pose (the sampled cells are computed once)."""
         s = geometry.size
-        centres = np.arange(s) + 0.5
-        rows, cols = np.meshgrid(centres, centres, indexing="ij")
-        x, z = geometry.cell_to_local(rows, cols)
-        world = local_to_world(np.stack([x, z], axis=-1), np.asarray(pose[:2]), float(pose[2]))
+        world = local_to_world(_egocentric_cell_centres(geometry), np.asarray(pose[:2]), float(pose[2]))
         r, c = self.world_to_cell(world)
-        grid = self.layer(layer)
-        inside = (r >= 0) & (r < grid.shape[0]) & (c >= 0) & (c < grid.shape[1])
-        out = np.zeros((s, s), dtype=np.uint8)
-        out[inside] = grid[r[inside], c[inside]]
-        return out
+        inside = (r >= 0) & (r < self.semantic.shape[0]) & (c >= 0) & (c < self.semantic.shape[1])
+        r, c = r[inside], c[inside]
+        crops = []
+        for layer in layers:
+            out = np.zeros((s, s), dtype=np.uint8)
+            out[inside] = self.layer(layer)[r, c]
+            crops.append(out)
+        return crops
 
     def to_bytes(self) -> bytes:
         buf = io.BytesIO()
@@ -102,6 +109,17 @@ class SceneMap:
                 f"cell_size {np.shape(cell)})"
             )
         return cls(mpcat40, origin, float(cell))
+
+
+@functools.lru_cache(maxsize=8)
+def _egocentric_cell_centres(geometry: MapGeometry) -> np.ndarray:
+    """Agent-local (x, z) metres (S, S, 2) of the egocentric map's cell centres (read-only, shared)."""
+    centres = np.arange(geometry.size) + 0.5
+    rows, cols = np.meshgrid(centres, centres, indexing="ij")
+    x, z = geometry.cell_to_local(rows, cols)
+    grid = np.stack([x, z], axis=-1)
+    grid.flags.writeable = False
+    return grid
 
 
 def _category_index(obj: Any) -> int:
