@@ -4,6 +4,10 @@
 done, closing); what happens at each step is an :class:`EpisodeAgent`'s: it chooses the actions and keeps its
 own per-environment state, which the loop tells it to reset (``first``), finish (:meth:`EpisodeAgent.end_episode`)
 or drop (:meth:`EpisodeAgent.drop_env`, when an env is paused).
+
+Past one machine (torchrun or SLURM's variables, a torch.distributed group): :func:`episode_share` gives each rank
+its block of a split's sorted episode ids and :func:`gather_episode_results` merges what every rank finished, so
+that rank 0 writes the same files a single process does.
 """
 
 from __future__ import annotations
@@ -51,6 +55,45 @@ def split_episode_ids(cfg: Any, limit: int = -1) -> list[str]:
             f"split {cfg.habitat.dataset.split!r} of {cfg.habitat.dataset.data_path} has no episodes"
         )
     return ids[:limit] if limit > 0 else ids
+
+
+def distributed_ranks() -> tuple[int, int]:
+    """(rank, world size) in the initialised torch.distributed group; (0, 1) without one."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def episode_share(episode_ids: list[str], rank: int, world_size: int) -> list[str]:
+    """Rank ``rank``'s contiguous block of ``episode_ids`` (sizes differ by at most one; contiguous so that a
+    rank loads few scenes). The share depends only on the list, never on what is already done: a resumed run
+    hands every rank the same episodes again and each skips those it finished."""
+    n = len(episode_ids)
+    return episode_ids[rank * n // world_size : (rank + 1) * n // world_size]
+
+
+def gather_episode_results(local: dict[str, Any]) -> dict[str, Any]:
+    """Every rank's ``{episode_id: result}`` merged (a collective: every rank calls it); ``local`` itself in a
+    single process. gloo's default 30 min timeout bounds how long a rank that is done waits for the others."""
+    _, world_size = distributed_ranks()
+    if world_size == 1:
+        return dict(local)
+    parts: list[Any] = [None] * world_size
+    torch.distributed.all_gather_object(parts, local)
+    merged: dict[str, Any] = {}
+    for part in parts:
+        merged.update(part)
+    return merged
+
+
+def from_rank0(value: Any) -> Any:
+    """Rank 0's ``value`` on every rank (a collective); ``value`` in a single process."""
+    _, world_size = distributed_ranks()
+    if world_size == 1:
+        return value
+    box = [value]
+    torch.distributed.broadcast_object_list(box, src=0)
+    return box[0]
 
 
 def action_of(action: Any) -> int:
@@ -130,4 +173,14 @@ def run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: st
         envs.close()
 
 
-__all__ = ["EpisodeAgent", "action_of", "run_episodes", "split_config", "split_episode_ids"]
+__all__ = [
+    "EpisodeAgent",
+    "action_of",
+    "distributed_ranks",
+    "episode_share",
+    "from_rank0",
+    "gather_episode_results",
+    "run_episodes",
+    "split_config",
+    "split_episode_ids",
+]

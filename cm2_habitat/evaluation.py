@@ -37,15 +37,23 @@ from cm2_habitat.checkpoints import CheckpointError, content_sha256, list_checkp
 from cm2_habitat.configs import check_sensor_geometry
 from cm2_habitat.envs import AGENT_STATE_KEY, dataset_episodes
 from cm2_habitat.episode_metrics import EPISODE_KEYS, aggregate, scalar_metrics
-from cm2_habitat.episodes import EpisodeAgent, run_episodes, split_config, split_episode_ids
+from cm2_habitat.episodes import (
+    EpisodeAgent,
+    distributed_ranks,
+    episode_share,
+    from_rank0,
+    gather_episode_results,
+    run_episodes,
+    split_config,
+    split_episode_ids,
+)
 from cm2_habitat.models.precision import resolve_precision
 from cm2_habitat.observations import (
-    GT_SEMANTIC_MAP,
-    POLICY_SENSORS,
-    PROJECTED_SEMANTICS,
+    CAMERA_UUIDS,
     REFERENCE_WAYPOINTS,
     RELATIVE_POSE,
     RGB,
+    policy_observations,
 )
 from cm2_habitat.pictures import EpisodeFrames, step_picture
 from cm2_habitat.policy import CM2Policy, episode_to_world_xyz
@@ -64,17 +72,19 @@ def with_checkpoint_model(config: Any, checkpoint: dict) -> Any:
 
 
 def eval_config(config: Any, split: str, policy_only: bool) -> Any:
-    """The environments' config on ``split``; with ``policy_only`` only the lab sensors the policy reads."""
+    """The environments' config on ``split``; with ``policy_only`` only the lab sensors and cameras the policy
+    reads (:func:`~cm2_habitat.observations.policy_observations`): the workers neither compute, render nor ship
+    the others (CM2-GT: 46 -> 14 ms per worker step, 800 -> 270 KB per observation)."""
     cfg = split_config(config, split)
     with read_write(cfg):
         if policy_only:
-            needed = set(POLICY_SENSORS)
-            if config.cm2.model.variant == "cm2_gt":
-                needed.add(GT_SEMANTIC_MAP)
-            if config.cm2.segmenter.use_gt_semantics:
-                needed.add(PROJECTED_SEMANTICS)
-            cfg.habitat.task.lab_sensors = {
-                k: v for k, v in cfg.habitat.task.lab_sensors.items() if k in needed
+            lab, cameras = policy_observations(
+                config.cm2.model.variant, bool(config.cm2.segmenter.use_gt_semantics)
+            )
+            cfg.habitat.task.lab_sensors = {k: v for k, v in cfg.habitat.task.lab_sensors.items() if k in lab}
+            sim_sensors = cfg.habitat.simulator.agents.main_agent.sim_sensors
+            cfg.habitat.simulator.agents.main_agent.sim_sensors = {
+                k: v for k, v in sim_sensors.items() if CAMERA_UUIDS.get(v.type, "") in cameras
             }
     return cfg
 
@@ -200,6 +210,21 @@ def read_jsonl(path: Path, key: str, settings_key: str | None = None) -> dict[st
     return out
 
 
+def rank_file(path: Path, rank: int, world_size: int) -> Path:
+    """Where rank ``rank`` of a distributed run appends its per-episode records: ``path`` itself in a single
+    process, ``<stem>.rank<r>.jsonl`` beside it otherwise (no two processes append to one file)."""
+    return path if world_size == 1 else path.with_name(f"{path.stem}.rank{rank}{path.suffix}")
+
+
+def read_rank_files(path: Path, key: str, settings_key: str | None = None) -> dict[str, Any]:
+    """:func:`read_jsonl` of ``path`` and of every rank's file beside it (a run resumed with another number of
+    processes still skips what any of them finished)."""
+    out = read_jsonl(path, key, settings_key)
+    for part in sorted(path.parent.glob(f"{path.stem}.rank*{path.suffix}")):
+        out.update(read_jsonl(part, key, settings_key))
+    return out
+
+
 def evaluation_settings(config: Any, checkpoint_path: str, checkpoint: dict, device: torch.device) -> dict:
     """Everything an evaluation's numbers depend on besides the dataset (``config`` has the checkpoint's
     model merged in). Its hash (:func:`settings_key`) keys the stats file and the per-episode records."""
@@ -248,17 +273,24 @@ def evaluate_checkpoint(
     config = with_checkpoint_model(config, checkpoint)
     settings = evaluation_settings(config, checkpoint_path, checkpoint, device)
     key = settings_key(settings)
-    if stats_path.is_file():
+    # Distributed (torchrun / SLURM): each rank runs its share of the episodes; rank 0 decides, merges, writes.
+    rank, world_size = distributed_ranks()
+    previous = None
+    if rank == 0 and stats_path.is_file():
         previous = json.loads(stats_path.read_text())
-        if previous.get("settings_key") == key:
-            logger.info(f"{checkpoint_path}: already evaluated ({stats_path})")
-            return previous
-        _set_aside(stats_path, previous)
+        if previous.get("settings_key") != key:
+            _set_aside(stats_path, previous)
+            previous = None
+    previous = from_rank0(previous)
+    if previous is not None:
+        logger.info(f"{checkpoint_path}: already evaluated ({stats_path})")
+        return previous
     cfg = eval_config(config, split, policy_only=not config.cm2.eval.save_frames)
     check_sensor_geometry(cfg)
     wanted = split_episode_ids(cfg, int(hb.test_episode_count))
-    done = read_jsonl(episodes_path, "metrics", key)
-    todo = [e for e in wanted if e not in done]
+    done = read_rank_files(episodes_path, "metrics", key)
+    todo = [e for e in episode_share(wanted, rank, world_size) if e not in done]
+    episodes_path = rank_file(episodes_path, rank, world_size)
     out_dir.mkdir(parents=True, exist_ok=True)
     if todo:
         n_env = min(int(hb.num_environments), len({e.scene_id for e in dataset_episodes(cfg)}), len(todo))
@@ -277,6 +309,7 @@ def evaluate_checkpoint(
         t0 = time.time()
         run_episodes(cfg, todo, agent, desc=f"eval ckpt {ckpt_id}")
         logger.info(f"evaluated {len(todo)} episodes in {time.time() - t0:.1f} s")
+    done = gather_episode_results(done)
     stats = aggregate([done[e] for e in wanted if e in done])
     stats.update(
         {
@@ -288,6 +321,8 @@ def evaluate_checkpoint(
             "settings_key": key,
         }
     )
+    if rank != 0:
+        return stats
     atomic_write_json(stats_path, stats, sort_keys=True)
     step = int(extra.get("update", ckpt_id))
     for name in EPISODE_KEYS:
@@ -302,7 +337,9 @@ def evaluate_checkpoint(
 
 def evaluate_checkpoints(config: Any, device: torch.device) -> list[dict[str, Any]]:
     out_dir = Path(config.cm2.eval.output_dir)
-    with folder_lock(out_dir / ".lock", f"evaluation output folder {out_dir} (cm2.eval.output_dir)"):
+    rank = distributed_ranks()[0]
+    lock = out_dir / (".lock" if rank == 0 else f".lock.rank{rank}")  # rank 0's excludes another run
+    with folder_lock(lock, f"evaluation output folder {out_dir} (cm2.eval.output_dir)"):
         return _evaluate_checkpoints_locked(config, device)
 
 
@@ -310,7 +347,9 @@ def _evaluate_checkpoints_locked(config: Any, device: torch.device) -> list[dict
     hb = config.habitat_baselines
     path = hb.eval_ckpt_path_dir
     results = []
-    with get_writer(config, flush_secs=30) as writer:
+    # TensorBoard: rank 0 alone (it has the merged numbers).
+    rank = distributed_ranks()[0]
+    with get_writer(config, flush_secs=30) if rank == 0 else TensorboardWriter("") as writer:
         if os.path.isfile(path):
             return [evaluate_checkpoint(config, path, writer, device)]
         if not os.path.isdir(path):

@@ -1,6 +1,7 @@
 """Leaderboard inference: a split without goals (``test``) -> the VLN-CE predictions file
 ``{episode_id: [{"position", "heading", "stop"}, ...]}``; element 0 is the start state, then one per step.
-Resumable per episode (``<predictions>.partial.jsonl``)."""
+Resumable per episode (``<predictions>.partial.jsonl``). Under torchrun / SLURM each rank runs its share of the
+episodes (its own ``.partial.rank<r>.jsonl``) and rank 0 writes the one predictions file."""
 
 from __future__ import annotations
 
@@ -16,8 +17,14 @@ from habitat.config import read_write
 
 from cm2_habitat.checkpoints import list_checkpoints, load_checkpoint_file
 from cm2_habitat.configs import check_sensor_geometry
-from cm2_habitat.episodes import run_episodes, split_episode_ids
-from cm2_habitat.evaluation import PolicyAgent, eval_config, read_jsonl, with_checkpoint_model
+from cm2_habitat.episodes import (
+    distributed_ranks,
+    episode_share,
+    gather_episode_results,
+    run_episodes,
+    split_episode_ids,
+)
+from cm2_habitat.evaluation import PolicyAgent, eval_config, rank_file, read_rank_files, with_checkpoint_model
 from cm2_habitat.policy import CM2Policy
 from habitat_extensions.conventions import heading_from_yaw, yaw_from_quaternion_coeffs
 from habitat_extensions.utils import atomic_write_json
@@ -57,17 +64,23 @@ def run_inference(config: Any, device: torch.device) -> str:
         }
     out_path = Path(inf.predictions_file.format(split=inf.split))
     partial = out_path.with_name(out_path.name + ".partial.jsonl")
-    predictions: dict[str, list[dict]] = read_jsonl(partial, "path")
+    predictions: dict[str, list[dict]] = read_rank_files(partial, "path")
     wanted = split_episode_ids(cfg, int(config.habitat_baselines.test_episode_count))
-    todo = [e for e in wanted if e not in predictions]
+    rank, world_size = distributed_ranks()
+    todo = [e for e in episode_share(wanted, rank, world_size) if e not in predictions]
     if todo:
         n_env = min(int(config.habitat_baselines.num_environments), len(todo))
         policy = CM2Policy.from_config(config, device=device, num_envs=max(n_env, 1))
         policy.load_checkpoint(ckpt_path)
         partial.parent.mkdir(parents=True, exist_ok=True)
-        run_episodes(cfg, todo, InferenceAgent(policy, partial, predictions), desc=f"inference {inf.split}")
+        agent = InferenceAgent(policy, rank_file(partial, rank, world_size), predictions)
+        run_episodes(cfg, todo, agent, desc=f"inference {inf.split}")
+    predictions = gather_episode_results(predictions)
+    if rank != 0:
+        return str(out_path)
     atomic_write_json(out_path, {e: predictions[e] for e in wanted if e in predictions}, sort_keys=True)
-    partial.unlink(missing_ok=True)
+    for part in [partial, *partial.parent.glob(f"{partial.stem}.rank*{partial.suffix}")]:
+        part.unlink(missing_ok=True)
     logger.info(f"wrote {len(predictions)} episode paths to {out_path}")
     return str(out_path)
 

@@ -36,7 +36,29 @@ REFERENCE_WAYPOINTS = "reference_waypoints"
 SEMANTIC_FRAME = "semantic_frame"
 # Lab sensors the policy itself needs (the others only feed training).
 POLICY_SENSORS = (RELATIVE_POSE, INSTRUCTION)
+SEMANTIC = "semantic"  # the semantic camera (instance ids), read by the projected_semantics sensor
+# habitat's camera sensor types -> their observation uuids (the sensor configs do not hold the uuid).
+CAMERA_UUIDS = {
+    "HabitatSimRGBSensor": RGB,
+    "HabitatSimDepthSensor": DEPTH,
+    "HabitatSimSemanticSensor": SEMANTIC,
+}
 FREE_SPACE = CM2_CLASS_ID["free-space"]
+
+
+def policy_observations(variant: str, use_gt_semantics: bool) -> tuple[set[str], set[str]]:
+    """(lab sensor uuids, camera uuids) the policy of ``variant`` reads: depth for the occupancy map always;
+    CM2 its chi_hat source (RGB for the segmenter, or the semantic camera through ``projected_semantics``);
+    CM2-GT the ground-truth map and no chi_hat at all. What evaluation renders and ships from its workers."""
+    lab, cameras = set(POLICY_SENSORS), {DEPTH}
+    if variant == "cm2_gt":
+        lab.add(GT_SEMANTIC_MAP)
+    elif use_gt_semantics:
+        lab.add(PROJECTED_SEMANTICS)
+        cameras.add(SEMANTIC)
+    else:
+        cameras.add(RGB)
+    return lab, cameras
 
 
 def camera_of(config: Any) -> CameraIntrinsics:
@@ -99,8 +121,11 @@ class ObservationMapper:
         device: torch.device,
         global_size: int | None = None,
         segmenter_downsample: int = 1,
+        semantic_projection: bool = True,
     ) -> None:
         self.geometry, self.device = geometry, device
+        # False (CM2-GT, whose input is the ground-truth map): no chi_hat, no segmenter.
+        self.semantic_projection = semantic_projection
         self.projector = GroundProjector(camera, geometry, device=device)
         # Large enough for a 500-step episode (125 m of travel is unlikely; VLN-CE paths are ~10 m).
         self.global_map = GlobalMap(
@@ -125,7 +150,8 @@ class ObservationMapper:
     @torch.no_grad()
     def step(self, observations: dict[str, torch.Tensor], reset: torch.Tensor) -> dict[str, torch.Tensor]:
         """reset (B,) bool: first step of a new episode. Returns uint8 "occupancy_input" (B, 3, S, S) quantized
-        accumulated occupancy and "semantic_projection" (B, S, S) chi_hat class ids of this frame."""
+        accumulated occupancy and (unless built without) "semantic_projection" (B, S, S) chi_hat class ids of
+        this frame."""
         if reset.any():
             self.global_map.reset(torch.nonzero(reset).flatten().tolist())
         depth = observations[DEPTH].to(self.device).float().permute(0, 3, 1, 2)  # (B, 1, H, W)
@@ -133,6 +159,8 @@ class ObservationMapper:
         points = self.projector.points(depth)
         self.global_map.update(self.projector.occupancy_from_points(points).ids, pose)
         occupancy = quantize(self.global_map.egocentric_crop(pose, self.geometry.size).probs)
+        if not self.semantic_projection:
+            return {"occupancy_input": occupancy}
         if self.use_gt_semantics or self.segmenter is None:
             if PROJECTED_SEMANTICS not in observations:
                 raise KeyError(f"no segmenter and no {PROJECTED_SEMANTICS!r} observation for chi_hat")
@@ -149,8 +177,9 @@ class ObservationMapper:
 
 
 def _one_hot(ids: torch.Tensor) -> torch.Tensor:
-    """Class ids (..., S, S) -> one-hot float (..., 27, S, S)."""
-    return F.one_hot(ids.long(), NUM_CM2_CLASSES).movedim(-1, -3).float()
+    """Class ids (..., S, S) -> one-hot float (..., 27, S, S) (a scatter: 5x cheaper than F.one_hot + movedim)."""
+    out = torch.zeros(*ids.shape[:-2], NUM_CM2_CLASSES, *ids.shape[-2:], device=ids.device)
+    return out.scatter_(-3, ids.long().unsqueeze(-3), 1.0)
 
 
 def model_inputs(
@@ -180,6 +209,7 @@ def model_inputs(
 
 
 __all__ = [
+    "CAMERA_UUIDS",
     "DEPTH",
     "GT_OCCUPANCY_MAP",
     "GT_SEMANTIC_MAP",
@@ -189,11 +219,13 @@ __all__ = [
     "REFERENCE_WAYPOINTS",
     "RELATIVE_POSE",
     "RGB",
+    "SEMANTIC",
     "SEMANTIC_FRAME",
     "ObservationMapper",
     "camera_of",
     "load_segmenter",
     "model_inputs",
+    "policy_observations",
     "quantize",
     "segment",
 ]

@@ -193,8 +193,10 @@ class FMMPlanner:
         around the goal that covers the agent's neighbourhood, the full field when a reachable cell read lies
         outside it (a detour longer than the band)."""
         centre = np.array([self.geometry.size / 2.0, self.geometry.size / 2.0])
+        # The cells read lie within ``reach`` of the agent: in open space (geodesic = straight line) they are
+        # all closer to the goal than this band.
         reach = float(np.abs(ends - centre[None]).max()) + 2.0
-        band = 1.5 * float(np.linalg.norm(goal - centre)) + 2.0 * reach
+        band = float(np.linalg.norm(goal - centre)) + 2.0 * reach
         field = distance_field(traversable, tuple(goal), narrow=band)
         base = np.floor(ends - 0.5).astype(int)
         h, w = field.shape

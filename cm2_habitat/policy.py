@@ -81,6 +81,7 @@ class CM2Policy(nn.Module, Policy):
             bool(cm2_cfg.segmenter.use_gt_semantics),
             self.device,
             segmenter_downsample=int(cm2_cfg.segmenter.input_downsample),
+            semantic_projection=self.variant == "cm2",
         )
         c = cm2_cfg.controller
         local_policy = None

@@ -94,11 +94,16 @@ class CM2Trainer(BaseTrainer):
                 torch.distributed.destroy_process_group()
 
     def eval(self) -> None:
+        # Under torchrun / SLURM every rank evaluates its share of the episodes; rank 0 writes the results.
+        self._init_distributed()
         self._setup_device()
         if self.cm2.inference.enabled:
             run_inference(self.config, self.device)
         else:
             evaluate_checkpoints(self.config, self.device)
+        if self.ranks.world_size > 1:
+            torch.distributed.barrier()
+            torch.distributed.destroy_process_group()
 
 
 __all__ = ["CM2Trainer"]

@@ -1,0 +1,143 @@
+"""Evaluation and leaderboard inference under torchrun: 2 gloo processes on the CPU each run their share of the
+episodes and rank 0 writes the same stats file and predictions file, byte for byte, as one process; a rerun (with
+another number of processes) skips every episode either run finished."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from tiny_config import TINY_MODEL
+
+from cm2_habitat.data.synthetic import write_synthetic_store
+from cm2_habitat.episodes import episode_share
+from cm2_habitat.registration import compose_config
+from cm2_habitat.trainer import CM2Trainer
+
+SENSORS = [
+    f"habitat.simulator.agents.main_agent.sim_sensors.{s}_sensor.{d}=64"
+    for s in ("rgb", "depth", "semantic")
+    for d in ("width", "height")
+]
+TINY = [
+    *TINY_MODEL,
+    *SENSORS,
+    "cm2.segmenter.use_gt_semantics=True",
+    "cm2.eval.precision=float32",
+    "cm2.train.batch_size=2",
+    "habitat_baselines.num_environments=1",
+    "habitat.environment.max_episode_steps=8",
+    "habitat_baselines.eval.split=val_seen",
+    "habitat_baselines.test_episode_count=3",
+]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A generated dataset (3 houses) and a tiny checkpoint (2 updates on a synthetic store)."""
+    work = tmp_path_factory.mktemp("dist_eval")
+    gen = subprocess.run(
+        [
+            *(
+                sys.executable,
+                "-m",
+                "habitat_extensions.embedded.datasets.generate",
+                "--out",
+                str(work / "data"),
+            ),
+            *("--scenes", "3", "--episodes-per-scene", "3", "--no-progress"),
+        ],
+        cwd=work,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert gen.returncode == 0, gen.stderr[-3000:]
+    write_synthetic_store(str(work / "store"), episodes=2, steps=4, map_size=64)
+    config = compose_config(
+        "cm2",
+        [
+            *TINY,
+            "cm2.stage=train",
+            "habitat_baselines.num_updates=2",
+            "habitat_baselines.checkpoint_interval=2",
+            f"cm2.data.store_path={work / 'store'}",
+            f"habitat_baselines.checkpoint_folder={work / 'ckpt'}",
+            f"habitat_baselines.tensorboard_dir={work / 'tb'}",
+        ],
+    )
+    CM2Trainer(config).train()
+    return work
+
+
+def _run(work: Path, out: str, nproc: int, *overrides: str) -> subprocess.CompletedProcess:
+    launcher = [sys.executable]
+    if nproc > 1:
+        launcher += [
+            "-m",
+            "torch.distributed.run",
+            f"--nproc_per_node={nproc}",
+            f"--master_port={_free_port()}",
+        ]
+    cmd = [
+        *launcher,
+        "-m",
+        "habitat_baselines.run",
+        "--config-name=cm2",
+        *TINY,
+        "habitat_baselines.evaluate=True",
+        "cm2.train.ddp_backend=gloo",
+        f"habitat_baselines.eval_ckpt_path_dir={work / 'ckpt' / 'ckpt.0.pth'}",
+        f"habitat_baselines.tensorboard_dir={work / out / 'tb'}",
+        f"cm2.eval.output_dir={work / out}",
+        f'cm2.inference.predictions_file="{work / out}/predictions_{{split}}.json"',  # hydra reads {...}
+        *overrides,
+    ]
+    env = {**os.environ, "MAIN_PORT": str(_free_port()), "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-5000:]
+    return proc
+
+
+def test_episode_shares_cover_the_split_once() -> None:
+    ids = [str(i) for i in range(7)]
+    shares = [episode_share(ids, r, 3) for r in range(3)]
+    assert shares == [["0", "1"], ["2", "3"], ["4", "5", "6"]]
+    assert episode_share(ids, 0, 1) == ids
+
+
+@pytest.mark.slow  # 6 habitat_baselines.run processes: ~2 min on 2 idle cores, 5 min on the shared machine
+def test_two_gloo_ranks_write_the_single_process_files(workdir: Path) -> None:
+    _run(workdir, "single", 1)
+    _run(workdir, "two", 2)
+    stats = "stats_ckpt0_val_seen.json"
+    single, two = (workdir / "single" / stats).read_bytes(), (workdir / "two" / stats).read_bytes()
+    assert b'"num_episodes": 3' in single
+    assert two == single
+    # Each rank appended its own share (1 + 2 of the 3 episodes) to its own file.
+    parts = sorted((workdir / "two").glob("episodes_ckpt0_val_seen.rank*.jsonl"))
+    assert [len(p.read_text().splitlines()) for p in parts] == [1, 2]
+
+    # Resume: without the stats file, a single process finds every episode done in the ranks' files.
+    (workdir / "two" / stats).unlink()
+    proc = _run(workdir, "two", 1)
+    assert "evaluated" not in proc.stdout + proc.stderr.replace("already evaluated", "")
+    assert (workdir / "two" / stats).read_bytes() == single
+
+    # Leaderboard inference (test split, no goals): the same predictions file.
+    inference = ["cm2.inference.enabled=True", "cm2.inference.split=test"]
+    _run(workdir, "single", 1, *inference)
+    _run(workdir, "two", 2, *inference)
+    name = "predictions_test.json"
+    assert (workdir / "two" / name).read_bytes() == (workdir / "single" / name).read_bytes()
+    assert not list((workdir / "two").glob("*.partial*"))  # rank 0 removed every rank's partial file
