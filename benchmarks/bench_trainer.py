@@ -87,6 +87,115 @@ def bench_train(work: Path, map_size: int, updates: int, batch_size: int, device
     return updates * batch_size / (time.perf_counter() - t0)
 
 
+# Training paths compared in one run, each one change on top of the previous: today's path first (the store,
+# contiguous tensors, the frozen text blocks run every update), the new defaults last.
+TRAIN_ARMS = {
+    "before (store, contiguous, text cache off)": {"source": "store", "channels_last": False, "cache": False},
+    "+ text cache": {"source": "store", "channels_last": False, "cache": True},
+    "+ channels_last": {"source": "store", "channels_last": True, "cache": True},
+    "+ ground-truth samples (cm2_gt)": {"source": "ground_truth", "channels_last": True, "cache": True},
+}
+
+
+class TrainArm:
+    """One training path: the trainer's model, loader and update (forward under autocast, loss, backward,
+    Adam, loss record and meters), as :func:`cm2_habitat.training.train_cm2` runs them."""
+
+    def __init__(self, cfg, variant: str, arm: dict, device) -> None:
+        import torch
+
+        from cm2_habitat.configs import check_sensor_geometry, loss_config, model_config
+        from cm2_habitat.data.dataset import CM2SampleDataset
+        from cm2_habitat.data.ground_truth import GroundTruthSampleDataset
+        from cm2_habitat.models import CM2, CM2Loss
+        from cm2_habitat.models.precision import resolve_precision
+        from cm2_habitat.training import Ranks, TrainMeters, make_loader
+
+        torch.manual_seed(0)
+        self.device, self.channels_last = device, arm["channels_last"]
+        self.model = CM2(model_config(cfg.cm2)).to(device).train()
+        self.model.text_encoder.cache_frozen = arm["cache"]
+        if self.channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
+        self.criterion = CM2Loss(loss_config(cfg.cm2)).to(device)
+        self.optimizer = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad], lr=2e-4)
+        self.dtype = resolve_precision(cfg.cm2.train.precision, device)
+        geometry = check_sensor_geometry(cfg)
+        if arm["source"] == "ground_truth":
+            dataset = GroundTruthSampleDataset(cfg, geometry, variant)
+        else:
+            dataset = CM2SampleDataset(cfg.cm2.data.store_path, geometry, variant)
+        self.batches = iter(make_loader(dataset, cfg, Ranks(), 0))
+        self.meters = TrainMeters(self.model.config.num_waypoints, geometry)
+        self.batch_size = int(cfg.cm2.train.batch_size)
+        self.losses: list[float] = []
+
+    def update(self) -> None:
+        from cm2_habitat.models.precision import autocast
+        from cm2_habitat.training import Ranks, loss_record, to_device
+
+        batch = to_device(next(self.batches), self.device, self.channels_last)
+        with autocast(self.dtype, self.device):
+            outputs = self.model(batch)
+        outputs = {k: v.float() for k, v in outputs.items()}
+        losses = self.criterion(outputs, batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        self.optimizer.step()
+        self.losses.append(loss_record(len(self.losses), losses, Ranks())["loss"])
+        self.meters.update(outputs, batch)
+
+    def samples_per_s(self, updates: int) -> float:
+        t0 = time.perf_counter()
+        for _ in range(updates):
+            self.update()
+        return updates * self.batch_size / (time.perf_counter() - t0)
+
+
+def bench_train_ab(
+    work: Path, map_size: int, batch_size: int, updates: int, rounds: int, workers: int, variants: list[str]
+) -> dict:
+    """samples/s of every arm of :data:`TRAIN_ARMS`, interleaved (rounds x arms, the arm order reversed every
+    other round) on the same machine in the same run; min / median / max over rounds, and the load average."""
+    import statistics
+
+    import torch
+
+    device = torch.device("cpu")
+    out: dict = {"train_batch_size": batch_size, "train_updates_per_round": updates, "train_rounds": rounds}
+    for variant in variants:
+        arms = {}
+        for name, arm in TRAIN_ARMS.items():
+            if arm["source"] == "ground_truth" and variant != "cm2_gt":
+                continue
+            cfg = _config(
+                work,
+                map_size,
+                [
+                    f"cm2.model.variant={variant}",
+                    f"cm2.train.batch_size={batch_size}",
+                    f"cm2.train.num_workers={workers if arm['source'] == 'ground_truth' else 0}",
+                ],
+            )
+            arms[name] = TrainArm(cfg, variant, arm, device)
+            for _ in range(2):  # warm-up: oneDNN primitives, Adam state, text cache, loader workers
+                arms[name].update()
+        rates: dict[str, list[float]] = {name: [] for name in arms}
+        loads = []
+        for r in range(rounds):
+            order = list(arms) if r % 2 == 0 else list(reversed(arms))
+            loads.append(os.getloadavg()[0])
+            for name in order:
+                rates[name].append(arms[name].samples_per_s(updates))
+        out[variant] = {
+            name: {"min": min(v), "median": statistics.median(v), "max": max(v), "all": v}
+            for name, v in rates.items()
+        }
+        out[variant]["load_average_1min"] = loads
+        del arms
+    return out
+
+
 def bench_eval(work: Path, map_size: int, steps: int) -> dict:
     import torch
     from habitat_baselines.common.tensorboard_utils import TensorboardWriter
@@ -164,6 +273,16 @@ def main() -> int:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--eval-steps", type=int, default=30)
     parser.add_argument("--data", type=str, default=None)
+    parser.add_argument(
+        "--train-rounds", type=int, default=3, help="interleaved A/B rounds of the training arms"
+    )
+    parser.add_argument(
+        "--train-workers", type=int, default=1, help="DataLoader workers of the ground-truth arm"
+    )
+    parser.add_argument("--variants", nargs="+", default=["cm2_gt", "cm2"], choices=["cm2_gt", "cm2"])
+    parser.add_argument(
+        "--only-train", action="store_true", help="collect the store, then the training A/B only"
+    )
     parser.add_argument("--out", type=str, default=str(ROOT / "benchmarks" / "results" / "trainer.json"))
     args = parser.parse_args()
 
@@ -203,17 +322,29 @@ def main() -> int:
             "note": "shared machine: numbers vary with other load",
         }
         result.update(bench_collect(work, args.map_size, args.episodes))
-        result["train_samples_per_s_cpu"] = bench_train(
-            work, args.map_size, args.updates, args.batch_size, "cpu"
+        result["train_ab"] = bench_train_ab(
+            work,
+            args.map_size,
+            args.batch_size,
+            args.updates,
+            args.train_rounds,
+            args.train_workers,
+            args.variants,
         )
+        if not args.only_train:
+            result["train_samples_per_s_cpu"] = bench_train(
+                work, args.map_size, args.updates, args.batch_size, "cpu"
+            )
         if torch.cuda.is_available():
             result["train_samples_per_s_cuda"] = bench_train(work, args.map_size, 20, args.batch_size, "cuda")
             result["cuda_device"] = torch.cuda.get_device_name()
-        result.update(bench_eval(work, args.map_size, args.eval_steps))
-        result.update(checkpoint_bytes(args.map_size))
+        if not args.only_train:
+            result.update(bench_eval(work, args.map_size, args.eval_steps))
+            result.update(checkpoint_bytes(args.map_size))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out, result, sort_keys=True)
+    train_ab = result.pop("train_ab")
     width = max(len(k) for k in result)
     print(
         "\n".join(
@@ -221,6 +352,14 @@ def main() -> int:
             for k, v in result.items()
         )
     )
+    print(f"\ntraining samples/s (batch {args.batch_size}, {args.train_rounds} interleaved rounds, CPU)")
+    print(f"  {'variant':8} {'path':44} {'min':>7} {'median':>7} {'max':>7}")
+    for variant in args.variants:
+        for name, r in train_ab[variant].items():
+            if name != "load_average_1min":
+                print(f"  {variant:8} {name:44} {r['min']:7.1f} {r['median']:7.1f} {r['max']:7.1f}")
+        print(f"  {variant:8} load average (1 min) at each round: {train_ab[variant]['load_average_1min']}")
+    result["train_ab"] = train_ab
     print(json.dumps(result, sort_keys=True))
     return 0
 
