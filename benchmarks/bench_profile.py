@@ -126,10 +126,18 @@ def flops_of(fn: Callable[[], object]) -> int:
 
 
 def profile_variant(
-    variant: str, batch_size: int, repeats: int, map_size: int, dtype: torch.dtype, store_dir: Path
+    variant: str,
+    batch_size: int,
+    repeats: int,
+    map_size: int,
+    dtype: torch.dtype,
+    store_dir: Path,
+    preset: str = "cpu_small",
 ) -> dict[str, Any]:
     torch.manual_seed(0)
-    config = CM2ModelConfig(variant=variant, map_size=map_size, text_encoder_name_or_path=EMBEDDED_TEXT_MODEL)
+    config = CM2ModelConfig.from_preset(
+        preset, variant=variant, map_size=map_size, text_encoder_name_or_path=EMBEDDED_TEXT_MODEL
+    )
     model, criterion = CM2(config).train(), CM2Loss()
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=2e-4)
     dataset = CM2SampleDataset(str(store_dir), MapGeometry(size=map_size), variant)
@@ -194,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--variant", nargs="+", default=["cm2", "cm2_gt"], choices=["cm2", "cm2_gt"])
     parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--preset", default="cpu_small", help="cm2.model.preset (the CPU targets: cpu_small)")
     parser.add_argument("--map-size", type=int, default=192)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
@@ -209,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         store = Path(tmp) / "store"
         write_synthetic_store(str(store), episodes=16, steps=8, map_size=args.map_size)
         results = [
-            profile_variant(v, args.batch_size, args.repeats, args.map_size, dtype, store)
+            profile_variant(v, args.batch_size, args.repeats, args.map_size, dtype, store, args.preset)
             for v in args.variant
         ]
 
@@ -219,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     for result in results:
         result["fraction_of_peak"] = result["achieved_tflops"] / peak
         print(
-            f"\n{result['variant']}: batch {result['batch_size']}, {dtype}, update {result['update_ms']:.0f} ms "
+            f"\n{result['variant']} ({args.preset}): batch {result['batch_size']}, {dtype}, update {result['update_ms']:.0f} ms "
             f"= {result['samples_per_s']:.1f} samples/s, {result['update_gflop_per_sample']:.2f} GFLOP/sample, "
             f"{result['achieved_tflops']:.3f} TFLOP/s = {100 * result['fraction_of_peak']:.1f} % of peak"
         )
@@ -239,6 +248,7 @@ def main(argv: list[str] | None = None) -> int:
             "precision": str(dtype),
             "matmul_peak_tflops": peaks,
             "map_size": args.map_size,
+            "preset": args.preset,
             "results": results,
         },
     )

@@ -79,7 +79,8 @@ def test_channels_last_forward_matches_and_its_gradients_are_other_subgradients(
     geometry = MapGeometry(size=64)
     dataset = CM2SampleDataset(str(store), geometry, variant)
     batch = collate([dataset[i] for i in range(3)])
-    config = CM2ModelConfig(
+    config = CM2ModelConfig.from_preset(
+        "cpu_small",
         variant=variant, map_size=64, feature_dim=16, num_heads=2, map_unet_widths=(4, 8, 8, 16),
         waypoint_unet_widths=(8, 8, 16, 16), trainable_bert_layers=0, dropout=0.0,
         text_encoder_name_or_path=EMBEDDED_TEXT_MODEL,
