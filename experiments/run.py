@@ -332,10 +332,6 @@ class Runner:
         }
         if gamma is not None:
             o["cm2.controller.gamma"] = float(gamma)
-        if MODEL_SPECS[model]["config_name"] == "cm2_gt":
-            # Work-around: the CM2-GT policy still builds chi_hat for its (unused) map input and fails without a
-            # segmenter; GT projected semantics satisfy it and do not change what CM2-GT sees (the GT map).
-            o["cm2.segmenter.use_gt_semantics"] = True
         return o
 
     def _nav_eval(self, v: Variant) -> dict[str, Any]:
