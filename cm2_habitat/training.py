@@ -8,6 +8,7 @@ waypoint metrics between two log lines) and :class:`LossLog` (``losses.jsonl``, 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -54,7 +55,7 @@ from cm2_habitat.models.precision import autocast, resolve_precision
 from cm2_habitat.pictures import training_example_image
 from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES, MapGeometry
 from habitat_extensions.semantics import NUM_CM2_CLASSES
-from habitat_extensions.utils import atomic_write_text
+from habitat_extensions.utils import atomic_write_text, folder_lock, lock_file_of
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -318,7 +319,19 @@ def loss_record(update: int, losses: dict[str, torch.Tensor], ranks: Ranks) -> d
 
 def train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
     """Joint map + path training on ``cm2.data.store_path`` (or on samples made from the ground truth,
-    ``cm2.data.source``), resumed from the latest checkpoint if any."""
+    ``cm2.data.source``), resumed from the latest checkpoint if any. One run at a time per checkpoint folder:
+    rank 0 holds its lock (a second run gets a clear error; a killed run's lock is taken over)."""
+    folder = config.habitat_baselines.checkpoint_folder
+    lock = (
+        folder_lock(lock_file_of(folder), f"checkpoint folder {folder} (habitat_baselines.checkpoint_folder)")
+        if ranks.rank == 0
+        else contextlib.nullcontext()
+    )
+    with lock:
+        _train_cm2(config, device, ranks)
+
+
+def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
     hb, tc = config.habitat_baselines, config.cm2.train
     seed_everything(int(config.cm2.seed) + ranks.rank)
     if tc.deterministic:

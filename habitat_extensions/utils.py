@@ -81,6 +81,12 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def lock_file_of(folder: PathLike) -> Path:
+    """Where the lock of an output folder lives: beside it (``.<name>.lock``), so the folder holds only outputs."""
+    folder = Path(folder)
+    return folder.parent / f".{folder.name}.lock"
+
+
 @contextmanager
 def folder_lock(lock_file: PathLike, what: str) -> Iterator[None]:
     """Hold an exclusive lock on ``lock_file`` (the lock of one output folder) for the duration.
@@ -133,4 +139,5 @@ __all__ = [
     "config_get",
     "file_sha256",
     "folder_lock",
+    "lock_file_of",
 ]

@@ -13,9 +13,14 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
+from tiny_config import TINY_MODEL
 
+from cm2_habitat.data.collect import collect_training_data
+from cm2_habitat.registration import compose_config
+from cm2_habitat.training import Ranks, train_cm2
 from habitat_extensions.embedded.datasets import generate as gen
-from habitat_extensions.utils import FolderLockedError, folder_lock
+from habitat_extensions.utils import FolderLockedError, folder_lock, lock_file_of
 
 
 def _hold(lock_file: str, ready: mp.Event) -> None:
@@ -81,3 +86,34 @@ def test_concurrent_generation_is_refused_and_a_killed_one_is_cleaned_up(tmp_pat
     assert (layout.dataset_dir / "manifest.json").is_file()
     assert not layout.staging_dir.exists() and not layout.work_dir.exists()
     assert layout.lock_file.read_text() == ""
+
+
+def _hold_store_lock(store: str, ready: mp.Event) -> None:
+    with folder_lock(lock_file_of(store), f"sample store {store} (cm2.data.store_path)"):
+        ready.set()
+        time.sleep(60)
+
+
+def test_collection_and_training_refuse_a_folder_another_run_holds(tmp_path: Path) -> None:
+    store, ckpts = tmp_path / "store", tmp_path / "ckpts"
+    config = compose_config(
+        "cm2",
+        [*TINY_MODEL, f"cm2.data.store_path={store}", f"habitat_baselines.checkpoint_folder={ckpts}"],
+    )
+    ctx = mp.get_context("spawn")
+    ready = ctx.Event()
+    holder = ctx.Process(target=_hold_store_lock, args=(str(store), ready))
+    holder.start()
+    try:
+        assert ready.wait(60)
+        with pytest.raises(
+            FolderLockedError, match=rf"sample store {store} .* is in use by another run \(pid {holder.pid}"
+        ):
+            collect_training_data(config)
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.join()
+    with folder_lock(lock_file_of(ckpts), "a training"):
+        with pytest.raises(FolderLockedError, match=rf"checkpoint folder {ckpts} .* is in use"):
+            train_cm2(config, torch.device("cpu"), Ranks())
+    assert not ckpts.exists() or not any(ckpts.iterdir())  # the lock lives beside the folder

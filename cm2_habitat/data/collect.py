@@ -31,6 +31,7 @@ from cm2_habitat.observations import (
     load_segmenter,
 )
 from habitat_extensions.conventions import Action, MapGeometry
+from habitat_extensions.utils import folder_lock, lock_file_of
 
 from .dataset import gt_sample_arrays, instruction_arrays
 from .ground_truth import load_gt_actions, reference_action
@@ -163,7 +164,14 @@ def _store_meta(config: Any, geometry: MapGeometry, use_gt: bool, settings: dict
 
 
 def collect_training_data(config: Any) -> dict[str, Any]:
-    """Fill ``cm2.data.store_path`` with the samples of every (remaining) episode of ``cm2.data.split``."""
+    """Fill ``cm2.data.store_path`` with the samples of every (remaining) episode of ``cm2.data.split``; one
+    collection at a time per store (a second gets a clear error; a killed one's lock is taken over)."""
+    path = config.cm2.data.store_path
+    with folder_lock(lock_file_of(path), f"sample store {path} (cm2.data.store_path)"):
+        return _collect_training_data(config)
+
+
+def _collect_training_data(config: Any) -> dict[str, Any]:
     dc = config.cm2.data
     geometry = check_sensor_geometry(config)  # validates the model settings before any collecting
     wanted = split_episode_ids(split_config(config, dc.split), int(dc.num_episodes))
