@@ -140,3 +140,35 @@ def test_train_eval_inference_end_to_end(workdir: Path) -> None:
             assert entry["stop"] is False or n == len(path) - 1
         if len(path) < 11:  # ended before the step limit: only STOP does that
             assert path[-1]["stop"] is True
+
+
+@pytest.mark.parametrize(
+    ("config", "folder"), [("cm2_gt", "data/cm2/cm2_gt"), ("cm2_no_map_attn", "data/cm2/no_map_attn")]
+)
+def test_readme_variants_train_and_evaluate(workdir: Path, config: str, folder: str) -> None:
+    """The README's other variants with its own command lines (``--config-name=<variant>``, then
+    ``habitat_baselines.evaluate=True``), on the same tiny world; cm2_no_map_attn reuses CM2's store and
+    segmenter (made by the end-to-end test above, or made here when it runs alone)."""
+    if config == "cm2_no_map_attn" and not (workdir / "data/cm2/segmenter.pth").is_file():
+        run(workdir, "cm2.segmenter.num_frames=8", "cm2.segmenter.num_updates=3", "cm2.segmenter.batch_size=2",
+            config="rgb_segmentation")  # fmt: skip
+    run(
+        workdir,
+        "cm2.data.num_episodes=2",
+        "cm2.data.every_n_steps=4",
+        "habitat_baselines.num_updates=2",
+        "habitat_baselines.checkpoint_interval=2",
+        config=config,
+    )
+    assert sorted(p.name for p in (workdir / folder / "checkpoints").iterdir()) == ["ckpt.0.pth"]
+    run(
+        workdir,
+        "habitat_baselines.evaluate=True",
+        "habitat_baselines.test_episode_count=1",
+        "habitat.environment.max_episode_steps=8",
+        config=config,
+    )
+    stats = json.loads((workdir / folder / "eval/stats_ckpt0_val_unseen.json").read_text())
+    assert stats["num_episodes"] == 1 and 1 <= stats["steps"] <= 8 and 0.0 <= stats["PCW"] <= 1.0
+    assert stats["settings"]["model"]["variant"] == ("cm2_gt" if config == "cm2_gt" else "cm2")
+    assert stats["settings"]["model"]["use_map_attention"] is (config != "cm2_no_map_attn")
