@@ -136,3 +136,17 @@ def test_ground_truth_source_refuses_what_it_cannot_make(in_work: Path) -> None:
         GroundTruthSampleDataset(config, check_sensor_geometry(config), "cm2")
     with pytest.raises(ValueError, match=r"path_source=gt_actions"):
         replay_reference_poses(gt_config(in_work, "cm2.data.path_source=follower"))
+
+
+@pytest.mark.slow
+def test_ground_truth_training_resumes_to_the_same_losses(in_work: Path) -> None:
+    common = ["cm2.stage=train", "cm2.data.source=ground_truth", "habitat_baselines.checkpoint_interval=2"]
+    full, interrupted = in_work / "resume_full", in_work / "resume_interrupted"
+    CM2Trainer(gt_config(full, *common, "habitat_baselines.num_updates=4")).train()
+    CM2Trainer(gt_config(interrupted, *common, "habitat_baselines.num_updates=2")).train()
+    CM2Trainer(gt_config(interrupted, *common, "habitat_baselines.num_updates=4")).train()
+
+    def losses(out: Path) -> list[float]:
+        return [json.loads(line)["loss"] for line in (out / "tb" / "losses.jsonl").read_text().splitlines()]
+
+    assert len(losses(full)) == 4 and losses(interrupted) == losses(full)  # bitwise, dropout included
