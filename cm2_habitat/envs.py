@@ -33,6 +33,31 @@ from habitat_extensions.task.sensors import InstanceToClass
 AGENT_STATE_KEY = "_cm2_agent_state"
 
 
+# A folder where a failing environment worker leaves one line naming its episode, scene and error, for the main
+# process to raise as one error (a worker that dies is otherwise only an EOFError in the main process).
+WORKER_ERRORS_ENV = "CM2_WORKER_ERRORS_DIR"
+
+
+def report_worker_error(episode: Any, during: str, err: BaseException) -> None:
+    folder = os.environ.get(WORKER_ERRORS_ENV)
+    if not folder or not os.path.isdir(folder):
+        return
+    episode_id = getattr(episode, "episode_id", "?")
+    scene = getattr(episode, "scene_id", "?")
+    line = f"episode {episode_id} (scene {scene}), during {during}: {type(err).__name__}: {err}"
+    with open(os.path.join(folder, f"worker_{os.getpid()}.txt"), "a") as f:
+        f.write(line + "\n")
+
+
+def read_worker_errors(folder: str) -> list[str]:
+    """The lines failing workers left in ``folder`` (see :func:`report_worker_error`)."""
+    lines: list[str] = []
+    for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
+        with open(os.path.join(folder, name)) as f:
+            lines += [line.strip() for line in f if line.strip()]
+    return lines
+
+
 class CM2Env(habitat.RLEnv):
     """habitat.Env as an RLEnv with no reward; ``info`` is the task's metrics after every step."""
 
@@ -63,13 +88,21 @@ class CM2Env(habitat.RLEnv):
 
     def reset(self, *args: Any, **kwargs: Any) -> Any:
         self._follower_target = 0
-        return self._extras(super().reset(*args, **kwargs))
+        try:
+            return self._extras(super().reset(*args, **kwargs))
+        except Exception as err:
+            report_worker_error(self.habitat_env.current_episode, "reset", err)
+            raise
 
     def step(self, *args: Any, **kwargs: Any) -> tuple[Any, float, bool, dict]:
-        observations, reward, done, info = super().step(*args, **kwargs)
-        # The state after this step, taken before VectorEnv's auto-reset (the leaderboard path needs it).
-        info = {**info, AGENT_STATE_KEY: self.agent_state()}
-        return self._extras(observations), reward, done, info
+        try:
+            observations, reward, done, info = super().step(*args, **kwargs)
+            # The state after this step, taken before VectorEnv's auto-reset (the leaderboard path needs it).
+            info = {**info, AGENT_STATE_KEY: self.agent_state()}
+            return self._extras(observations), reward, done, info
+        except Exception as err:
+            report_worker_error(self.habitat_env.current_episode, "step", err)
+            raise
 
     def follower_action(self, goal_radius: float = 0.5) -> int:
         """The greedy geodesic follower's action towards the next reference-path node (STOP at the last)."""

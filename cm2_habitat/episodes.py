@@ -12,6 +12,10 @@ that rank 0 writes the same files a single process does.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator
 from typing import Any
 
 import torch
@@ -21,7 +25,7 @@ from habitat.config import read_write
 from habitat_baselines.utils.common import batch_obs
 from omegaconf import OmegaConf
 
-from cm2_habitat.envs import construct_envs, dataset_episodes
+from cm2_habitat.envs import WORKER_ERRORS_ENV, construct_envs, dataset_episodes, read_worker_errors
 from habitat_extensions.conventions import Action
 
 
@@ -132,9 +136,45 @@ def _current_episodes(envs: VectorEnv) -> list[Any]:
     return envs.call(["current_episode"] * envs.num_envs, [{"all_info": True}] * envs.num_envs)
 
 
+class EnvironmentWorkerError(RuntimeError):
+    """An environment worker failed: the message names its episode, scene and error."""
+
+
+# What the main process sees of a worker that died (habitat's VectorEnv pipes).
+_WORKER_GONE = (EOFError, BrokenPipeError, ConnectionResetError)
+
+
+@contextlib.contextmanager
+def _worker_errors_reported(desc: str) -> Iterator[None]:
+    """Workers started inside report their failures to a folder; a dead worker becomes one error naming its
+    episode, scene and error instead of the pipes' EOFError."""
+    with tempfile.TemporaryDirectory(prefix="cm2_worker_errors_") as folder:
+        previous = os.environ.get(WORKER_ERRORS_ENV)
+        os.environ[WORKER_ERRORS_ENV] = folder  # inherited by the workers started from here
+        try:
+            yield
+        except _WORKER_GONE as err:
+            reported = read_worker_errors(folder) or [f"no report (the worker died: {type(err).__name__})"]
+            raise EnvironmentWorkerError(
+                f"an environment worker failed during {desc}: " + "; ".join(reported)
+            ) from None
+        finally:
+            if previous is None:
+                os.environ.pop(WORKER_ERRORS_ENV, None)
+            else:
+                os.environ[WORKER_ERRORS_ENV] = previous
+
+
 def run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: str) -> None:
-    """Run every episode of ``episode_ids`` once (``cfg``: a :func:`split_config`), stepping with ``agent``."""
+    """Run every episode of ``episode_ids`` once (``cfg``: a :func:`split_config`), stepping with ``agent``.
+    A worker that fails is an :class:`EnvironmentWorkerError` naming the episode, scene and error."""
+    with _worker_errors_reported(desc):
+        _run_episodes(cfg, episode_ids, agent, desc)
+
+
+def _run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: str) -> None:
     envs = construct_envs(cfg, episode_ids=episode_ids, shuffle_scenes=False)
+    failed = False
     try:
         agent.begin(envs)
         remaining = list(envs.number_of_episodes)
@@ -169,11 +209,20 @@ def run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: st
                 for per_env in (remaining, episodes, steps, first, observations):
                     del per_env[i]
         bar.close()
+    except _WORKER_GONE:
+        failed = True
+        raise
     finally:
-        envs.close()
+        if failed:  # the other workers are still alive: end them without waiting on the dead one's pipe
+            for process in [*envs._workers, *(p[3] for p in envs._paused)]:
+                process.terminate()
+            envs._is_closed = True  # (VectorEnv.__del__ would otherwise wait on the dead pipes again)
+        else:
+            envs.close()
 
 
 __all__ = [
+    "EnvironmentWorkerError",
     "EpisodeAgent",
     "action_of",
     "distributed_ranks",

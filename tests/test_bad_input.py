@@ -196,3 +196,43 @@ def test_readme_split_override_parses_as_written() -> None:
 
     with pytest.raises(OverrideParseException):  # the form the README showed before
         compose_config("cm2", [override.replace('"', "")])
+
+
+def test_a_failing_worker_is_one_error_naming_episode_and_scene(generated: Path, tmp_path: Path) -> None:
+    """A ground-truth file without an episode's entry passes the loader's checks but fails in the worker (the
+    nDTW measure at reset): the run ends with one error naming the episode and scene, not pipe errors."""
+    split_file, scenes_dir = _copy(generated, tmp_path)
+    with gzip.open(split_file, "rt") as f:
+        first = sorted(json.load(f)["episodes"], key=lambda e: str(e["episode_id"]))[0]
+    gt_file = split_file.with_name(f"{SPLIT}_gt.json.gz")
+    with gzip.open(gt_file, "rt") as f:
+        gt = json.load(f)
+    del gt[str(first["episode_id"])]
+    with gzip.open(gt_file, "wt") as f:
+        json.dump(gt, f)
+    pattern = str(split_file.parent.parent / "{split}" / "{split}_gt.json.gz")
+    cmd = [
+        sys.executable,
+        "-m",
+        "habitat_baselines.run",
+        "--config-name=cm2",
+        "cm2.stage=collect",
+        f"cm2.data.split={SPLIT}",
+        "cm2.data.path_source=follower",
+        f"cm2.data.store_path={tmp_path / 'store'}",
+        "cm2.segmenter.use_gt_semantics=True",
+        f'habitat.task.measurements.ndtw.gt_path="{pattern}"',
+        "habitat.task.measurements.ndtw.fallback_to_reference_path=False",
+        *_overrides(split_file, scenes_dir),
+    ]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300, env=env)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode != 0
+    scene = first["scene_id"].removeprefix("data/scene_datasets/")
+    expected = (
+        f"EnvironmentWorkerError: an environment worker failed during collect: episode {first['episode_id']} "
+        f"(scene {scenes_dir / scene}), during reset: KeyError: 'ndtw: episode {first['episode_id']} is not in"
+    )
+    assert expected in out, out[-3000:]
+    assert "EOFError" not in out and "BrokenPipeError" not in out and "Exception ignored" not in out
