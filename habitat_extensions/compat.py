@@ -19,6 +19,8 @@ import sys
 import types
 from typing import Any, Callable
 
+from habitat_extensions import dlopen_flags
+
 
 def _identity_perf_timing(name: str | None = None) -> Callable[[Callable], Callable]:
     """``add_perf_timing_func``: the original only logs timings to a RearrangeSim; return ``f`` unchanged."""
@@ -129,7 +131,11 @@ def habitat_sim_available() -> bool:
 
 
 def install() -> bool:
-    """Install the finder when habitat_sim is absent. Returns True if it was installed (idempotent)."""
+    """Install the finder when habitat_sim is absent. Returns True if it was installed (idempotent).
+
+    Either way, guard the dlopen flags that habitat-sim's import leaves at RTLD_GLOBAL (see ``dlopen_flags``).
+    """
+    dlopen_flags.install()
     if any(isinstance(f, HabitatSimAbsentFinder) for f in sys.meta_path):
         return True
     if habitat_sim_available():

@@ -9,6 +9,12 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
+from habitat_extensions.compat import habitat_sim_available
+
+HAS_HABITAT_SIM = habitat_sim_available()
+
 PROBE_WITHOUT_SIM = textwrap.dedent(
     """
     import json, sys
@@ -73,6 +79,7 @@ def _run(code: str, extra_path: str | None = None) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.skipif(HAS_HABITAT_SIM, reason="habitat_sim is installed: the shim steps aside, nothing to stub")
 def test_habitat_imports_without_habitat_sim() -> None:
     result = _run(PROBE_WITHOUT_SIM)
     assert result["finder"] is True  # installed by the .pth at interpreter start
@@ -91,5 +98,7 @@ def test_real_habitat_sim_is_never_shadowed(tmp_path: Path) -> None:
     result = _run(PROBE_WITH_FAKE_SIM, extra_path=str(tmp_path))
     assert result["install_returned"] is False
     assert result["finder"] is False
-    # The real habitat.tasks.rearrange was imported (and failed on its own import of magnum).
-    assert result["error"] is not None and "magnum" in result["error"]
+    # The real habitat.tasks.rearrange was imported and failed on its own imports: magnum where magnum is
+    # absent, the fake habitat_sim's missing submodules where habitat-sim (and so magnum) is installed.
+    assert result["error"] is not None
+    assert ("habitat_sim" if HAS_HABITAT_SIM else "magnum") in result["error"]

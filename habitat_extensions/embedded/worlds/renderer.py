@@ -1,7 +1,9 @@
 """Headless OpenGL (moderngl on EGL) renderer: RGB, z-depth and instance ids in one pass.
 
 One GL context per process, created lazily in the process that renders (VectorEnv workers are separate
-processes; a context inherited through fork is never reused). Frames are rendered upside down (negated
+processes; a context inherited through fork is never reused). The context is current only inside the
+renderer's ``egl_current.using`` blocks, which restore the previously current one: habitat-sim's renderer, in
+the same process, keeps drawing into its own context (see :mod:`.egl_current`). Frames are rendered upside down (negated
 projection y, clockwise front faces) so the readback rows come out top-first without a flip.
 """
 
@@ -13,6 +15,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from habitat_extensions.embedded.worlds import egl_current
 from habitat_extensions.semantics import MPCAT40_ID
 
 _EGL_HELP = (
@@ -90,16 +93,19 @@ void main() {
 
 _CTX: Optional[Any] = None
 _CTX_PID: Optional[int] = None
+_CTX_EGL: Optional[tuple[int, int, int, int]] = None  # its (display, draw, read, context) for egl_current
 
 
 def get_context() -> Any:
     """The process's moderngl EGL context (created on first use, recreated after a fork)."""
-    global _CTX, _CTX_PID
+    global _CTX, _CTX_PID, _CTX_EGL
     if _CTX is None or _CTX_PID != os.getpid():
         try:
             import moderngl
 
-            _CTX = moderngl.create_standalone_context(backend="egl")
+            with egl_current.preserved():  # e.g. habitat-sim's context stays the current one
+                _CTX = moderngl.create_standalone_context(backend="egl")
+                _CTX_EGL = egl_current.current()
         except Exception as e:  # moderngl raises plain Exceptions for missing libEGL / drivers
             raise RuntimeError(_EGL_HELP.format(err=f"{type(e).__name__}: {e}")) from e
         _CTX_PID = os.getpid()
@@ -134,16 +140,26 @@ class Renderer:
 
     def __init__(self) -> None:
         self.ctx = get_context()
-        self.prog = self.ctx.program(vertex_shader=_VERT, fragment_shader=_FRAG)
-        self.prog["u_floor_cat"].value = MPCAT40_ID["floor"]
-        self.prog["u_wall_cat"].value = MPCAT40_ID["wall"]
+        self._egl = _CTX_EGL
+        with self._current():
+            self.prog = self.ctx.program(vertex_shader=_VERT, fragment_shader=_FRAG)
+            self.prog["u_floor_cat"].value = MPCAT40_ID["floor"]
+            self.prog["u_wall_cat"].value = MPCAT40_ID["wall"]
         self._vao: Optional[Any] = None
         self._buffers: list[Any] = []
         self._fbos: dict[tuple[int, int], Any] = {}
         self.num_triangles = 0
 
+    def _current(self) -> Any:
+        """This renderer's GL context current for a block (another one current before is restored after)."""
+        return egl_current.using(self._egl)
+
     def set_mesh(self, mesh: dict[str, np.ndarray]) -> None:
         """Upload a :func:`house.house_mesh` dict, releasing the previous scene's buffers."""
+        with self._current():
+            self._upload(mesh)
+
+    def _upload(self, mesh: dict[str, np.ndarray]) -> None:
         self.release_mesh()
         f = np.concatenate([mesh["positions"], mesh["normals"], mesh["colors"]], axis=1).astype(np.float32)
         ids = np.stack([mesh["instance_ids"], mesh["category_ids"]], axis=1).astype(np.int32)
@@ -157,10 +173,11 @@ class Renderer:
         self.num_triangles = len(f) // 3
 
     def release_mesh(self) -> None:
-        if self._vao is not None:
-            self._vao.release()
-        for b in self._buffers:
-            b.release()
+        with self._current():
+            if self._vao is not None:
+                self._vao.release()
+            for b in self._buffers:
+                b.release()
         self._vao, self._buffers, self.num_triangles = None, [], 0
 
     def _fbo(self, width: int, height: int) -> Any:
@@ -190,6 +207,18 @@ class Renderer:
         """(rgb uint8 (H, W, 3), z-depth float32 (H, W) in metres (0 where nothing), ids int32 (H, W))."""
         if self._vao is None:
             raise RuntimeError("Renderer.render called before set_mesh")
+        with self._current():
+            return self._render(position, rotation_matrix, width, height, hfov_deg, want)
+
+    def _render(
+        self,
+        position: np.ndarray,
+        rotation_matrix: np.ndarray,
+        width: int,
+        height: int,
+        hfov_deg: float,
+        want: tuple[bool, bool, bool],
+    ) -> tuple[Optional[np.ndarray], Optional[np.ndarray], Optional[np.ndarray]]:
         import moderngl
 
         ctx = self.ctx
@@ -217,9 +246,10 @@ class Renderer:
 
     def close(self) -> None:
         self.release_mesh()
-        for fbo in self._fbos.values():
-            for a in (*fbo.color_attachments, fbo.depth_attachment):
-                a.release()
-            fbo.release()
+        with self._current():
+            for fbo in self._fbos.values():
+                for a in (*fbo.color_attachments, fbo.depth_attachment):
+                    a.release()
+                fbo.release()
+            self.prog.release()
         self._fbos.clear()
-        self.prog.release()
