@@ -45,7 +45,27 @@ def write_scene_files(house: Any, scenes_dir: Path) -> Path:
                 "scene away",
                 file=existing,
             )
-    return write_scene(house, scenes_dir)
+    glb = write_scene(house, scenes_dir)
+    write_habitat_sim_files(house, scenes_dir)
+    return glb
+
+
+def write_habitat_sim_files(house: Any, scenes_dir: Path) -> Any:
+    """The house in habitat-sim's MP3D files under ``scene_datasets_habitat_sim/`` (embedded.habitat_sim_export);
+    the navmesh only where habitat_sim is importable."""
+    from habitat_extensions.embedded.habitat_sim_export import export_house, habitat_sim_scenes_dir
+
+    return export_house(house, habitat_sim_scenes_dir(scenes_dir))
+
+
+def habitat_sim_files_missing(scene: str, scenes_dir: Path) -> bool:
+    """True when the habitat-sim copy of ``scene`` is missing, or lacks the navmesh habitat_sim could add."""
+    from habitat_extensions.embedded.habitat_sim_export import habitat_sim_available, habitat_sim_scenes_dir
+
+    folder = habitat_sim_scenes_dir(scenes_dir) / scene
+    if not (folder / f"{scene}_semantic.ply").is_file():
+        return True
+    return habitat_sim_available() and not (folder / f"{scene}.navmesh").is_file()
 
 
 def load_house_file(path: Path) -> Any:

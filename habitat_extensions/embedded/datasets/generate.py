@@ -8,6 +8,9 @@ Usage::
 Layout written under ``--out`` (the paths VLN-CE uses, with ``mp3d`` -> ``cm2_embedded``)::
 
     scene_datasets/cm2_embedded/<scene>/<scene>.glb (+ .json, the House); <scene> = cm2e_s<seed>_<index>
+    scene_datasets_habitat_sim/cm2_embedded/<scene>/<scene>.glb, .house, _semantic.ply (+ .navmesh where
+        habitat_sim is importable): the same house as habitat-sim loads an MP3D scan (embedded.habitat_sim_export);
+        habitat.dataset.scenes_dir=<out>/scene_datasets_habitat_sim runs the same episodes on Sim-v0
     datasets/R2R_VLNCE_v1-3_embedded/{train,val_seen,val_unseen}/{split}.json.gz, {split}_gt.json.gz
     datasets/R2R_VLNCE_v1-3_embedded/test/test.json.gz (goals / reference_path withheld), test_withheld.json.gz
     datasets/R2R_VLNCE_v1-3_embedded/manifest.json (written last: generator version, params, statistics)
@@ -561,6 +564,10 @@ def _restore_scene_files(scenes: Sequence[str], params: GenerationParams, layout
         if not (layout.scenes_dir / scene / f"{scene}.glb").is_file():
             house = _world.make_house(params, scene_index(scene), scene)
             _world.write_scene_files(house, layout.scenes_dir)
+        elif _world.habitat_sim_files_missing(scene, layout.scenes_dir):
+            _world.write_habitat_sim_files(
+                _world.make_house(params, scene_index(scene), scene), layout.scenes_dir
+            )
 
 
 def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
@@ -607,6 +614,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     layout = Layout(Path(args.out), args.name)
     print(f"dataset: {layout.dataset_dir} ({time.perf_counter() - t0:.1f} s)")
     print(f"  data_path: {layout.data_path_pattern()}\n  scenes_dir: {layout.scenes_root}")
+    from habitat_extensions.embedded.habitat_sim_export import HABITAT_SIM_SCENES_ROOT, habitat_sim_available
+
+    navmesh = (
+        "with recast navmeshes" if habitat_sim_available() else "no navmeshes: habitat_sim is not installed"
+    )
+    print(f"  habitat-sim scenes_dir: {layout.out / HABITAT_SIM_SCENES_ROOT} ({navmesh})")
     for split, n in stats["episodes"].items():
         print(f"  {split:>10}: {n} episodes")
     print(
