@@ -10,6 +10,9 @@ defaults:
 habitat:
   simulator:
     type: Sim-v0
+    # Use each scan's <scan>.navmesh (VLN-CE's episodes were built on it). habitat-lab's default recomputes a
+    # navmesh from the render mesh at load (0.2 m voxel height: agents stand 0.2 m up, furniture tops walkable).
+    default_agent_navmesh: false
   dataset:
     type: R2RVLN-v1
     data_path: data/datasets/R2R_VLNCE_v1-3_preprocessed/{split}/{split}.json.gz

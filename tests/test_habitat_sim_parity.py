@@ -1,0 +1,222 @@
+"""The same house and poses on habitat-sim (``Sim-v0``, the exported MP3D-style files) and on CM2Embedded-v0.
+
+One habitat-lab config drives both simulators (only ``habitat.simulator.type`` and the scene differ), so the
+sensors, their tilted orientation, the actions and the agent come from the same yaml. Both live in this one
+process, beside each other (habitat-sim's renderer is created first, the embedded one after).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+habitat_sim = pytest.importorskip("habitat_sim", reason="habitat_sim is not installed: no parity to check")
+
+from conftest import make_habitat_config  # noqa: E402
+
+from habitat_extensions.conventions import Action, quaternion_coeffs_from_yaw  # noqa: E402
+from habitat_extensions.embedded.habitat_sim_export import export_house  # noqa: E402
+from habitat_extensions.embedded.worlds.house import generate_house, instance_color, write_scene  # noqa: E402
+from habitat_extensions.semantics import mpcat40_to_cm2  # noqa: E402
+from habitat_extensions.task.gt_maps import build_from_habitat_sim  # noqa: E402
+from habitat_extensions.task.mapping import HeightBands  # noqa: E402
+
+SIZE = 96
+# The depth camera is tilted down, turned a little and rolled (RGB and semantics stay level): catches any
+# Euler order other than habitat-sim's Rz * Ry * Rx. habitat-lab names a depth sensor "depth" whatever its key,
+# so one depth camera serves both checks.
+TILT = (-0.5, 0.3, 0.2)
+N_POSES = 6
+SEED = 5
+
+
+def _config(scene: str, sim_type: str) -> object:
+    s = "habitat.simulator.agents.main_agent.sim_sensors"
+    extra = (
+        f"habitat.simulator.type={sim_type}",
+        "habitat.simulator.habitat_sim_v0.gpu_device_id=-1",
+        "habitat.simulator.default_agent_navmesh=False",  # the exported .navmesh, as config/mp3d/ does
+        f"{s}.depth_sensor.orientation=[{TILT[0]},{TILT[1]},{TILT[2]}]",
+    )
+    return make_habitat_config(scene, size=SIZE, semantic=True, extra=extra)
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    """(house, habitat-sim Sim-v0, CM2Embedded-v0) on the same house; closed at the end."""
+    from habitat.sims import make_sim
+
+    import habitat_extensions.embedded.simulator  # noqa: F401  (registers CM2Embedded-v0)
+
+    root = tmp_path_factory.mktemp("parity")
+    house = generate_house(SEED, min_rooms=5, max_rooms=7)
+    embedded_glb = write_scene(house, root / "embedded")
+    exported = export_house(house, root / "habitat_sim")
+    assert exported.navmesh is not None
+    hsim = make_sim("Sim-v0", config=_config(str(exported.glb), "Sim-v0").habitat.simulator)
+    emb = make_sim("CM2Embedded-v0", config=_config(str(embedded_glb), "CM2Embedded-v0").habitat.simulator)
+    yield house, hsim, emb
+    emb.close()
+    hsim.close()
+
+
+def _poses(emb, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    emb.pathfinder.seed(seed)
+    out = []
+    for _ in range(n):
+        p = np.asarray(emb.pathfinder.get_random_navigable_point(), dtype=np.float64)
+        out.append((p, quaternion_coeffs_from_yaw(float(rng.uniform(-math.pi, math.pi)))))
+    return out
+
+
+def _mpcat40(sim, ids: np.ndarray) -> np.ndarray:
+    objects = sim.semantic_annotations().objects
+    table = np.zeros(max(int(ids.max()) + 1, len(objects)), dtype=np.int64)
+    for i, obj in enumerate(objects):
+        if obj is not None and obj.category is not None:
+            table[i] = max(int(obj.category.index()), 0)
+    return table[ids]
+
+
+def _explained_by(rgb: np.ndarray, labels: np.ndarray) -> float:
+    """R^2 of the RGB pixels given a label image (1: every label region is one flat colour)."""
+    x = rgb[..., :3].reshape(-1, 3).astype(np.float64)
+    lab = labels.reshape(-1)
+    total = float(((x - x.mean(axis=0)) ** 2).sum())
+    within = sum(float(((x[lab == k] - x[lab == k].mean(axis=0)) ** 2).sum()) for k in np.unique(lab))
+    return 1.0 - within / total if total > 0 else 1.0
+
+
+def _observations(sim, position: np.ndarray, rotation: np.ndarray) -> dict:
+    import quaternion as npq
+
+    x, y, z, w = rotation
+    return sim.get_observations_at(position, npq.quaternion(w, x, y, z), keep_agent_at_new_pose=True)
+
+
+def test_cameras_agree_pixel_by_pixel(pair) -> None:
+    """Depth (the tilted camera) within 2 cm on >= 99 % of pixels, 27-class semantics (level) equal on >= 98 %,
+    RGB the same scene (each visible instance's mean colour correlates across the two renderers)."""
+    house, hsim, emb = pair
+    depth_ok, sem_eq, explained, means_h, means_e = [], [], [], [], []
+    for position, rotation in _poses(emb, N_POSES, seed=1):
+        h, e = _observations(hsim, position, rotation), _observations(emb, position, rotation)
+        dh, de = h["depth"][..., 0] * 10.0, e["depth"][..., 0] * 10.0  # the stock [0, 10] m normalisation
+        depth_ok.append(float((np.abs(dh - de) < 0.02).mean()))
+        sh, se = h["semantic"][..., 0].astype(np.int64), e["semantic"][..., 0].astype(np.int64)
+        sem_eq.append(float((mpcat40_to_cm2(_mpcat40(hsim, sh)) == mpcat40_to_cm2(_mpcat40(emb, se))).mean()))
+        if len(np.unique(se)) >= 2:
+            explained.append(_explained_by(h["rgb"], se))
+        for obj_id in np.unique(se):
+            mask = se == obj_id
+            if mask.sum() >= 20:
+                obj = house.object_by_id(int(obj_id))
+                means_h.append(h["rgb"][..., :3][mask].mean(axis=0))
+                means_e.append(instance_color(obj.mpcat40_id, obj.object_id))
+    means_h, means_e = np.array(means_h), np.array(means_e)
+    channel_corr = [float(np.corrcoef(means_h[:, c], means_e[:, c])[0, 1]) for c in range(3)]
+    print(f"parity: tilted depth {min(depth_ok):.4f} sem27 {min(sem_eq):.4f} (worst of {N_POSES} poses); rgb "
+          f"variance explained by the instances {min(explained):.3f}, instance colour corr {channel_corr}")  # fmt: skip
+    assert min(depth_ok) >= 0.99  # the tilted camera: the same Euler order (Rz * Ry * Rx) on both sides
+    assert min(sem_eq) >= 0.98
+    # RGB: habitat-sim draws each instance's vertex colour flat (with a warm tint), the embedded renderer lit and
+    # textured. The same scene: habitat-sim's image is piecewise constant on the embedded renderer's instances,
+    # and those regions show the house's material colours (per-channel correlation across instances).
+    assert explained and min(explained) >= 0.9
+    assert min(channel_corr) >= 0.7
+
+
+def _walk(hsim, emb, position, rotation, actions) -> tuple[float, int]:
+    """Worst position difference (m) over the actions from the same pose, and the embedded collisions."""
+    for sim in (hsim, emb):
+        _observations(sim, position, rotation)
+    worst, collisions = 0.0, 0
+    for action in actions:
+        hsim.step(int(action))
+        emb.step(int(action))
+        ph = np.asarray(hsim.get_agent_state().position, dtype=np.float64)
+        pe = np.asarray(emb.get_agent_state().position, dtype=np.float64)
+        worst = max(worst, float(np.linalg.norm(ph - pe)))
+        collisions += int(emb.previous_step_collided)
+    return worst, collisions
+
+
+def test_random_walk_moves_the_agent_the_same(pair) -> None:
+    """200 random actions (forward, left, right) from the same pose, sliding along walls often: positions within
+    1 cm at every step (the navmesh border lies within 1 cm of the embedded grid's)."""
+    _, hsim, emb = pair
+    rng = np.random.default_rng(7)
+    ((position, rotation),) = _poses(emb, 1, seed=3)
+    actions = rng.choice([Action.MOVE_FORWARD] * 3 + [Action.TURN_LEFT, Action.TURN_RIGHT], size=200)
+    worst, collisions = _walk(hsim, emb, position, rotation, actions)
+    print(f"parity: random walk worst position difference {worst * 100:.2f} cm ({collisions} collisions)")
+    assert collisions >= 20  # it slid along walls many times
+    assert worst <= 0.01
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known mismatch at obstacle corners: habitat-sim's try_step (Detour moveAlongSurface) returns the "
+    "reachable navmesh point nearest the target and rounds convex corners; the embedded try_step slides a "
+    "straight segment along square-grown footprints. This walk into a furnished corner diverges by ~0.9 m",
+)
+def test_forward_into_a_furnished_corner_is_the_same(pair) -> None:
+    house, hsim, emb = pair
+    room = max(house.rooms, key=lambda r: r.area)
+    cx, cz = (room.min_xz[0] + room.max_xz[0]) / 2, (room.min_xz[1] + room.max_xz[1]) / 2
+    start = np.asarray(emb.pathfinder.snap_point([cx, house.floor_y, cz]), dtype=np.float64)
+    yaw = quaternion_coeffs_from_yaw(math.radians(35))
+    worst, collisions = _walk(hsim, emb, start, yaw, [Action.MOVE_FORWARD] * 30)
+    print(f"parity: into a corner, worst position difference {worst * 100:.2f} cm ({collisions} collisions)")
+    assert worst <= 0.01
+
+
+def test_navmesh_geodesics_match_the_embedded_fmm(pair) -> None:
+    """Geodesic distances between random navigable pairs: within 5 % or 0.25 m."""
+    _, hsim, emb = pair
+    points = [p for p, _ in _poses(emb, 40, seed=11)]
+    worst_rel, bad = 0.0, []
+    for a, b in zip(points[::2], points[1::2]):
+        de = float(emb.geodesic_distance(a, [b]))
+        dh = float(hsim.geodesic_distance(a, [b]))
+        err = abs(dh - de)
+        worst_rel = max(worst_rel, err / max(de, 1e-6))
+        if err > max(0.05 * de, 0.25):
+            bad.append((de, dh))
+    print(f"parity: geodesics worst relative error {worst_rel * 100:.1f} %, failing pairs {bad}")
+    assert not bad
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known mismatch on the habitat-sim side of gt_maps: build_from_habitat_sim marks free only the "
+    "navmesh's (radius-eroded) cells, paints a 0.25 m wall ring and object boxes only on non-navigable cells; the "
+    "house's exact map has the whole floor free and every box. Per-class IoU 0.0-0.92 (free space ~0.80)",
+)
+def test_gt_maps_from_habitat_sim_annotations_match_the_house(pair) -> None:
+    """The scene map built from habitat-sim's navmesh + semantic scene against the house's exact one:
+    IoU >= 0.9 for every class present (free space, structure, each object class)."""
+    house, hsim, emb = pair
+    cell = 0.05
+    bands = HeightBands()
+    from_hsim = build_from_habitat_sim(hsim, house.floor_y, cell, bands)
+    top = emb.get_topdown_semantics(cell_size=cell, max_height=bands.obstacle_max)
+    # Resample the habitat-sim map onto the exact map's cells (both are world-aligned grids of 5 cm).
+    rows, cols = np.indices(top.ids.shape)
+    xz = np.stack([top.origin_xz[0] + (cols + 0.5) * cell, top.origin_xz[1] + (rows + 0.5) * cell], axis=-1)
+    r, c = from_hsim.world_to_cell(xz)
+    inside = (r >= 0) & (r < from_hsim.semantic.shape[0]) & (c >= 0) & (c < from_hsim.semantic.shape[1])
+    hs = np.zeros(top.ids.shape, dtype=np.uint8)
+    hs[inside] = from_hsim.semantic[r[inside], c[inside]]
+    ex = mpcat40_to_cm2(top.ids)
+    ious = {}
+    for k in np.unique(ex):
+        if k == 0:
+            continue
+        a, b = ex == k, hs == k
+        ious[int(k)] = float((a & b).sum() / max((a | b).sum(), 1))
+    print(f"parity: gt-map IoU per class {ious}")
+    assert ious and min(ious.values()) >= 0.9
