@@ -13,6 +13,11 @@ twice and abort the process: ``LLVM ERROR: Option 'default' already exists!``.
 of ``corrade`` / ``magnum`` / ``habitat_sim``: the dlopen flags are put back to their previous value once the
 outermost of these imports has finished. Their own extension modules (``_corrade``, ``_magnum``,
 ``habitat_sim_bindings``) are all loaded inside that import, so they still share their globals as intended.
+
+The other order breaks too, habitat-sim or not: Mesa loads its DRI driver (and so ``libLLVM-15.so``) with
+RTLD_GLOBAL, and a libtriton.so loaded after the first EGL context binds its LLVM to Mesa's and crashes
+(segmentation fault in ``import triton``). :func:`preload_llvm_users` imports triton (where installed) before
+that first context: the embedded renderer calls it, and so does the guard once habitat_sim is imported.
 """
 
 from __future__ import annotations
@@ -26,6 +31,8 @@ from typing import Any
 
 # Packages whose import may turn on RTLD_GLOBAL (corrade does; magnum and habitat_sim import it).
 GUARDED_PACKAGES = ("corrade", "magnum", "habitat_sim")
+# Extension modules with a statically linked, exported LLVM that must be loaded before Mesa's libLLVM.
+LLVM_USERS = ("triton",)
 
 _depth = 0
 _saved_flags: int | None = None
@@ -57,6 +64,7 @@ class _FlagRestoringLoader(importlib.abc.Loader):
             if _depth == 0 and _saved_flags is not None:
                 sys.setdlopenflags(_saved_flags)
                 _saved_flags = None
+                preload_llvm_users()  # before habitat-sim's renderer can load Mesa
 
     def __getattr__(self, name: str) -> Any:  # get_resource_reader, is_package, ... of the real loader
         return getattr(self.inner, name)
@@ -79,6 +87,29 @@ class DlopenFlagsGuard(importlib.abc.MetaPathFinder):
                     spec.loader = _FlagRestoringLoader(spec.loader)
                 return spec
         return None
+
+
+def preload_llvm_users() -> None:
+    """Import the installed :data:`LLVM_USERS` now (with RTLD_GLOBAL off), so that Mesa's libLLVM, loaded
+    later, cannot capture their LLVM symbols. Idempotent and cheap once done; failures are left to whoever
+    imports them for real."""
+    import importlib
+    import importlib.util
+
+    for name in LLVM_USERS:
+        if name in sys.modules:
+            continue
+        try:
+            if importlib.util.find_spec(name) is None:
+                continue
+            flags = sys.getdlopenflags()
+            sys.setdlopenflags(flags & ~os.RTLD_GLOBAL)
+            try:
+                importlib.import_module(name)
+            finally:
+                sys.setdlopenflags(flags)
+        except Exception:  # a broken optional package must not stop rendering
+            continue
 
 
 def install() -> bool:

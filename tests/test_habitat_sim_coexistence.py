@@ -99,3 +99,69 @@ def test_without_the_guard_the_same_process_aborts() -> None:
     out = _run(PROBE_RENDER, "unguarded")
     assert out.returncode != 0
     assert "LLVM ERROR: Option 'default' already exists!" in out.stderr
+
+
+@pytest.mark.skipif(not HAS_HABITAT_SIM, reason="habitat_sim is not installed: nothing to coexist with")
+def test_both_renderers_take_turns_in_one_process(tmp_path: Path) -> None:
+    """In this (pytest's) process: the embedded renderer, then habitat-sim's, alternately, then habitat-sim closes
+    (terminating the EGL display both share) and the embedded renderer still draws the same frame."""
+    import habitat_sim
+    import magnum as mn
+    import numpy as np
+
+    from habitat_extensions.embedded.habitat_sim_export import export_house
+    from habitat_extensions.embedded.worlds.house import generate_house, house_mesh
+    from habitat_extensions.embedded.worlds.renderer import Renderer
+
+    house = generate_house(3, min_rooms=3, max_rooms=4)
+    eye = np.array([0.0, 1.25, 0.0])
+    renderer = Renderer()
+    renderer.set_mesh(house_mesh(house))
+    first = renderer.render(eye, np.eye(3), 32, 32, 90.0)[1]
+    backend = habitat_sim.SimulatorConfiguration()
+    backend.scene_id = str(export_house(house, tmp_path, navmesh=False).glb)
+    backend.gpu_device_id = -1
+    spec = habitat_sim.CameraSensorSpec()
+    spec.uuid, spec.sensor_type, spec.resolution = "depth", habitat_sim.SensorType.DEPTH, [32, 32]
+    spec.position = mn.Vector3(0.0, 1.25, 0.0)
+    agent = habitat_sim.agent.AgentConfiguration()
+    agent.sensor_specifications = [spec]
+    sim = habitat_sim.Simulator(habitat_sim.Configuration(backend, [agent]))
+    try:
+        state = habitat_sim.AgentState()
+        state.position = np.zeros(3, dtype=np.float32)
+        sim.get_agent(0).set_state(state, reset_sensors=True)
+        for _ in range(2):
+            theirs = sim.get_sensor_observations()["depth"]
+            ours = renderer.render(eye, np.eye(3), 32, 32, 90.0)[1]
+            assert (np.abs(theirs - ours) < 0.02).mean() >= 0.99  # the same house, each in its own context
+    finally:
+        sim.close()
+    assert np.array_equal(renderer.render(eye, np.eye(3), 32, 32, 90.0)[1], first)
+    renderer.close()
+
+
+PROBE_MESA_FIRST = textwrap.dedent(
+    """
+    import sys
+    if sys.argv[1] == "renderer":
+        from habitat_extensions.embedded.worlds.renderer import get_context
+        get_context()  # preloads triton, then Mesa (RTLD_GLOBAL libLLVM)
+    else:
+        import moderngl
+        moderngl.create_standalone_context(backend="egl")
+    import torchvision.ops  # noqa: F401  (-> triton)
+    print("IMPORTED", "triton" in sys.modules)
+    """
+)
+
+
+@pytest.mark.skipif(not HAS_TRITON, reason="triton is not installed: no LLVM to load after Mesa's")
+def test_triton_after_the_first_egl_context_is_safe() -> None:
+    """Mesa loads its libLLVM with RTLD_GLOBAL: a triton imported after a bare EGL context crashes (the control);
+    after the embedded renderer's context (which loads triton first) it imports fine. With or without habitat-sim."""
+    ours = _run(PROBE_MESA_FIRST, "renderer")
+    assert ours.returncode == 0, ours.stderr[-3000:]
+    assert "IMPORTED True" in ours.stdout
+    bare = _run(PROBE_MESA_FIRST, "bare")
+    assert bare.returncode != 0  # -11: segmentation fault inside libtriton's LLVM initialisers

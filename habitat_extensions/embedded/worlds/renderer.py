@@ -1,21 +1,21 @@
 """Headless OpenGL (moderngl on EGL) renderer: RGB, z-depth and instance ids in one pass.
 
 One GL context per process, created lazily in the process that renders (VectorEnv workers are separate
-processes; a context inherited through fork is never reused). The context is current only inside the
-renderer's ``egl_current.using`` blocks, which restore the previously current one: habitat-sim's renderer, in
-the same process, keeps drawing into its own context (see :mod:`.egl_current`). Frames are rendered upside down (negated
-projection y, clockwise front faces) so the readback rows come out top-first without a flip.
+processes; a context inherited through fork is never reused). It lives in the process's GL thread
+(:mod:`.gl_thread`), where every GL call of the renderer runs: habitat-sim, in the same process, keeps its own
+context current in its thread and may close (terminating the shared EGL display) without harm to ours.
+Frames are rendered upside down (negated projection y, clockwise front faces) so the readback rows come out
+top-first without a flip.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from typing import Any, Optional
 
 import numpy as np
 
-from habitat_extensions.embedded.worlds import egl_current
+from habitat_extensions.embedded.worlds.gl_thread import GLThread, gl_thread
 from habitat_extensions.semantics import MPCAT40_ID
 
 _EGL_HELP = (
@@ -91,25 +91,28 @@ void main() {
 }
 """
 
-_CTX: Optional[Any] = None
-_CTX_PID: Optional[int] = None
-_CTX_EGL: Optional[tuple[int, int, int, int]] = None  # its (display, draw, read, context) for egl_current
+
+def _create_context() -> Any:
+    from habitat_extensions.dlopen_flags import preload_llvm_users
+
+    preload_llvm_users()  # triton after Mesa's RTLD_GLOBAL libLLVM crashes the process
+    try:
+        import moderngl
+
+        return moderngl.create_standalone_context(backend="egl")
+    except Exception as e:  # moderngl raises plain Exceptions for missing libEGL / drivers
+        raise RuntimeError(_EGL_HELP.format(err=f"{type(e).__name__}: {e}")) from e
+
+
+def gl() -> GLThread:
+    """The process's GL thread and its moderngl EGL context (``.ctx``); call GL only through ``.call``."""
+    return gl_thread(_create_context)
 
 
 def get_context() -> Any:
-    """The process's moderngl EGL context (created on first use, recreated after a fork)."""
-    global _CTX, _CTX_PID, _CTX_EGL
-    if _CTX is None or _CTX_PID != os.getpid():
-        try:
-            import moderngl
-
-            with egl_current.preserved():  # e.g. habitat-sim's context stays the current one
-                _CTX = moderngl.create_standalone_context(backend="egl")
-                _CTX_EGL = egl_current.current()
-        except Exception as e:  # moderngl raises plain Exceptions for missing libEGL / drivers
-            raise RuntimeError(_EGL_HELP.format(err=f"{type(e).__name__}: {e}")) from e
-        _CTX_PID = os.getpid()
-    return _CTX
+    """The process's moderngl EGL context (created on first use, recreated after a fork). It is current only in
+    the GL thread: use it through ``gl().call``."""
+    return gl().ctx
 
 
 def perspective(
@@ -139,28 +142,26 @@ class Renderer:
     """Renders one house (its GL buffers) at any resolution / HFOV; call :meth:`set_mesh` on scene switch."""
 
     def __init__(self) -> None:
-        self.ctx = get_context()
-        self._egl = _CTX_EGL
-        with self._current():
-            self.prog = self.ctx.program(vertex_shader=_VERT, fragment_shader=_FRAG)
-            self.prog["u_floor_cat"].value = MPCAT40_ID["floor"]
-            self.prog["u_wall_cat"].value = MPCAT40_ID["wall"]
+        self._gl = gl()
+        self.ctx = self._gl.ctx
         self._vao: Optional[Any] = None
         self._buffers: list[Any] = []
         self._fbos: dict[tuple[int, int], Any] = {}
         self.num_triangles = 0
+        self.prog = self._gl.call(self._program)
 
-    def _current(self) -> Any:
-        """This renderer's GL context current for a block (another one current before is restored after)."""
-        return egl_current.using(self._egl)
+    def _program(self) -> Any:
+        prog = self.ctx.program(vertex_shader=_VERT, fragment_shader=_FRAG)
+        prog["u_floor_cat"].value = MPCAT40_ID["floor"]
+        prog["u_wall_cat"].value = MPCAT40_ID["wall"]
+        return prog
 
     def set_mesh(self, mesh: dict[str, np.ndarray]) -> None:
         """Upload a :func:`house.house_mesh` dict, releasing the previous scene's buffers."""
-        with self._current():
-            self._upload(mesh)
+        self._gl.call(self._upload, mesh)
 
     def _upload(self, mesh: dict[str, np.ndarray]) -> None:
-        self.release_mesh()
+        self._release_mesh()
         f = np.concatenate([mesh["positions"], mesh["normals"], mesh["colors"]], axis=1).astype(np.float32)
         ids = np.stack([mesh["instance_ids"], mesh["category_ids"]], axis=1).astype(np.int32)
         vbo = self.ctx.buffer(np.ascontiguousarray(f).tobytes())
@@ -173,11 +174,13 @@ class Renderer:
         self.num_triangles = len(f) // 3
 
     def release_mesh(self) -> None:
-        with self._current():
-            if self._vao is not None:
-                self._vao.release()
-            for b in self._buffers:
-                b.release()
+        self._gl.call(self._release_mesh)
+
+    def _release_mesh(self) -> None:
+        if self._vao is not None:
+            self._vao.release()
+        for b in self._buffers:
+            b.release()
         self._vao, self._buffers, self.num_triangles = None, [], 0
 
     def _fbo(self, width: int, height: int) -> Any:
@@ -207,8 +210,7 @@ class Renderer:
         """(rgb uint8 (H, W, 3), z-depth float32 (H, W) in metres (0 where nothing), ids int32 (H, W))."""
         if self._vao is None:
             raise RuntimeError("Renderer.render called before set_mesh")
-        with self._current():
-            return self._render(position, rotation_matrix, width, height, hfov_deg, want)
+        return self._gl.call(self._render, position, rotation_matrix, width, height, hfov_deg, want)
 
     def _render(
         self,
@@ -245,11 +247,13 @@ class Renderer:
         return rgb, depth, ids
 
     def close(self) -> None:
-        self.release_mesh()
-        with self._current():
-            for fbo in self._fbos.values():
-                for a in (*fbo.color_attachments, fbo.depth_attachment):
-                    a.release()
-                fbo.release()
-            self.prog.release()
+        self._gl.call(self._close)
+
+    def _close(self) -> None:
+        self._release_mesh()
+        for fbo in self._fbos.values():
+            for a in (*fbo.color_attachments, fbo.depth_attachment):
+                a.release()
+            fbo.release()
         self._fbos.clear()
+        self.prog.release()
