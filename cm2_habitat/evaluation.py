@@ -1,17 +1,24 @@
-"""Evaluation of CM2 checkpoints over VectorEnvs, and leaderboard inference.
+"""Evaluation of CM2 checkpoints over VectorEnvs.
 
-- :func:`evaluate_checkpoints`: ``habitat_baselines.eval_ckpt_path_dir`` is one checkpoint or a folder of
-  ``ckpt.<id>.pth`` (every one is evaluated, in id order; with ``cm2.eval.poll_new_checkpoints`` the loop waits
-  for new ones until ``habitat_baselines.num_checkpoints`` are done, else it exits when none is left).
-  Resumable: per-episode metrics are appended to ``episodes_ckpt<id>_<split>.jsonl`` as episodes finish
-  (a restart skips them) and a checkpoint whose ``stats_ckpt<id>_<split>.json`` exists is skipped.
-  Aggregates (TL, NE, OS, SR, SPL, nDTW, SDTW, PCW) go to that JSON (atomic) and to TensorBoard.
-- :func:`run_inference`: a split without goals (``test``) -> the VLN-CE leaderboard predictions file
-  ``{episode_id: [{"position", "heading", "stop"}, ...]}``; element 0 is the start state, then one per step.
+:func:`evaluate_checkpoints`: ``habitat_baselines.eval_ckpt_path_dir`` is one checkpoint or a folder of
+``ckpt.<id>.pth`` (every one is evaluated, in id order; with ``cm2.eval.poll_new_checkpoints`` the loop waits for
+new ones until ``habitat_baselines.num_checkpoints`` are done, else it exits when none is left). Resumable:
+per-episode metrics are appended to ``episodes_ckpt<id>_<split>.jsonl`` as episodes finish (a restart skips them)
+and a checkpoint whose ``stats_ckpt<id>_<split>.json`` exists *for the same settings* is skipped. The settings are
+everything that changes the numbers (:func:`evaluation_settings`: the checkpoint's content, split, episode count
+and cap, controller, precision, model, semantics source); the stats file and every episode record carry their
+key, so a rerun with other settings evaluates again (the earlier stats file is kept beside, renamed with its key).
+Aggregates (TL, NE, OS, SR, SPL, nDTW, SDTW, PCW; :mod:`cm2_habitat.episode_metrics`) go to that JSON (atomic) and
+to TensorBoard. A folder evaluation reports a damaged checkpoint and goes on with the next, then fails at the end
+naming every one it skipped. One evaluation at a time per output folder (:func:`~habitat_extensions.utils.folder_lock`).
+
+:class:`PolicyAgent` drives the policy in :func:`~cm2_habitat.episodes.run_episodes`; evaluation and leaderboard
+inference (:mod:`cm2_habitat.inference`) each subclass it for what they keep of a finished episode.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -21,187 +28,65 @@ from typing import Any
 
 import numpy as np
 import torch
-import tqdm
-from habitat import logger
+from habitat import VectorEnv, logger
 from habitat.config import read_write
 from habitat_baselines.common.tensorboard_utils import TensorboardWriter, get_writer
-from habitat_baselines.utils.common import batch_obs
 from omegaconf import OmegaConf
 
-from cm2_habitat.data.collect import split_config
-from cm2_habitat.envs import AGENT_STATE_KEY, construct_envs, dataset_episodes
+from cm2_habitat.checkpoints import CheckpointError, content_sha256, list_checkpoints, load_checkpoint_file
+from cm2_habitat.configs import check_sensor_geometry
+from cm2_habitat.envs import AGENT_STATE_KEY, dataset_episodes
+from cm2_habitat.episode_metrics import EPISODE_KEYS, aggregate, scalar_metrics
+from cm2_habitat.episodes import (
+    EpisodeAgent,
+    distributed_ranks,
+    episode_share,
+    from_rank0,
+    gather_episode_results,
+    run_episodes,
+    split_config,
+    split_episode_ids,
+)
+from cm2_habitat.models.precision import resolve_precision
+from cm2_habitat.observations import (
+    CAMERA_UUIDS,
+    REFERENCE_WAYPOINTS,
+    RELATIVE_POSE,
+    RGB,
+    policy_observations,
+)
+from cm2_habitat.pictures import EpisodeFrames, step_picture
 from cm2_habitat.policy import CM2Policy, episode_to_world_xyz
-from cm2_habitat.trainer import list_checkpoints, load_checkpoint_file
-from habitat_extensions.conventions import Action, MapGeometry, heading_from_yaw, yaw_from_quaternion_coeffs
-from habitat_extensions.semantics import CM2_CLASS_COLORS
-from habitat_extensions.utils import atomic_write_json
-
-# Reported name -> habitat measure uuid.
-METRICS = {
-    "TL": "path_length",
-    "NE": "distance_to_goal",
-    "OS": "oracle_success",
-    "SR": "success",
-    "SPL": "spl",
-    "nDTW": "ndtw",
-    "SDTW": "sdtw",
-    "PCW": "pcw",
-    "steps": "steps_taken",
-    "oracle_NE": "oracle_navigation_error",
-}
-# Lab sensors the policy itself needs (the others only feed training).
-POLICY_SENSORS = ("relative_pose", "instruction_tokens")
+from habitat_extensions.utils import atomic_write_json, file_sha256, folder_lock
 
 
-def _scalar_metrics(info: dict) -> dict[str, float]:
-    out = {}
-    for k, v in info.items():
-        if isinstance(v, (int, float, np.floating, np.integer, bool)):
-            out[k] = float(v)
-    return out
-
-
-def aggregate(episodes: list[dict[str, float]]) -> dict[str, Any]:
-    """Means of the per-episode metrics (NaN/inf values are excluded and counted, never averaged in)."""
-    stats: dict[str, Any] = {"num_episodes": len(episodes)}
-    for name, uuid in METRICS.items():
-        values = np.array([e[uuid] for e in episodes if uuid in e], dtype=np.float64)
-        if values.size == 0:
-            continue
-        finite = np.isfinite(values)
-        stats[name] = float(values[finite].mean()) if finite.any() else float("nan")
-        if (~finite).any():
-            stats[f"{name}_nonfinite_episodes"] = int((~finite).sum())
-    return stats
-
-
-def _eval_config(config: Any, split: str, policy_only: bool) -> Any:
-    cfg = split_config(config, split)
+def with_checkpoint_model(config: Any, checkpoint: dict) -> Any:
+    """``config`` with the checkpoint's ``cm2.model`` merged in (``habitat_baselines.eval.use_ckpt_config``),
+    before any interpolation is resolved, so that the sensors' map geometry follows the model's."""
+    if not (config.habitat_baselines.eval.use_ckpt_config and "cm2" in checkpoint["config"]):
+        return config
+    cfg = config.copy()
     with read_write(cfg):
-        if policy_only:
-            needed = set(POLICY_SENSORS)
-            if config.cm2.model.variant == "cm2_gt":
-                needed.add("gt_semantic_map")
-            if config.cm2.segmenter.use_gt_semantics:
-                needed.add("projected_semantics")
-            cfg.habitat.task.lab_sensors = {
-                k: v for k, v in cfg.habitat.task.lab_sensors.items() if k in needed
-            }
+        cfg.cm2.model = OmegaConf.merge(cfg.cm2.model, checkpoint["config"]["cm2"]["model"])
     return cfg
 
 
-def _policy_for(config: Any, checkpoint: dict, num_envs: int, device: torch.device) -> Any:
-    """The policy built with the checkpoint's model settings (``habitat_baselines.eval.use_ckpt_config``)."""
-    cfg = config
-    if config.habitat_baselines.eval.use_ckpt_config and "cm2" in checkpoint["config"]:
-        cfg = config.copy()
-        with read_write(cfg):
-            cfg.cm2.model = OmegaConf.merge(cfg.cm2.model, checkpoint["config"]["cm2"]["model"])
-    return CM2Policy.from_config(cfg, device=device, num_envs=num_envs)
-
-
-class _Frames:
-    """Per-episode pictures: RGB | predicted semantic map + waypoints | cross-modal attention | top-down path."""
-
-    def __init__(self, out_dir: Path, max_episodes: int, fps: int) -> None:
-        self.out_dir, self.max_episodes, self.fps = out_dir, max_episodes, fps
-        self.frames: dict[str, list[np.ndarray]] = {}
-        self.done = 0
-
-    def add(self, episode_id: str, image: np.ndarray) -> None:
-        if self.done < self.max_episodes:
-            self.frames.setdefault(episode_id, []).append(image)
-
-    def finish(self, episode_id: str, writer: TensorboardWriter, step: int, video_option: list[str]) -> None:
-        frames = self.frames.pop(episode_id, None)
-        if not frames:
-            return
-        import imageio.v2 as imageio
-
-        self.done += 1
-        if "disk" in video_option or not video_option:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            imageio.mimsave(self.out_dir / f"episode_{episode_id}.gif", frames, duration=1.0 / self.fps)
-            imageio.imwrite(self.out_dir / f"episode_{episode_id}_last.png", frames[-1])
-        if "tensorboard" in video_option:
-            writer.add_video_from_np_images(f"episode_{episode_id}", step, frames, fps=self.fps)
-
-
-def _colorize(ids: np.ndarray) -> np.ndarray:
-    return CM2_CLASS_COLORS[np.clip(ids, 0, len(CM2_CLASS_COLORS) - 1)]
-
-
-def _draw_points(image: np.ndarray, rc: np.ndarray, color: tuple[int, int, int], radius: int = 2) -> None:
-    h, w = image.shape[:2]
-    for r, c in np.asarray(rc).reshape(-1, 2):
-        if not (math.isfinite(r) and math.isfinite(c)):
-            continue
-        r0, c0 = int(r), int(c)
-        image[
-            max(r0 - radius, 0) : min(r0 + radius + 1, h), max(c0 - radius, 0) : min(c0 + radius + 1, w)
-        ] = color
-
-
-def step_picture(
-    rgb: np.ndarray,
-    outputs: dict,
-    decoded: Any,
-    index: int,
-    geometry: MapGeometry,
-    gt_waypoints: np.ndarray | None,
-    trajectory_episode: list[np.ndarray],
-) -> np.ndarray:
-    """One frame (uint8 HxWx3) for the episode pictures."""
-    size = geometry.size
-    if "semantic_logits" in outputs:
-        sem = _colorize(outputs["semantic_logits"][index].argmax(0).cpu().numpy())
-    else:
-        sem = np.full((size, size, 3), 255, dtype=np.uint8)
-    sem = sem.copy()
-    _draw_points(sem, decoded.map_rc[index].cpu().numpy(), (220, 20, 20))
-    if gt_waypoints is not None:
-        _draw_points(sem, gt_waypoints[:, :2], (20, 200, 20), radius=1)
-    _draw_points(sem, np.array([[size / 2, size / 2]]), (0, 0, 0), radius=2)
-    attention = outputs.get("path_attention")
-    if attention is not None:
-        att = attention[index].mean(-1).cpu().numpy()  # (N,) mean over instruction tokens
-        side = round(math.sqrt(att.size))
-        att = att.reshape(side, side)
-        att = (att - att.min()) / max(att.max() - att.min(), 1e-9)
-        att = np.kron(att, np.ones((size // side, size // side)))
-        att_img = (np.stack([att, att * 0.3, 1 - att], -1) * 255).astype(np.uint8)
-    else:
-        att_img = np.zeros((size, size, 3), dtype=np.uint8)
-    # Top-down path in the episode frame (start at the centre, 10 cm per pixel).
-    top = np.full((size, size, 3), 255, dtype=np.uint8)
-    if trajectory_episode:
-        xz = np.stack(trajectory_episode)
-        _draw_points(
-            top, np.stack([size / 2 + xz[:, 1] / 0.1, size / 2 + xz[:, 0] / 0.1], 1), (30, 30, 200), 1
-        )
-    tiles = [sem, att_img, top]
-    rgb_img = np.asarray(rgb, dtype=np.uint8)
-    if rgb_img.shape[0] != size:
-        idx = (np.arange(size) * rgb_img.shape[0] / size).astype(int)
-        jdx = (np.arange(size) * rgb_img.shape[1] / size).astype(int)
-        rgb_img = rgb_img[idx][:, jdx]
-    return np.concatenate([rgb_img[..., :3], *tiles], axis=1)
-
-
-def training_example_image(batch: dict, outputs: dict, geometry: MapGeometry) -> np.ndarray:
-    """TensorBoard picture of the first training sample: GT map | predicted map | predicted vs GT waypoints."""
-    from cm2_habitat.models import decode_waypoints
-
-    gt = _colorize(batch["semantic_target"][0].cpu().numpy())
-    if "semantic_logits" in outputs:
-        pred = _colorize(outputs["semantic_logits"][0].detach().argmax(0).cpu().numpy())
-    else:
-        pred = gt.copy()
-    pred = pred.copy()
-    decoded = decode_waypoints(outputs["waypoint_heatmaps"][:1].detach(), geometry)
-    _draw_points(pred, decoded.map_rc[0].cpu().numpy(), (220, 20, 20))
-    _draw_points(pred, batch["waypoint_rc"][0].cpu().numpy() * geometry.heatmap_downsample, (20, 200, 20), 1)
-    return np.concatenate([gt, pred], axis=1)
+def eval_config(config: Any, split: str, policy_only: bool) -> Any:
+    """The environments' config on ``split``; with ``policy_only`` only the lab sensors and cameras the policy
+    reads (:func:`~cm2_habitat.observations.policy_observations`): the workers neither compute, render nor ship
+    the others (CM2-GT: 46 -> 14 ms per worker step, 800 -> 270 KB per observation)."""
+    cfg = split_config(config, split)
+    with read_write(cfg):
+        if policy_only:
+            lab, cameras = policy_observations(
+                config.cm2.model.variant, bool(config.cm2.segmenter.use_gt_semantics)
+            )
+            cfg.habitat.task.lab_sensors = {k: v for k, v in cfg.habitat.task.lab_sensors.items() if k in lab}
+            sim_sensors = cfg.habitat.simulator.agents.main_agent.sim_sensors
+            cfg.habitat.simulator.agents.main_agent.sim_sensors = {
+                k: v for k, v in sim_sensors.items() if CAMERA_UUIDS.get(v.type, "") in cameras
+            }
+    return cfg
 
 
 def _start_state(episode: Any) -> dict:
@@ -211,104 +96,167 @@ def _start_state(episode: Any) -> dict:
     }
 
 
-def run_episodes(
-    config: Any,
-    policy: CM2Policy,
-    cfg: Any,
-    episode_ids: list[str],
-    on_episode,
-    record_states: bool = False,
-    frames: _Frames | None = None,
-    desc: str = "eval",
-) -> None:
-    """Run every episode in ``episode_ids`` once with the policy; ``on_episode(id, info, states, stopped)``.
+class PolicyAgent(EpisodeAgent):
+    """The policy in the episode loop: actions with the predicted waypoints (for the PCW measure), the episode
+    pictures (``frames``), and with ``record_states`` the agent state after every step (start state first)."""
 
-    states (with ``record_states``): the start state, then the agent state after every step (from the step's
-    info, taken in the worker before its auto-reset).
-    """
-    envs = construct_envs(cfg, episode_ids=episode_ids, shuffle_scenes=False)
-    try:
-        remaining = list(envs.number_of_episodes)
-        if policy.num_envs != envs.num_envs:
-            policy.pause(list(range(envs.num_envs)))
-        observations = envs.reset()
-        not_done = torch.zeros(envs.num_envs, 1, dtype=torch.bool)
-        full = envs.call(["current_episode"] * envs.num_envs, [{"all_info": True}] * envs.num_envs)
-        states = [[_start_state(e)] for e in full]
-        trajectories: list[list[np.ndarray]] = [[] for _ in range(envs.num_envs)]
-        bar = tqdm.tqdm(total=sum(remaining), desc=desc, dynamic_ncols=True)
-        while envs.num_envs > 0:
-            batch = batch_obs(observations)
-            out = policy.act(batch, masks=not_done)
-            actions = []
-            for i in range(envs.num_envs):
-                world = episode_to_world_xyz(
-                    out.waypoints_episode_xz[i], full[i].start_position, full[i].start_rotation
-                )
-                actions.append(
-                    {
-                        "action": int(out.actions[i]),
-                        "action_args": {"predicted_waypoints": world.astype(np.float32)},
-                    }
-                )
-                trajectories[i].append(batch["relative_pose"][i, :2].cpu().numpy())
-                if frames is not None and "rgb" in batch:
-                    gt = (
-                        batch["reference_waypoints"][i].cpu().numpy()
-                        if "reference_waypoints" in batch
-                        else None
-                    )
-                    frames.add(
-                        str(full[i].episode_id),
-                        step_picture(
-                            batch["rgb"][i].cpu().numpy(),
-                            out.extras["outputs"],
-                            out.extras["decoded"],
-                            i,
-                            policy.geometry,
-                            gt,
-                            trajectories[i],
-                        ),
-                    )
-            results = envs.step(actions)
-            observations = [r[0] for r in results]
-            dones = [bool(r[2]) for r in results]
-            not_done = torch.tensor([[not d] for d in dones], dtype=torch.bool)
-            if record_states:
-                for i, r in enumerate(results):
-                    states[i].append(r[3][AGENT_STATE_KEY])
-            finished = [i for i, d in enumerate(dones) if d]
-            for i in finished:
-                info = {k: v for k, v in results[i][3].items() if k != AGENT_STATE_KEY}
-                stopped = int(actions[i]["action"]) == int(Action.STOP)
-                on_episode(str(full[i].episode_id), info, states[i], stopped)
-                remaining[i] -= 1
-                bar.update(1)
-            if finished:
-                new_full = envs.call(
-                    ["current_episode"] * envs.num_envs, [{"all_info": True}] * envs.num_envs
-                )
-                for i in finished:
-                    full[i], trajectories[i], states[i] = new_full[i], [], [_start_state(new_full[i])]
-                for i in sorted((i for i in finished if remaining[i] <= 0), reverse=True):
-                    envs.pause_at(i)
-                    keep = [j for j in range(len(remaining)) if j != i]
-                    policy.pause(keep)
-                    for lst in (remaining, full, states, trajectories, observations):
-                        del lst[i]
-                    not_done = not_done[keep]
-        bar.close()
-    finally:
-        envs.close()
+    def __init__(
+        self, policy: CM2Policy, frames: EpisodeFrames | None = None, record_states: bool = False
+    ) -> None:
+        self.policy, self.frames, self.record_states = policy, frames, record_states
+        self.states: list[list[dict]] = []
+        self.trajectories: list[list[np.ndarray]] = []
 
+    def begin(self, envs: VectorEnv) -> None:
+        if self.policy.num_envs != envs.num_envs:
+            self.policy.pause(list(range(envs.num_envs)))
+        self.states = [[] for _ in range(envs.num_envs)]
+        self.trajectories = [[] for _ in range(envs.num_envs)]
 
-def _split_episode_ids(cfg: Any, limit: int) -> list[str]:
-    ids = sorted(str(e.episode_id) for e in dataset_episodes(cfg))
-    if not ids:
-        raise ValueError(
-            f"split {cfg.habitat.dataset.split!r} of {cfg.habitat.dataset.data_path} has no episodes"
+    def act(
+        self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
+    ) -> list[Any]:
+        out = self.policy.act(observations, masks=~first.reshape(-1, 1))
+        actions = []
+        for i, episode in enumerate(episodes):
+            if first[i]:
+                self.states[i], self.trajectories[i] = [_start_state(episode)], []
+            world = episode_to_world_xyz(
+                out.waypoints_episode_xz[i], episode.start_position, episode.start_rotation
+            )
+            actions.append(
+                {
+                    "action": int(out.actions[i]),
+                    "action_args": {"predicted_waypoints": world.astype(np.float32)},
+                }
+            )
+            self.trajectories[i].append(observations[RELATIVE_POSE][i, :2].cpu().numpy())
+            if self.frames is not None and RGB in observations:
+                self._picture(observations, out, i, str(episode.episode_id))
+        return actions
+
+    def _picture(self, observations: dict, out: Any, i: int, episode_id: str) -> None:
+        gt = (
+            observations[REFERENCE_WAYPOINTS][i].cpu().numpy()
+            if REFERENCE_WAYPOINTS in observations
+            else None
         )
-    return ids[:limit] if limit > 0 else ids
+        image = step_picture(
+            observations[RGB][i].cpu().numpy(),
+            out.extras["outputs"],
+            out.extras["decoded"],
+            i,
+            self.policy.geometry,
+            gt,
+            self.trajectories[i],
+        )
+        self.frames.add(episode_id, image)
+
+    def after_step(self, infos: list[dict]) -> None:
+        if self.record_states:
+            for i, info in enumerate(infos):
+                self.states[i].append(info[AGENT_STATE_KEY])
+
+    def end_episode(self, i: int, episode: Any, info: dict, stopped: bool) -> None:
+        info = {k: v for k, v in info.items() if k != AGENT_STATE_KEY}
+        self.finished(str(episode.episode_id), info, self.states[i], stopped)
+
+    def finished(self, episode_id: str, info: dict, states: list[dict], stopped: bool) -> None:
+        """What to keep of a finished episode (subclasses)."""
+
+    def drop_env(self, i: int) -> None:
+        self.policy.pause([j for j in range(self.policy.num_envs) if j != i])
+        del self.states[i], self.trajectories[i]
+
+
+class EvaluationAgent(PolicyAgent):
+    """Appends each finished episode's metrics to the checkpoint's ``episodes_*.jsonl`` (what a resume skips)."""
+
+    def __init__(
+        self,
+        policy: CM2Policy,
+        episodes_path: Path,
+        done: dict[str, dict],
+        frames: EpisodeFrames | None,
+        writer: TensorboardWriter,
+        ckpt_id: int,
+        video_option: list[str],
+        settings_key: str,
+    ) -> None:
+        super().__init__(policy, frames)
+        self.episodes_path, self.done, self.settings_key = episodes_path, done, settings_key
+        self.writer, self.ckpt_id, self.video_option = writer, ckpt_id, video_option
+
+    def finished(self, episode_id: str, info: dict, states: list[dict], stopped: bool) -> None:
+        metrics = scalar_metrics(info)
+        self.done[episode_id] = metrics
+        record = {"episode_id": episode_id, "metrics": metrics, "settings_key": self.settings_key}
+        with open(self.episodes_path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if self.frames is not None:
+            self.frames.finish(episode_id, self.writer, self.ckpt_id, self.video_option)
+
+
+def read_jsonl(path: Path, key: str, settings_key: str | None = None) -> dict[str, Any]:
+    """``{record["episode_id"]: record[key]}`` of a per-episode jsonl file (empty when it does not exist); with
+    ``settings_key`` only the records written under those settings."""
+    out: dict[str, Any] = {}
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                record = json.loads(line)
+                if settings_key is None or record.get("settings_key") == settings_key:
+                    out[record["episode_id"]] = record[key]
+    return out
+
+
+def rank_file(path: Path, rank: int, world_size: int) -> Path:
+    """Where rank ``rank`` of a distributed run appends its per-episode records: ``path`` itself in a single
+    process, ``<stem>.rank<r>.jsonl`` beside it otherwise (no two processes append to one file)."""
+    return path if world_size == 1 else path.with_name(f"{path.stem}.rank{rank}{path.suffix}")
+
+
+def read_rank_files(path: Path, key: str, settings_key: str | None = None) -> dict[str, Any]:
+    """:func:`read_jsonl` of ``path`` and of every rank's file beside it (a run resumed with another number of
+    processes still skips what any of them finished)."""
+    out = read_jsonl(path, key, settings_key)
+    for part in sorted(path.parent.glob(f"{path.stem}.rank*{path.suffix}")):
+        out.update(read_jsonl(part, key, settings_key))
+    return out
+
+
+def evaluation_settings(config: Any, checkpoint_path: str, checkpoint: dict, device: torch.device) -> dict:
+    """Everything an evaluation's numbers depend on besides the dataset (``config`` has the checkpoint's
+    model merged in). Its hash (:func:`settings_key`) keys the stats file and the per-episode records."""
+    hb, cm2 = config.habitat_baselines, config.cm2
+    gt_semantics = bool(cm2.segmenter.use_gt_semantics) or cm2.model.variant == "cm2_gt"
+    semantics: Any = "ground truth"
+    if not gt_semantics and os.path.isfile(cm2.segmenter.checkpoint):
+        semantics = {"segmenter_sha256": file_sha256(cm2.segmenter.checkpoint)}
+    return {
+        "checkpoint": {"file": os.path.basename(checkpoint_path), "sha256": content_sha256(checkpoint)},
+        "split": str(hb.eval.split),
+        "test_episode_count": int(hb.test_episode_count),
+        "max_episode_steps": int(config.habitat.environment.max_episode_steps),
+        "controller": OmegaConf.to_container(cm2.controller, resolve=True),
+        "precision": str(resolve_precision(cm2.eval.precision, device, "cm2.eval.precision")),
+        "model": OmegaConf.to_container(cm2.model, resolve=True),
+        "semantics": semantics,
+    }
+
+
+def settings_key(settings: dict) -> str:
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _set_aside(stats_path: Path, stats: dict) -> None:
+    """Keep the stats of other settings beside, under their own key, before they are evaluated again."""
+    aside = stats_path.with_name(f"{stats_path.stem}.settings-{stats.get('settings_key', 'unknown')}.json")
+    os.replace(stats_path, aside)
+    changed = sorted(k for k in stats.get("settings", {}) if k in ("controller", "max_episode_steps"))
+    logger.info(
+        f"{stats_path}: other evaluation settings than before; the earlier stats are in {aside} ({changed})"
+    )
 
 
 def evaluate_checkpoint(
@@ -322,42 +270,46 @@ def evaluate_checkpoint(
     out_dir = Path(config.cm2.eval.output_dir)
     stats_path = out_dir / f"stats_ckpt{ckpt_id}_{split}.json"
     episodes_path = out_dir / f"episodes_ckpt{ckpt_id}_{split}.jsonl"
-    if stats_path.is_file():
+    config = with_checkpoint_model(config, checkpoint)
+    settings = evaluation_settings(config, checkpoint_path, checkpoint, device)
+    key = settings_key(settings)
+    # Distributed (torchrun / SLURM): each rank runs its share of the episodes; rank 0 decides, merges, writes.
+    rank, world_size = distributed_ranks()
+    previous = None
+    if rank == 0 and stats_path.is_file():
+        previous = json.loads(stats_path.read_text())
+        if previous.get("settings_key") != key:
+            _set_aside(stats_path, previous)
+            previous = None
+    previous = from_rank0(previous)
+    if previous is not None:
         logger.info(f"{checkpoint_path}: already evaluated ({stats_path})")
-        return json.loads(stats_path.read_text())
-    cfg = _eval_config(config, split, policy_only=not config.cm2.eval.save_frames)
-    wanted = _split_episode_ids(cfg, int(hb.test_episode_count))
-    done: dict[str, dict] = {}
-    if episodes_path.is_file():
-        for line in episodes_path.read_text().splitlines():
-            if line.strip():
-                record = json.loads(line)
-                done[record["episode_id"]] = record["metrics"]
-    todo = [e for e in wanted if e not in done]
+        return previous
+    cfg = eval_config(config, split, policy_only=not config.cm2.eval.save_frames)
+    check_sensor_geometry(cfg)
+    wanted = split_episode_ids(cfg, int(hb.test_episode_count))
+    done = read_rank_files(episodes_path, "metrics", key)
+    todo = [e for e in episode_share(wanted, rank, world_size) if e not in done]
+    episodes_path = rank_file(episodes_path, rank, world_size)
     out_dir.mkdir(parents=True, exist_ok=True)
     if todo:
         n_env = min(int(hb.num_environments), len({e.scene_id for e in dataset_episodes(cfg)}), len(todo))
-        policy = _policy_for(config, checkpoint, max(n_env, 1), device)
+        policy = CM2Policy.from_config(config, device=device, num_envs=max(n_env, 1))
         policy.load_checkpoint(checkpoint_path)
         frames = None
         if config.cm2.eval.save_frames:
-            frames = _Frames(
+            frames = EpisodeFrames(
                 Path(hb.video_dir) / f"ckpt{ckpt_id}_{split}",
                 int(config.cm2.eval.max_frame_episodes),
                 int(hb.video_fps),
             )
-
-        def on_episode(episode_id: str, info: dict, states: list, stopped: bool) -> None:
-            metrics = _scalar_metrics(info)
-            done[episode_id] = metrics
-            with open(episodes_path, "a") as f:  # one line per finished episode: what a resume skips
-                f.write(json.dumps({"episode_id": episode_id, "metrics": metrics}) + "\n")
-            if frames is not None:
-                frames.finish(episode_id, writer, ckpt_id, list(hb.eval.video_option))
-
+        agent = EvaluationAgent(
+            policy, episodes_path, done, frames, writer, ckpt_id, list(hb.eval.video_option), key
+        )
         t0 = time.time()
-        run_episodes(config, policy, cfg, todo, on_episode, frames=frames, desc=f"eval ckpt {ckpt_id}")
+        run_episodes(cfg, todo, agent, desc=f"eval ckpt {ckpt_id}")
         logger.info(f"evaluated {len(todo)} episodes in {time.time() - t0:.1f} s")
+    done = gather_episode_results(done)
     stats = aggregate([done[e] for e in wanted if e in done])
     stats.update(
         {
@@ -365,24 +317,39 @@ def evaluate_checkpoint(
             "checkpoint_id": ckpt_id,
             "update": int(extra.get("update", 0)),
             "split": split,
+            "settings": settings,
+            "settings_key": key,
         }
     )
+    if rank != 0:
+        return stats
     atomic_write_json(stats_path, stats, sort_keys=True)
     step = int(extra.get("update", ckpt_id))
-    for name in METRICS:
+    for name in EPISODE_KEYS:
         if name in stats and math.isfinite(stats[name]):
             writer.add_scalar(f"eval_{split}/{name}", stats[name], step)
     logger.info(
-        f"{checkpoint_path} on {split}: " + ", ".join(f"{k} {stats[k]:.3f}" for k in METRICS if k in stats)
+        f"{checkpoint_path} on {split}: "
+        + ", ".join(f"{k} {stats[k]:.3f}" for k in EPISODE_KEYS if k in stats)
     )
     return stats
 
 
 def evaluate_checkpoints(config: Any, device: torch.device) -> list[dict[str, Any]]:
+    out_dir = Path(config.cm2.eval.output_dir)
+    rank = distributed_ranks()[0]
+    lock = out_dir / (".lock" if rank == 0 else f".lock.rank{rank}")  # rank 0's excludes another run
+    with folder_lock(lock, f"evaluation output folder {out_dir} (cm2.eval.output_dir)"):
+        return _evaluate_checkpoints_locked(config, device)
+
+
+def _evaluate_checkpoints_locked(config: Any, device: torch.device) -> list[dict[str, Any]]:
     hb = config.habitat_baselines
     path = hb.eval_ckpt_path_dir
     results = []
-    with get_writer(config, flush_secs=30) as writer:
+    # TensorBoard: rank 0 alone (it has the merged numbers).
+    rank = distributed_ranks()[0]
+    with get_writer(config, flush_secs=30) if rank == 0 else TensorboardWriter("") as writer:
         if os.path.isfile(path):
             return [evaluate_checkpoint(config, path, writer, device)]
         if not os.path.isdir(path):
@@ -391,10 +358,15 @@ def evaluate_checkpoints(config: Any, device: torch.device) -> list[dict[str, An
                 "folder of checkpoints"
             )
         evaluated: set[str] = set()
+        damaged: list[str] = []
         while True:
             pending = [p for p in list_checkpoints(path) if p not in evaluated]
             for p in pending:
-                results.append(evaluate_checkpoint(config, p, writer, device))
+                try:
+                    results.append(evaluate_checkpoint(config, p, writer, device))
+                except CheckpointError as err:  # one bad file must not cost the others their evaluation
+                    logger.error(f"skipping {p}: {err}")
+                    damaged.append(str(err))
                 evaluated.add(p)
             if not config.cm2.eval.poll_new_checkpoints or len(evaluated) >= int(hb.num_checkpoints):
                 break
@@ -403,64 +375,21 @@ def evaluate_checkpoints(config: Any, device: torch.device) -> list[dict[str, An
             raise FileNotFoundError(
                 f"no ckpt.<id>.pth checkpoints in {path!r} (habitat_baselines.eval_ckpt_path_dir)"
             )
+        if damaged:
+            raise CheckpointError(
+                f"{len(damaged)} of {len(evaluated)} checkpoints in {path!r} were skipped, the others were "
+                "evaluated:\n  " + "\n  ".join(damaged)
+            )
     return results
 
 
-def run_inference(config: Any, device: torch.device) -> str:
-    """Write the VLN-CE leaderboard predictions of ``cm2.inference.split`` (resumable per episode)."""
-    inf = config.cm2.inference
-    ckpt_path = inf.ckpt_path or config.habitat_baselines.eval_ckpt_path_dir
-    if os.path.isdir(ckpt_path):
-        found = list_checkpoints(ckpt_path)
-        if not found:
-            raise FileNotFoundError(f"no ckpt.<id>.pth checkpoints in {ckpt_path!r} for inference")
-        ckpt_path = found[-1]
-    checkpoint = load_checkpoint_file(ckpt_path)
-    cfg = _eval_config(config, inf.split, policy_only=True)
-    with read_write(cfg):
-        # Test episodes have no goals: keep only measures that do not need them.
-        cfg.habitat.task.measurements = {
-            k: v for k, v in cfg.habitat.task.measurements.items() if k in ("steps_taken",)
-        }
-    out_path = Path(inf.predictions_file.format(split=inf.split))
-    partial = out_path.with_name(out_path.name + ".partial.jsonl")
-    predictions: dict[str, list[dict]] = {}
-    if partial.is_file():
-        for line in partial.read_text().splitlines():
-            if line.strip():
-                record = json.loads(line)
-                predictions[record["episode_id"]] = record["path"]
-    wanted = _split_episode_ids(cfg, int(config.habitat_baselines.test_episode_count))
-    todo = [e for e in wanted if e not in predictions]
-    if todo:
-        n_env = min(int(config.habitat_baselines.num_environments), len(todo))
-        policy = _policy_for(config, checkpoint, max(n_env, 1), device)
-        policy.load_checkpoint(ckpt_path)
-        partial.parent.mkdir(parents=True, exist_ok=True)
-
-        def on_episode(episode_id: str, info: dict, states: list, stopped: bool) -> None:
-            path = leaderboard_path(states, stopped)
-            predictions[episode_id] = path
-            with open(partial, "a") as f:
-                f.write(json.dumps({"episode_id": episode_id, "path": path}) + "\n")
-
-        run_episodes(config, policy, cfg, todo, on_episode, record_states=True, desc=f"inference {inf.split}")
-    atomic_write_json(out_path, {e: predictions[e] for e in wanted if e in predictions}, sort_keys=True)
-    partial.unlink(missing_ok=True)
-    logger.info(f"wrote {len(predictions)} episode paths to {out_path}")
-    return str(out_path)
-
-
-def leaderboard_path(states: list[dict], stopped: bool) -> list[dict]:
-    """Agent states (start + one per step) -> VLN-CE entries; ``stop`` only on the last and only if STOP."""
-    path = []
-    for n, s in enumerate(states):
-        yaw = yaw_from_quaternion_coeffs(np.asarray(s["rotation"], dtype=np.float64))
-        path.append(
-            {
-                "position": [float(v) for v in s["position"]],
-                "heading": float(heading_from_yaw(yaw)),
-                "stop": bool(stopped and n == len(states) - 1),
-            }
-        )
-    return path
+__all__ = [
+    "EvaluationAgent",
+    "PolicyAgent",
+    "eval_config",
+    "evaluate_checkpoint",
+    "evaluate_checkpoints",
+    "evaluation_settings",
+    "settings_key",
+    "with_checkpoint_model",
+]

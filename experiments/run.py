@@ -18,6 +18,7 @@ under ``--work`` (default ``<data root>/experiments/<budget>``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -33,7 +34,16 @@ from typing import Any, Callable, Optional
 from experiments import baselines as bl
 from experiments import cm2_runs
 from experiments.common import atomic_write_json, config_hash
-from experiments.variants import BUDGETS, MODEL_SPECS, STORE_SPECS, Budget, Variant, closure, plan
+from experiments.variants import (
+    BUDGETS,
+    MODEL_SPECS,
+    STORE_SPECS,
+    Budget,
+    Variant,
+    closure,
+    model_overrides,
+    plan,
+)
 
 RESULT_VERSION = 1  # bump when a result's meaning changes: every cached run is redone
 logger = logging.getLogger("experiments")
@@ -259,7 +269,7 @@ class Runner:
 
     def _model_overrides(self, model: str) -> dict[str, Any]:
         spec = MODEL_SPECS[model]
-        o = dict(spec["overrides"])
+        o = model_overrides(self.budget, model)
         if spec["config_name"] == "cm2":
             o["cm2.segmenter.checkpoint"] = self._segmenter_ckpt()
         return o
@@ -332,10 +342,6 @@ class Runner:
         }
         if gamma is not None:
             o["cm2.controller.gamma"] = float(gamma)
-        if MODEL_SPECS[model]["config_name"] == "cm2_gt":
-            # Work-around: the CM2-GT policy still builds chi_hat for its (unused) map input and fails without a
-            # segmenter; GT projected semantics satisfy it and do not change what CM2-GT sees (the GT map).
-            o["cm2.segmenter.use_gt_semantics"] = True
         return o
 
     def _nav_eval(self, v: Variant) -> dict[str, Any]:
@@ -437,6 +443,12 @@ def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
         metavar="NAME",
         help="rerun these from scratch even if cached (their work folder is moved to <folder>.previous)",
     )
+    p.add_argument(
+        "--model-preset",
+        choices=("faithful", "cpu_small"),
+        default=None,
+        help="cm2.model.preset of every CM2 model (default: the budget's); give another --out",
+    )
     p.add_argument("--report-only", action="store_true", help="only re-render the report from cached runs")
     p.add_argument("--list", action="store_true", help="print the plan and exit")
     p.add_argument(
@@ -449,6 +461,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = _parse(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     budget = BUDGETS[args.budget]
+    if args.model_preset:  # other model hashes, the same stores: an equal-budget comparison of the presets
+        budget = dataclasses.replace(budget, model_preset=args.model_preset)
     out = Path(args.out)
     data_root = Path(args.data_root) if args.data_root else bl.REPO / budget.data_root
     work = Path(args.work) if args.work else data_root / "experiments" / budget.name

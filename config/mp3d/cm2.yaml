@@ -14,7 +14,7 @@ habitat:
     # navmesh from the render mesh at load (0.2 m voxel height: agents stand 0.2 m up, furniture tops walkable).
     default_agent_navmesh: false
   dataset:
-    type: R2RVLN-v1
+    type: CM2R2RVLN-v1  # R2RVLN-v1 with the dataset checks at load time
     data_path: data/datasets/R2R_VLNCE_v1-3_preprocessed/{split}/{split}.json.gz
     scenes_dir: data/scene_datasets
   task:
@@ -32,6 +32,7 @@ habitat_baselines:
 
 cm2:
   model:
+    preset: faithful  # ResNet18 UNets, 4 x 8-head attention (docs/fidelity.md); cm2.model.imagenet_weights=<file>
     text_encoder_name_or_path: bert-base-uncased  # paper (d' = 768); needs a local copy (HF cache)
   data:
     store_path: data/cm2_mp3d/${cm2.model.variant}/train_lmdb

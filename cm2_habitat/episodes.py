@@ -1,0 +1,235 @@
+"""The one VectorEnv episode loop: collection, evaluation and inference each run every episode of a list once.
+
+:func:`run_episodes` owns the environments (construction, reset, stepping, pausing an env once its episodes are
+done, closing); what happens at each step is an :class:`EpisodeAgent`'s: it chooses the actions and keeps its
+own per-environment state, which the loop tells it to reset (``first``), finish (:meth:`EpisodeAgent.end_episode`)
+or drop (:meth:`EpisodeAgent.drop_env`, when an env is paused).
+
+Past one machine (torchrun or SLURM's variables, a torch.distributed group): :func:`episode_share` gives each rank
+its block of a split's sorted episode ids and :func:`gather_episode_results` merges what every rank finished, so
+that rank 0 writes the same files a single process does.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator
+from typing import Any
+
+import torch
+import tqdm
+from habitat import VectorEnv
+from habitat.config import read_write
+from habitat_baselines.utils.common import batch_obs
+from omegaconf import OmegaConf
+
+from cm2_habitat.envs import WORKER_ERRORS_ENV, construct_envs, dataset_episodes, read_worker_errors
+from habitat_extensions.conventions import Action
+
+
+def split_config(config: Any, split: str) -> Any:
+    """A copy of ``config`` on ``split``, with a fixed, non-repeating episode order (no shuffling, no scene
+    switching by step count): collection and evaluation each run every episode exactly once."""
+    cfg = config.copy()
+    with read_write(cfg):
+        cfg.habitat.dataset.split = split
+        # Workers see only ``habitat.*`` (RLEnv takes that subtree): resolve ${cm2.*} interpolations here
+        # (after setting the split, which measures such as ndtw interpolate).
+        OmegaConf.resolve(cfg)
+        it = cfg.habitat.environment.iterator_options
+        it.shuffle = False
+        it.group_by_scene = True
+        it.max_scene_repeat_episodes = -1
+        it.max_scene_repeat_steps = -1
+        # habitat's InstructionSensor returns a raw string that batch_obs cannot batch; instruction_tokens
+        # carries the instruction instead.
+        cfg.habitat.task.lab_sensors = {
+            k: v for k, v in cfg.habitat.task.lab_sensors.items() if v.type != "InstructionSensor"
+        }
+    return cfg
+
+
+def split_episode_ids(cfg: Any, limit: int = -1) -> list[str]:
+    """The sorted episode ids of ``cfg``'s split (the first ``limit`` when > 0); an empty split is an error."""
+    ids = sorted(str(e.episode_id) for e in dataset_episodes(cfg))
+    if not ids:
+        raise ValueError(
+            f"split {cfg.habitat.dataset.split!r} of {cfg.habitat.dataset.data_path} has no episodes"
+        )
+    return ids[:limit] if limit > 0 else ids
+
+
+def distributed_ranks() -> tuple[int, int]:
+    """(rank, world size) in the initialised torch.distributed group; (0, 1) without one."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def episode_share(episode_ids: list[str], rank: int, world_size: int) -> list[str]:
+    """Rank ``rank``'s contiguous block of ``episode_ids`` (sizes differ by at most one; contiguous so that a
+    rank loads few scenes). The share depends only on the list, never on what is already done: a resumed run
+    hands every rank the same episodes again and each skips those it finished."""
+    n = len(episode_ids)
+    return episode_ids[rank * n // world_size : (rank + 1) * n // world_size]
+
+
+def gather_episode_results(local: dict[str, Any]) -> dict[str, Any]:
+    """Every rank's ``{episode_id: result}`` merged (a collective: every rank calls it); ``local`` itself in a
+    single process. gloo's default 30 min timeout bounds how long a rank that is done waits for the others."""
+    _, world_size = distributed_ranks()
+    if world_size == 1:
+        return dict(local)
+    parts: list[Any] = [None] * world_size
+    torch.distributed.all_gather_object(parts, local)
+    merged: dict[str, Any] = {}
+    for part in parts:
+        merged.update(part)
+    return merged
+
+
+def from_rank0(value: Any) -> Any:
+    """Rank 0's ``value`` on every rank (a collective); ``value`` in a single process."""
+    _, world_size = distributed_ranks()
+    if world_size == 1:
+        return value
+    box = [value]
+    torch.distributed.broadcast_object_list(box, src=0)
+    return box[0]
+
+
+def action_of(action: Any) -> int:
+    """The discrete action of a step's action (an int, or habitat's ``{"action": a, "action_args": ...}``)."""
+    return int(action["action"] if isinstance(action, dict) else action)
+
+
+class EpisodeAgent:
+    """What :func:`run_episodes` calls; the defaults do nothing. Env indices are those of the running envs."""
+
+    def begin(self, envs: VectorEnv) -> None:
+        """Once, before the first reset."""
+
+    def act(
+        self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
+    ) -> list[Any]:
+        """The actions of every running env. observations: batched (``batch_obs``); episodes: each env's
+        current episode (all info); steps: the step index within it; first (B,) bool: an episode's first step."""
+        raise NotImplementedError
+
+    def should_stop(self) -> bool:
+        """True ends every running episode after this step's :meth:`act` (with an empty info)."""
+        return False
+
+    def after_step(self, infos: list[dict]) -> None:
+        """The step's info of every env (taken in the worker before an auto-reset)."""
+
+    def end_episode(self, i: int, episode: Any, info: dict, stopped: bool) -> None:
+        """Env ``i`` finished ``episode``; stopped: its last action was STOP."""
+
+    def drop_env(self, i: int) -> None:
+        """Env ``i`` is paused (all its episodes are done): drop its state; later envs shift down by one."""
+
+
+def _current_episodes(envs: VectorEnv) -> list[Any]:
+    return envs.call(["current_episode"] * envs.num_envs, [{"all_info": True}] * envs.num_envs)
+
+
+class EnvironmentWorkerError(RuntimeError):
+    """An environment worker failed: the message names its episode, scene and error."""
+
+
+# What the main process sees of a worker that died (habitat's VectorEnv pipes).
+_WORKER_GONE = (EOFError, BrokenPipeError, ConnectionResetError)
+
+
+@contextlib.contextmanager
+def _worker_errors_reported(desc: str) -> Iterator[None]:
+    """Workers started inside report their failures to a folder; a dead worker becomes one error naming its
+    episode, scene and error instead of the pipes' EOFError."""
+    with tempfile.TemporaryDirectory(prefix="cm2_worker_errors_") as folder:
+        previous = os.environ.get(WORKER_ERRORS_ENV)
+        os.environ[WORKER_ERRORS_ENV] = folder  # inherited by the workers started from here
+        try:
+            yield
+        except _WORKER_GONE as err:
+            reported = read_worker_errors(folder) or [f"no report (the worker died: {type(err).__name__})"]
+            raise EnvironmentWorkerError(
+                f"an environment worker failed during {desc}: " + "; ".join(reported)
+            ) from None
+        finally:
+            if previous is None:
+                os.environ.pop(WORKER_ERRORS_ENV, None)
+            else:
+                os.environ[WORKER_ERRORS_ENV] = previous
+
+
+def run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: str) -> None:
+    """Run every episode of ``episode_ids`` once (``cfg``: a :func:`split_config`), stepping with ``agent``.
+    A worker that fails is an :class:`EnvironmentWorkerError` naming the episode, scene and error."""
+    with _worker_errors_reported(desc):
+        _run_episodes(cfg, episode_ids, agent, desc)
+
+
+def _run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: str) -> None:
+    envs = construct_envs(cfg, episode_ids=episode_ids, shuffle_scenes=False)
+    failed = False
+    try:
+        agent.begin(envs)
+        remaining = list(envs.number_of_episodes)
+        observations = envs.reset()
+        episodes = _current_episodes(envs)
+        steps, first = [0] * envs.num_envs, [True] * envs.num_envs
+        bar = tqdm.tqdm(total=sum(remaining), desc=desc, dynamic_ncols=True)
+        while envs.num_envs > 0:
+            actions = agent.act(batch_obs(observations), episodes, steps, torch.tensor(first))
+            if agent.should_stop():
+                for i in range(envs.num_envs):
+                    agent.end_episode(i, episodes[i], {}, stopped=False)
+                break
+            results = envs.step(actions)
+            observations = [r[0] for r in results]
+            first = [bool(r[2]) for r in results]
+            infos = [r[3] for r in results]
+            agent.after_step(infos)
+            finished = [i for i, done in enumerate(first) if done]
+            for i in finished:
+                agent.end_episode(i, episodes[i], infos[i], action_of(actions[i]) == int(Action.STOP))
+                remaining[i] -= 1
+                bar.update(1)
+            steps = [0 if done else t + 1 for done, t in zip(first, steps)]
+            if not finished:
+                continue
+            new = _current_episodes(envs)
+            episodes = [new[i] if first[i] else episodes[i] for i in range(len(episodes))]
+            for i in sorted((i for i in finished if remaining[i] <= 0), reverse=True):
+                envs.pause_at(i)
+                agent.drop_env(i)
+                for per_env in (remaining, episodes, steps, first, observations):
+                    del per_env[i]
+        bar.close()
+    except _WORKER_GONE:
+        failed = True
+        raise
+    finally:
+        if failed:  # the other workers are still alive: end them without waiting on the dead one's pipe
+            for process in [*envs._workers, *(p[3] for p in envs._paused)]:
+                process.terminate()
+            envs._is_closed = True  # (VectorEnv.__del__ would otherwise wait on the dead pipes again)
+        else:
+            envs.close()
+
+
+__all__ = [
+    "EnvironmentWorkerError",
+    "EpisodeAgent",
+    "action_of",
+    "distributed_ranks",
+    "episode_share",
+    "from_rank0",
+    "gather_episode_results",
+    "run_episodes",
+    "split_config",
+    "split_episode_ids",
+]
