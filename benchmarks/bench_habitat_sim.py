@@ -56,8 +56,8 @@ def _dataset(embedded_glb: str, scene_id: str, n: int = 8) -> Any:
     from habitat.tasks.nav.nav import NavigationGoal
     from habitat.tasks.vln.vln import InstructionData, VLNEpisode
 
-    from habitat_extensions.embedded.worlds.house import load_house
     from habitat_extensions.embedded.worlds.navigation import GridPathfinder
+    from habitat_extensions.embedded.worlds.scene_files import load_house
 
     pf = GridPathfinder.from_house(load_house(embedded_glb), seed=0)
     eps = []
@@ -137,7 +137,8 @@ def main() -> None:
     args = ap.parse_args()
 
     from habitat_extensions.embedded.habitat_sim_export import export_house
-    from habitat_extensions.embedded.worlds.house import generate_house, write_scene
+    from habitat_extensions.embedded.worlds.house import generate_house
+    from habitat_extensions.embedded.worlds.scene_files import write_scene
 
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as d:

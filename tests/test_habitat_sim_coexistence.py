@@ -45,7 +45,8 @@ PROBE_RENDER = textwrap.dedent(
         sys.meta_path[:] = [f for f in sys.meta_path if not isinstance(f, DlopenFlagsGuard)]
     import habitat_sim  # noqa: F401
     import torchvision.ops  # noqa: F401  (torch._dynamo -> import triton, where it is installed)
-    from habitat_extensions.embedded.worlds.house import generate_house, house_mesh
+    from habitat_extensions.embedded.worlds.house import generate_house
+    from habitat_extensions.embedded.worlds.mesh import house_mesh
     from habitat_extensions.embedded.worlds.renderer import Renderer
     house = generate_house(3, min_rooms=3, max_rooms=4)
     renderer = Renderer()
@@ -110,7 +111,8 @@ def test_both_renderers_take_turns_in_one_process(tmp_path: Path) -> None:
     import numpy as np
 
     from habitat_extensions.embedded.habitat_sim_export import export_house
-    from habitat_extensions.embedded.worlds.house import generate_house, house_mesh
+    from habitat_extensions.embedded.worlds.house import generate_house
+    from habitat_extensions.embedded.worlds.mesh import house_mesh
     from habitat_extensions.embedded.worlds.renderer import Renderer
 
     house = generate_house(3, min_rooms=3, max_rooms=4)

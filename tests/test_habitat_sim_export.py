@@ -18,7 +18,8 @@ from habitat_extensions.embedded.habitat_sim_export import (
     world_to_file,
     world_to_semantic_ply,
 )
-from habitat_extensions.embedded.worlds.house import generate_house, house_mesh
+from habitat_extensions.embedded.worlds.house import generate_house
+from habitat_extensions.embedded.worlds.mesh import house_mesh
 
 HAS_HABITAT_SIM = importlib.util.find_spec("habitat_sim") is not None
 

@@ -18,7 +18,9 @@ from conftest import make_habitat_config  # noqa: E402
 
 from habitat_extensions.conventions import Action, quaternion_coeffs_from_yaw  # noqa: E402
 from habitat_extensions.embedded.habitat_sim_export import export_house  # noqa: E402
-from habitat_extensions.embedded.worlds.house import generate_house, instance_color, write_scene  # noqa: E402
+from habitat_extensions.embedded.worlds.house import generate_house  # noqa: E402
+from habitat_extensions.embedded.worlds.mesh import instance_color  # noqa: E402
+from habitat_extensions.embedded.worlds.scene_files import write_scene  # noqa: E402
 from habitat_extensions.semantics import mpcat40_to_cm2  # noqa: E402
 from habitat_extensions.task.gt_maps import build_from_habitat_sim  # noqa: E402
 from habitat_extensions.task.mapping import HeightBands  # noqa: E402

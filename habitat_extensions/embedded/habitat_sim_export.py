@@ -41,8 +41,10 @@ from typing import Any, Optional
 import numpy as np
 
 from habitat_extensions.conventions import MAX_CLIMB_M
-from habitat_extensions.embedded.worlds.house import House, house_mesh, load_house
+from habitat_extensions.embedded.worlds.mesh import house_mesh
+from habitat_extensions.embedded.worlds.model import House
 from habitat_extensions.embedded.worlds.navigation import DEFAULT_AGENT_HEIGHT, DEFAULT_AGENT_RADIUS
+from habitat_extensions.embedded.worlds.scene_files import load_house
 from habitat_extensions.semantics import MPCAT40_ID, MPCAT40_NAMES
 from habitat_extensions.utils import atomic_write_bytes, atomic_write_text
 
