@@ -30,6 +30,7 @@ import torchvision
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from cm2_habitat.models import CM2, MODEL_PRESETS, CM2Loss, CM2ModelConfig, RGBSegmentationUNet
+from cm2_habitat.models.cm2 import PARTS
 from cm2_habitat.models.inference import prepare_for_inference
 from cm2_habitat.models.precision import autocast, bfloat16_is_fast, resolve_precision
 from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES
@@ -93,16 +94,7 @@ def measure(
     return {"ms": statistics.median(times), "peak_mib": peak_mib}
 
 
-MODULES: tuple[str, ...] = (
-    "text_encoder",
-    "map_predictor.occupancy_encoder",
-    "map_predictor.attention",
-    "map_predictor.occupancy_unet",
-    "map_predictor.semantic_unet",
-    "semantic_encoder",
-    "path_attention",
-    "waypoint_predictor",
-)
+MODULES = PARTS  # the named parts of CM2
 ALL = "CM2 (all)"
 
 

@@ -27,22 +27,11 @@ from torch.utils.flop_counter import FlopCounterMode
 from cm2_habitat.data.dataset import CM2SampleDataset, collate
 from cm2_habitat.data.synthetic import write_synthetic_store
 from cm2_habitat.models import CM2, CM2Loss, CM2ModelConfig
+from cm2_habitat.models.cm2 import PARTS  # profiled on their own, on captured inputs (absent ones skipped)
 from cm2_habitat.models.precision import autocast, resolve_precision
 from habitat_extensions.conventions import MapGeometry
 from habitat_extensions.text import EMBEDDED_TEXT_MODEL
 from habitat_extensions.utils import atomic_write_json
-
-# The parts of CM2 whose inputs are captured and which are profiled on their own (absent ones are skipped).
-PARTS = (
-    "text_encoder",
-    "map_predictor.occupancy_encoder",
-    "map_predictor.attention",
-    "map_predictor.occupancy_unet",
-    "map_predictor.semantic_unet",
-    "semantic_encoder",
-    "path_attention",
-    "waypoint_predictor",
-)
 
 
 def timed(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:

@@ -18,6 +18,18 @@ from .text_encoder import InstructionEncoder
 from .waypoint_predictor import DEFAULT_WAYPOINT_UNET_WIDTHS, WaypointPredictor
 
 VARIANTS = ("cm2", "cm2_gt")
+# The named parts of a CM2 model (``model.get_submodule``), for parameter counts, FLOPs and profiles; the
+# map predictor's exist only for variant cm2 (and its encoder and attention only with map attention).
+PARTS: tuple[str, ...] = (
+    "text_encoder",
+    "map_predictor.occupancy_encoder",
+    "map_predictor.attention",
+    "map_predictor.occupancy_unet",
+    "map_predictor.semantic_unet",
+    "semantic_encoder",
+    "path_attention",
+    "waypoint_predictor",
+)
 
 # Architecture presets (docs/fidelity.md). "faithful": the paper where it speaks, the authors' public code where
 # it is silent: ResNet18-encoder UNets for g^o, g^s and f, 4 encoder / 4 decoder attention layers of 8 heads with
