@@ -35,6 +35,7 @@ from omegaconf import OmegaConf
 
 from cm2_habitat.checkpoints import CheckpointError, content_sha256, list_checkpoints, load_checkpoint_file
 from cm2_habitat.configs import check_sensor_geometry
+from cm2_habitat.data.store_settings import semantics_source
 from cm2_habitat.envs import AGENT_STATE_KEY, dataset_episodes
 from cm2_habitat.episode_metrics import EPISODE_KEYS, aggregate, scalar_metrics
 from cm2_habitat.episodes import (
@@ -57,7 +58,7 @@ from cm2_habitat.observations import (
 )
 from cm2_habitat.pictures import EpisodeFrames, step_picture
 from cm2_habitat.policy import CM2Policy, episode_to_world_xyz
-from habitat_extensions.utils import atomic_write_json, file_sha256, folder_lock
+from habitat_extensions.utils import atomic_write_json, folder_lock
 
 
 def with_checkpoint_model(config: Any, checkpoint: dict) -> Any:
@@ -229,10 +230,6 @@ def evaluation_settings(config: Any, checkpoint_path: str, checkpoint: dict, dev
     """Everything an evaluation's numbers depend on besides the dataset (``config`` has the checkpoint's
     model merged in). Its hash (:func:`settings_key`) keys the stats file and the per-episode records."""
     hb, cm2 = config.habitat_baselines, config.cm2
-    gt_semantics = bool(cm2.segmenter.use_gt_semantics) or cm2.model.variant == "cm2_gt"
-    semantics: Any = "ground truth"
-    if not gt_semantics and os.path.isfile(cm2.segmenter.checkpoint):
-        semantics = {"segmenter_sha256": file_sha256(cm2.segmenter.checkpoint)}
     return {
         "checkpoint": {"file": os.path.basename(checkpoint_path), "sha256": content_sha256(checkpoint)},
         "split": str(hb.eval.split),
@@ -241,7 +238,7 @@ def evaluation_settings(config: Any, checkpoint_path: str, checkpoint: dict, dev
         "controller": OmegaConf.to_container(cm2.controller, resolve=True),
         "precision": str(resolve_precision(cm2.eval.precision, device, "cm2.eval.precision")),
         "model": OmegaConf.to_container(cm2.model, resolve=True),
-        "semantics": semantics,
+        "semantics": semantics_source(config),
     }
 
 
@@ -249,11 +246,12 @@ def settings_key(settings: dict) -> str:
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
 
 
-def _set_aside(stats_path: Path, stats: dict) -> None:
+def _set_aside(stats_path: Path, stats: dict, settings: dict) -> None:
     """Keep the stats of other settings beside, under their own key, before they are evaluated again."""
     aside = stats_path.with_name(f"{stats_path.stem}.settings-{stats.get('settings_key', 'unknown')}.json")
     os.replace(stats_path, aside)
-    changed = sorted(k for k in stats.get("settings", {}) if k in ("controller", "max_episode_steps"))
+    before = stats.get("settings", {})
+    changed = sorted(k for k in settings if before.get(k) != settings[k])
     logger.info(
         f"{stats_path}: other evaluation settings than before; the earlier stats are in {aside} ({changed})"
     )
@@ -279,7 +277,7 @@ def evaluate_checkpoint(
     if rank == 0 and stats_path.is_file():
         previous = json.loads(stats_path.read_text())
         if previous.get("settings_key") != key:
-            _set_aside(stats_path, previous)
+            _set_aside(stats_path, previous, settings)
             previous = None
     previous = from_rank0(previous)
     if previous is not None:
