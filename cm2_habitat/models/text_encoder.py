@@ -85,10 +85,6 @@ class FrozenFeatureCache:
             _, evicted = self._entries.popitem(last=False)
             self.nbytes -= evicted.numel() * evicted.element_size()
 
-    def clear(self) -> None:
-        self._entries.clear()
-        self.nbytes = self.hits = self.misses = 0
-
 
 class InstructionEncoder(nn.Module):
     """Per-token instruction features X = Linear(BERT(w)) (paper Sec. 3.2, "Instruction Encoding").
