@@ -52,33 +52,9 @@ def _config(sim_type: str, scene: str) -> Any:
 
 def _dataset(embedded_glb: str, scene_id: str, n: int = 8) -> Any:
     """Episodes sampled on the embedded house, stored with ``scene_id`` (either backend's file)."""
-    from habitat.core.dataset import Dataset
-    from habitat.tasks.nav.nav import NavigationGoal
-    from habitat.tasks.vln.vln import InstructionData, VLNEpisode
+    from bench_world import _dataset as random_episodes  # (benchmarks/ is on sys.path, also in the workers)
 
-    from habitat_extensions.embedded.worlds.navigation import GridPathfinder
-    from habitat_extensions.embedded.worlds.scene_files import load_house
-
-    pf = GridPathfinder.from_house(load_house(embedded_glb), seed=0)
-    eps = []
-    while len(eps) < n:
-        a, b = pf.get_random_navigable_point(), pf.get_random_navigable_point()
-        if 3.0 < pf.geodesic_distance(a, b) < 10.0:
-            eps.append(
-                VLNEpisode(
-                    episode_id=str(len(eps)),
-                    scene_id=scene_id,
-                    start_position=a.tolist(),
-                    start_rotation=[0.0, 0.0, 0.0, 1.0],
-                    goals=[NavigationGoal(position=b.tolist(), radius=3.0)],
-                    reference_path=[a.tolist(), b.tolist()],
-                    instruction=InstructionData(instruction_text="go to the kitchen"),
-                    trajectory_id=len(eps),
-                )
-            )
-    ds = Dataset()
-    ds.episodes = eps
-    return ds
+    return random_episodes(embedded_glb, n, scene_id)
 
 
 def _make_rl_env(config: Any, embedded_glb: str, scene_id: str) -> Any:

@@ -45,7 +45,9 @@ def _config(scene: str, size: int = SIZE) -> Any:
     )
 
 
-def _dataset(glb: str, n: int = 8) -> Any:
+def _dataset(glb: str, n: int = 8, scene_id: str | None = None) -> Any:
+    """``n`` episodes between random navigable points 3-10 m apart on the embedded house ``glb``, stored with
+    ``scene_id`` (default: ``glb``; bench_habitat_sim names the habitat-sim export of the same house)."""
     from habitat.core.dataset import Dataset
     from habitat.tasks.nav.nav import NavigationGoal
     from habitat.tasks.vln.vln import InstructionData, VLNEpisode
@@ -61,7 +63,7 @@ def _dataset(glb: str, n: int = 8) -> Any:
             eps.append(
                 VLNEpisode(
                     episode_id=str(len(eps)),
-                    scene_id=glb,
+                    scene_id=scene_id or glb,
                     start_position=a.tolist(),
                     start_rotation=[0.0, 0.0, 0.0, 1.0],
                     goals=[NavigationGoal(position=b.tolist(), radius=3.0)],
