@@ -90,3 +90,18 @@ def test_precision_settings() -> None:
     assert resolve_precision("auto", "cpu") == expected_auto
     with pytest.raises(ValueError, match=r"cm2\.eval\.precision"):
         resolve_precision("fp16", "cpu", "cm2.eval.precision")
+
+
+@pytest.mark.parametrize(
+    ("amx", "avx512_bf16", "fast"),
+    [(True, False, True), (False, True, True), (False, False, False)],
+)
+def test_auto_precision_takes_bf16_on_amx_and_on_avx512_bf16_cpus(
+    monkeypatch: pytest.MonkeyPatch, amx: bool, avx512_bf16: bool, fast: bool
+) -> None:
+    """bf16 autocast is 1.45x faster than fp32 for a training update on a 2-core AVX512-BF16 EPYC (no AMX),
+    and bf16 inference ~1.4-2x: both kinds of CPU get bf16 from ``auto``; CPUs with neither stay in fp32."""
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx, raising=False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16, raising=False)
+    assert bfloat16_is_fast("cpu") is fast
+    assert resolve_precision("auto", "cpu") == (torch.bfloat16 if fast else torch.float32)

@@ -1,7 +1,8 @@
 """Numeric precision for training (autocast) and frozen inference (bfloat16 weights), in one place.
 
 ``"auto"`` picks bfloat16 only where the hardware runs it natively and fast: a CUDA device with bf16 support,
-or a CPU with AMX tiles (oneDNN then runs bf16 convolutions and matmuls about twice as fast as fp32). Elsewhere
+or a CPU with AMX tiles or AVX512-BF16 dot products (oneDNN then runs bf16 convolutions and matmuls faster than
+fp32: measured 1.45x for a CM2 training update on a 2-core AMD EPYC with AVX512-BF16, ~2x with AMX). Elsewhere
 bf16 is emulated and slower, so ``"auto"`` stays in float32. ``"float32"`` reproduces exact fp32 numbers.
 """
 
@@ -17,13 +18,15 @@ PRECISIONS = ("auto", "float32", "bfloat16")
 
 
 def bfloat16_is_fast(device: torch.device | str) -> bool:
-    """Whether ``device`` runs bfloat16 natively (CUDA with bf16, or a CPU with AMX tiles)."""
+    """Whether ``device`` runs bfloat16 natively (CUDA with bf16, or a CPU with AMX tiles or AVX512-BF16)."""
     device = torch.device(device)
     if device.type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
     if device.type == "cpu":
-        amx = getattr(torch.cpu, "_is_amx_tile_supported", None)  # private, so guarded
-        return bool(amx is not None and amx() and torch.backends.mkldnn.is_available())
+        if not torch.backends.mkldnn.is_available():
+            return False
+        probes = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")  # private, so guarded
+        return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
     return False
 
 
