@@ -105,6 +105,7 @@ RANGES: dict[str, Rule] = {
     "train.max_grad_norm": NON_NEGATIVE,
     "train.weight_decay": NON_NEGATIVE,
     "train.image_interval": NON_NEGATIVE,
+    "train.resume_interval": NON_NEGATIVE,
     "train.ddp_backend": _one_of("auto", "nccl", "gloo"),
     "train.precision": _one_of(*PRECISIONS),
     "controller.tau": POSITIVE,

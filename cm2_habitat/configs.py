@@ -121,8 +121,13 @@ class TrainConfig:
     image_interval: int = 500  # updates between example-map images in TensorBoard
     ddp_backend: str = "auto"  # auto: nccl on CUDA, gloo on CPU
     deterministic: bool = False
-    # CM2 and segmenter training: float32 | bfloat16 (autocast) | auto (bf16 on AMX CPUs / bf16 GPUs, else fp32).
+    # CM2 and segmenter training: float32 | bfloat16 (autocast) | auto (bf16 on AMX / AVX512-BF16 CPUs and bf16
+    # GPUs, else fp32).
     precision: str = "auto"
+    # Updates between resume points: ``<checkpoint_folder>/resume.pth`` (weights, optimizer, RNG, progress), so a
+    # killed run loses at most this many updates however far apart the numbered checkpoints are. It is replaced
+    # at every resume point and removed by the next numbered checkpoint. 0: numbered checkpoints only.
+    resume_interval: int = 500
     # CM2's weights and map batches in the channels_last memory format (cuDNN's / oneDNN's convolution layout).
     # Off by default: no measurable gain on the 2-core CPU (benchmarks/bench_trainer.py), and the same math
     # rounds differently, which on one-hot maps re-breaks max-pool ties: the first loss matches to float
@@ -152,7 +157,7 @@ class EvalConfig:
     max_frame_episodes: int = 3
     poll_new_checkpoints: bool = False  # keep polling eval_ckpt_path_dir for new checkpoints (eval-all)
     # Frozen networks (policy, leaderboard inference, the segmenter during collection): float32 | bfloat16 |
-    # auto (bf16 weights on AMX CPUs / bf16 GPUs, else fp32). float32 reproduces exact fp32 outputs.
+    # auto (bf16 weights on AMX / AVX512-BF16 CPUs and bf16 GPUs, else fp32). float32 reproduces exact fp32 outputs.
     precision: str = "auto"
 
 

@@ -27,6 +27,7 @@ from omegaconf import OmegaConf
 from torch.nn.parallel import DistributedDataParallel
 
 from cm2_habitat.checkpoints import (
+    CheckpointError,
     atomic_torch_save,
     checkpoint_geometry,
     list_checkpoints,
@@ -136,13 +137,26 @@ class Progress:
     last_checkpoint: str | None = None
 
 
+RESUME_POINT = "resume.pth"  # beside the numbered checkpoints; list_checkpoints never lists it
+
+
 def resume(folder: str, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ranks) -> Progress:
-    """Load the latest checkpoint of ``folder`` (weights, optimizer, this rank's RNG state), if there is one."""
+    """Load the newest state of ``folder`` (weights, optimizer, this rank's RNG state), if there is one: its
+    resume point when that is further on than the latest numbered checkpoint, else that checkpoint."""
     checkpoints = list_checkpoints(folder)
-    if not checkpoints:
+    latest = checkpoints[-1] if checkpoints else None
+    path, checkpoint = latest, load_checkpoint_file(latest) if latest else None
+    point = os.path.join(folder, RESUME_POINT)
+    if os.path.isfile(point):
+        try:
+            candidate = load_checkpoint_file(point)
+        except CheckpointError as err:  # a damaged resume point costs its updates, not the run
+            logger.warning(f"ignoring the resume point {point}: {err}")
+        else:
+            if checkpoint is None or candidate["extra_state"]["update"] > checkpoint["extra_state"]["update"]:
+                path, checkpoint = point, candidate
+    if checkpoint is None or path is None:
         return Progress()
-    path = checkpoints[-1]
-    checkpoint = load_checkpoint_file(path)
     check_geometry(
         checkpoint_geometry(checkpoint), model.config.geometry, f"checkpoint {path!r}", "cm2.model's"
     )
@@ -154,7 +168,9 @@ def resume(folder: str, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ran
     rng = extra["rng"]
     set_rng_state(rng[ranks.rank] if isinstance(rng, list) and len(rng) > ranks.rank else rng)
     logger.info(f"resuming from {path} at update {int(extra['update'])}")
-    return Progress(int(extra["update"]), int(extra["samples_seen"]), int(extra["checkpoint_id"]) + 1, path)
+    # A resume point records the id the next numbered checkpoint gets; a numbered checkpoint its own.
+    next_id = int(extra["checkpoint_id"]) + (0 if path == point else 1)
+    return Progress(int(extra["update"]), int(extra["samples_seen"]), next_id, latest)
 
 
 class CheckpointWriter:
@@ -179,8 +195,27 @@ class CheckpointWriter:
         return states
 
     def save(self, update: int, samples_seen: int) -> str:
-        """Checkpoint the state after ``update`` updates; returns the path."""
-        checkpoint = {
+        """Checkpoint the state after ``update`` updates as ``ckpt.<id>.pth``; returns the path. The resume point,
+        now behind it, is removed."""
+        checkpoint = self._state(update, samples_seen)
+        path = os.path.join(self.folder, f"ckpt.{self.next_id}.pth")
+        if self.ranks.rank == 0:
+            save_checkpoint(path, checkpoint, previous=self.previous)
+            Path(self.folder, RESUME_POINT).unlink(missing_ok=True)
+        self.next_id, self.previous = self.next_id + 1, path
+        return path
+
+    def save_resume_point(self, update: int, samples_seen: int) -> str:
+        """The state after ``update`` updates as the folder's resume point (replaced atomically)."""
+        checkpoint = self._state(update, samples_seen)
+        path = os.path.join(self.folder, RESUME_POINT)
+        if self.ranks.rank == 0:
+            save_checkpoint(path, checkpoint)
+        return path
+
+    def _state(self, update: int, samples_seen: int) -> dict:
+        """Everything a run resumes from (a collective under DDP: every rank calls it)."""
+        return {
             "state_dict": trainable_state_dict(self.model),
             "text_encoder": self.text_encoder,
             "geometry": geometry_record(self.model.config.geometry),
@@ -195,11 +230,6 @@ class CheckpointWriter:
                 "time": time.time(),
             },
         }
-        path = os.path.join(self.folder, f"ckpt.{self.next_id}.pth")
-        if self.ranks.rank == 0:
-            save_checkpoint(path, checkpoint, previous=self.previous)
-        self.next_id, self.previous = self.next_id + 1, path
-        return path
 
 
 class LossLog:
@@ -359,6 +389,7 @@ def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
     loader = make_loader(dataset, config, ranks, progress.samples_seen)
     num_updates, interval, batch_size = int(hb.num_updates), checkpoint_interval(hb), int(tc.batch_size)
     log_every, image_every = max(1, int(hb.log_interval)), int(tc.image_interval)
+    resume_every = int(tc.resume_interval)
     meters = TrainMeters(model.config.num_waypoints, geometry)
 
     model.train()
@@ -411,6 +442,8 @@ def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
             bar.update(1)
             if (update + 1) % interval == 0 or update + 1 == num_updates:
                 saver.save(update + 1, progress.samples_seen)
+            elif resume_every > 0 and (update + 1) % resume_every == 0:
+                saver.save_resume_point(update + 1, progress.samples_seen)
     bar.close()
 
 

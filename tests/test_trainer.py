@@ -200,37 +200,81 @@ def test_ddp_two_cpu_processes_over_gloo(tmp_path: Path, store: Path) -> None:
     assert [r["update"] for r in losses(tmp_path)] == [0, 1, 2]
 
 
-@pytest.mark.slow
-def test_sigkill_then_resume_reproduces_losses(tmp_path: Path, store: Path) -> None:
-    """A real kill -9 of `python -m habitat_baselines.run` mid-training, then a restart."""
+def _train_cmd(d: Path, *overrides: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "habitat_baselines.run",
+        "--config-name=cm2",
+        *TINY,
+        f"cm2.data.store_path={d / 'store'}",
+        f"habitat_baselines.checkpoint_folder={d / 'ckpt'}",
+        f"habitat_baselines.tensorboard_dir={d / 'tb'}",
+        *overrides,
+    ]
+
+
+def _kill_when(proc: subprocess.Popen, path: Path) -> None:
+    """kill -9 ``proc`` as soon as ``path`` exists."""
     import signal
     import time
 
-    def cmd(d: Path) -> list[str]:
-        return [
-            sys.executable,
-            "-m",
-            "habitat_baselines.run",
-            "--config-name=cm2",
-            *TINY,
-            f"cm2.data.store_path={d / 'store'}",
-            f"habitat_baselines.checkpoint_folder={d / 'ckpt'}",
-            f"habitat_baselines.tensorboard_dir={d / 'tb'}",
-            "habitat_baselines.num_updates=10",
-            "habitat_baselines.checkpoint_interval=2",
-        ]
+    deadline = time.time() + 600
+    while not path.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
 
+
+@pytest.mark.slow
+def test_sigkill_then_resume_reproduces_losses(tmp_path: Path, store: Path) -> None:
+    """A real kill -9 of `python -m habitat_baselines.run` mid-training, then a restart."""
+    overrides = ("habitat_baselines.num_updates=10", "habitat_baselines.checkpoint_interval=2")
     full, killed = tmp_path / "full", tmp_path / "killed"
     for d in (full, killed):
         d.mkdir()
         _with_store(d, store)
-    subprocess.run(cmd(full), cwd=full, check=True, capture_output=True, timeout=600)
-    proc = subprocess.Popen(cmd(killed), cwd=killed, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 600
-    while not (killed / "ckpt" / "ckpt.1.pth").exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    subprocess.run(cmd(killed), cwd=killed, check=True, capture_output=True, timeout=600)
+    subprocess.run(_train_cmd(full, *overrides), cwd=full, check=True, capture_output=True, timeout=600)
+    proc = subprocess.Popen(
+        _train_cmd(killed, *overrides), cwd=killed, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    _kill_when(proc, killed / "ckpt" / "ckpt.1.pth")
+    subprocess.run(_train_cmd(killed, *overrides), cwd=killed, check=True, capture_output=True, timeout=600)
     assert [r["loss"] for r in losses(full)] == [r["loss"] for r in losses(killed)]
     assert [r["update"] for r in losses(killed)] == list(range(10))
+
+
+@pytest.mark.slow
+def test_sigkill_after_a_resume_point_resumes_from_it(tmp_path: Path, store: Path) -> None:
+    """Numbered checkpoints far apart (one, at the end), a resume point every 3 updates: a kill -9 after the
+    first resume point loses only the updates after it, and the run ends as an unbroken one does."""
+    overrides = (
+        "habitat_baselines.num_updates=8",
+        "habitat_baselines.checkpoint_interval=8",
+        "cm2.train.resume_interval=3",
+    )
+    full, killed = tmp_path / "full", tmp_path / "killed"
+    for d in (full, killed):
+        d.mkdir()
+        _with_store(d, store)
+    subprocess.run(_train_cmd(full, *overrides), cwd=full, check=True, capture_output=True, timeout=600)
+    assert sorted(p.name for p in (full / "ckpt").iterdir()) == ["ckpt.0.pth"]  # the resume point is gone
+    proc = subprocess.Popen(
+        _train_cmd(killed, *overrides), cwd=killed, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    _kill_when(proc, killed / "ckpt" / "resume.pth")
+    point = load_checkpoint_file(str(killed / "ckpt" / "resume.pth"))
+    assert point["extra_state"]["update"] in (3, 6) and point["extra_state"]["checkpoint_id"] == 0
+    assert not list_checkpoints(str(killed / "ckpt"))
+    again = subprocess.run(
+        _train_cmd(killed, *overrides), cwd=killed, check=True, capture_output=True, text=True, timeout=600
+    )
+    assert f"resuming from {killed / 'ckpt' / 'resume.pth'} at update {point['extra_state']['update']}" in (
+        again.stdout + again.stderr
+    )
+    assert [r["loss"] for r in losses(full)] == [r["loss"] for r in losses(killed)]
+    assert [r["update"] for r in losses(killed)] == list(range(8))
+    assert sorted(p.name for p in (killed / "ckpt").iterdir()) == ["ckpt.0.pth"]
+    a = load_checkpoint_file(str(full / "ckpt" / "ckpt.0.pth"))["state_dict"]
+    b = load_checkpoint_file(str(killed / "ckpt" / "ckpt.0.pth"))["state_dict"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
