@@ -114,9 +114,14 @@ def eval_run(variant: str, work: Path, ckpts: Path, out: Path, episodes: int, st
     }
 
 
-def child(tree: Path | None, work: Path, *args: str) -> subprocess.CompletedProcess:
-    """This script in a fresh process; ``tree``: a source tree put first on PYTHONPATH (the baseline)."""
-    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+def child(
+    tree: Path | None, work: Path, *args: str, threads: int | None = None
+) -> subprocess.CompletedProcess:
+    """This script in a fresh process; ``tree``: a source tree put first on PYTHONPATH (the baseline);
+    ``threads``: OMP_NUM_THREADS for it (None: unset, so the evaluation picks its own thread count)."""
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
     if tree is not None:
         env["PYTHONPATH"] = os.pathsep.join([str(tree), env.get("PYTHONPATH", "")])
     cmd = [sys.executable, __file__, "--work", str(work), *args]
@@ -126,12 +131,15 @@ def child(tree: Path | None, work: Path, *args: str) -> subprocess.CompletedProc
     return proc
 
 
-def measure(variant: str, tree: Path | None, work: Path, episodes: int, steps: int, tag: str) -> dict:
-    """:func:`eval_run` in a fresh process of ``tree``, with that tree's checkpoints."""
+def measure(
+    variant: str, tree: Path | None, work: Path, episodes: int, steps: int, tag: str, threads: int | None
+) -> dict:
+    """:func:`eval_run` in a fresh process of ``tree``, with that tree's checkpoints; ``threads``: the main
+    process's torch threads (OMP_NUM_THREADS), None for the code's own choice."""
     ckpts = work / ("ckpt-today" if tree is None else "ckpt-baseline")
     out = work / "eval" / tag
     args = ["--child", variant, "--ckpts", str(ckpts), "--out", str(out)]
-    proc = child(tree, work, *args, "--episodes", str(episodes), "--steps", str(steps))
+    proc = child(tree, work, *args, "--episodes", str(episodes), "--steps", str(steps), threads=threads)
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
@@ -268,6 +276,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--profile-steps", type=int, default=40)
+    parser.add_argument(
+        "--main-threads",
+        type=int,
+        nargs="+",
+        default=None,
+        help="also measure with these main-process thread counts (default: the evaluation's own choice)",
+    )
     parser.add_argument("--data", type=Path, default=None, help="folder with datasets/ and scene_datasets/")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "eval_profile.json")
     parser.add_argument("--child", choices=VARIANTS, help=argparse.SUPPRESS)
@@ -314,8 +329,12 @@ def main(argv: list[str] | None = None) -> int:
         for r in range(args.repeats):
             for variant in args.variant:
                 for name, tree in trees.items():  # interleaved: baseline, today, baseline, today, ...
-                    tag = f"{variant}-{name.split()[0]}-{r}"
-                    runs[variant][name].append(measure(variant, tree, work, args.episodes, args.steps, tag))
+                    for threads in args.main_threads or [None]:
+                        row = name if threads is None else f"{name}, {threads} thread{'s' * (threads > 1)}"
+                        tag = f"{variant}-{name.split()[0]}-{threads}-{r}"
+                        runs[variant][row].append(
+                            measure(variant, tree, work, args.episodes, args.steps, tag, threads)
+                        )
         result["steps_per_s"] = {
             variant: {
                 name: {
@@ -340,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, m in by_tree.items():
             met = m["runs"][0]["metrics"]
             print(
-                f"{variant:<8} {name:<22} {m['median_steps_per_s']:>8.2f} {m['median_loop_steps_per_s']:>8.2f}  "
+                f"{variant:<8} {name:<28} {m['median_steps_per_s']:>8.2f} {m['median_loop_steps_per_s']:>8.2f}  "
                 f"{met['TL']:.4f} / {met['NE']:.4f} / {met['nDTW']:.4f}"
             )
     for variant, prof in result["profile"].items():

@@ -171,6 +171,14 @@ def leave_cores_to_workers(num_workers: int) -> int:
     return torch.get_num_threads()
 
 
+def use_all_cores() -> int:
+    """This process's torch threads on every core (OMP_NUM_THREADS, when set, wins), for a main process whose
+    env workers wait while it computes. Returns the thread count in use."""
+    if "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(os.cpu_count() or 1)
+    return torch.get_num_threads()
+
+
 class CM2VectorEnvFactory(VectorEnvFactory):
     def construct_envs(
         self,
@@ -180,8 +188,12 @@ class CM2VectorEnvFactory(VectorEnvFactory):
         is_first_rank: bool = True,
         episode_ids: Collection[str] | None = None,
         shuffle_scenes: bool = True,
+        leave_cores: bool = True,
     ) -> VectorEnv:
         """One worker per scene group (at most ``habitat_baselines.num_environments``).
+
+        leave_cores: cap this process's threads to leave a core to each worker (:func:`leave_cores_to_workers`);
+        False: use every core (:func:`use_all_cores`).
 
         episode_ids: run only these episodes (resumed collection / evaluation); scenes without any are dropped.
         Each worker gets a disjoint set of scenes when there are enough; otherwise fewer workers are made (so an
@@ -218,7 +230,10 @@ class CM2VectorEnvFactory(VectorEnvFactory):
                 ]
             configs.append(proc_config)
         ids = None if episode_ids is None else [str(e.episode_id) for e in episodes]
-        leave_cores_to_workers(num_environments)
+        if leave_cores:
+            leave_cores_to_workers(num_environments)
+        else:
+            use_all_cores()
         vector_env_cls = ThreadedVectorEnv if int(os.environ.get("HABITAT_ENV_DEBUG", 0)) else VectorEnv
         if vector_env_cls is ThreadedVectorEnv:
             logger.warn("HABITAT_ENV_DEBUG: threaded vector env")

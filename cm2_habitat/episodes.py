@@ -108,6 +108,11 @@ def action_of(action: Any) -> int:
 class EpisodeAgent:
     """What :func:`run_episodes` calls; the defaults do nothing. Env indices are those of the running envs."""
 
+    # Whether this process's torch threads leave a core to every env worker (envs.leave_cores_to_workers), or
+    # take every core (envs.use_all_cores): the loop alternates act (here) and step (the workers), so the
+    # workers are idle while this process computes.
+    leaves_cores_to_workers: bool = True
+
     def begin(self, envs: VectorEnv) -> None:
         """Once, before the first reset."""
 
@@ -173,7 +178,9 @@ def run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: st
 
 
 def _run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: str) -> None:
-    envs = construct_envs(cfg, episode_ids=episode_ids, shuffle_scenes=False)
+    envs = construct_envs(
+        cfg, episode_ids=episode_ids, shuffle_scenes=False, leave_cores=agent.leaves_cores_to_workers
+    )
     failed = False
     try:
         agent.begin(envs)

@@ -101,6 +101,10 @@ class PolicyAgent(EpisodeAgent):
     """The policy in the episode loop: actions with the predicted waypoints (for the PCW measure), the episode
     pictures (``frames``), and with ``record_states`` the agent state after every step (start state first)."""
 
+    # The networks get every core: with 2 env workers on 2 cores, CM2-GT 12.3 -> 18.5 and CM2 4.0 -> 5.9 steps/s
+    # in the episode loop (benchmarks/bench_eval_profile.py --main-threads 1 2), the same episodes.
+    leaves_cores_to_workers = False
+
     def __init__(
         self, policy: CM2Policy, frames: EpisodeFrames | None = None, record_states: bool = False
     ) -> None:
