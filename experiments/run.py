@@ -278,7 +278,13 @@ class Runner:
         model = v.name.removeprefix("model_")
         spec = MODEL_SPECS[model]
         wd = self.workdir(v.name)
-        store = self.dep(f"store_{spec['store']}")["store_path"]
+        if v.config.get("data_source") == "ground_truth":
+            data = {"cm2.data.source": "ground_truth"}
+        else:
+            data = {
+                "cm2.data.source": "store",
+                "cm2.data.store_path": self.dep(f"store_{spec['store']}")["store_path"],
+            }
         updates, batch = int(v.config["updates"]), int(v.config["batch_size"])
         interval = max(1, math.ceil(updates / max(1, int(v.config["checkpoints"]))))
         o = {
@@ -287,7 +293,7 @@ class Runner:
             "cm2.stage": "cm2",
             "cm2.data.split": "train",
             "cm2.data.num_episodes": int(v.config["train_episodes"]),
-            "cm2.data.store_path": store,
+            **data,
             "habitat_baselines.num_updates": updates,
             "cm2.train.batch_size": batch,
             "habitat_baselines.checkpoint_interval": interval,

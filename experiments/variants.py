@@ -48,12 +48,23 @@ class Budget:
     checkpoints: int = 2  # checkpoints per training (the last is evaluated)
     # cm2.model.preset of every CM2 model (docs/fidelity.md): the CPU budgets train the small network.
     model_preset: str = "cpu_small"
+    # Train episodes collected (with cameras and the segmenter) for CM2's store; None: train_episodes.
+    cm2_train_episodes: Optional[int] = None
+    # CM2-GT's samples: from a collected store (the budgets before ground-truth sampling, whose cached results
+    # were trained that way) or made from the houses' ground truth while training (cm2.data.source, no store).
+    gt_samples_from_store: bool = True
     # What a plain ``--budget <name>`` runs (None: every variant); the rest still runs with ``--only``.
     default_variants: Optional[tuple[str, ...]] = None
     notes: str = ""
 
     def to_dict(self) -> dict[str, Any]:
-        d = {k: v for k, v in self.__dict__.items() if k not in ("notes", "default_variants")}
+        skip = ("notes", "default_variants")
+        defaults = {"cm2_train_episodes": None, "gt_samples_from_store": True}  # absent from older results
+        d = {
+            k: v
+            for k, v in self.__dict__.items()
+            if k not in skip and not (k in defaults and v == defaults[k])
+        }
         d["dataset"] = self.dataset.to_dict()
         return d
 
@@ -113,6 +124,30 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
     "map_cm2_gt_scaled_unseen",
 )
 
+# The large budget's default run: CM2-GT (300K samples) and CM2 / CM2-w/o-MapAttn (150K each) with their
+# no-language controls and tau rows, Table 3, against the baselines, every row on the whole val_seen (198) and
+# val_unseen (360) splits at the protocol's 500 steps.
+LARGE_DEFAULT: tuple[str, ...] = (
+    "random",
+    "handcrafted",
+    "oracle_shortest",
+    "oracle_reference",
+    "eval_subset",
+    "cm2_gt",
+    "cm2_gt_no_language",
+    "cm2_gt_tau1.0",
+    "cm2_gt_tau1.5",
+    "map_cm2_gt",
+    "map_cm2_gt_unseen",
+    "cm2",
+    "cm2_no_language",
+    "cm2_tau1.0",
+    "cm2_tau1.5",
+    "map_cm2",
+    "map_cm2_no_map_attn",
+    "qualitative",
+)
+
 BUDGETS: dict[str, Budget] = {
     # 2 shared CPU cores, well under an hour in all; CM2 training cut to a few thousand samples (see README).
     "small": Budget(
@@ -170,6 +205,40 @@ BUDGETS: dict[str, Budget] = {
             "each from 120 collected train episodes; 10 evaluation episodes per split, episodes capped at 150 "
             "steps (paper: 500). CM2-GT-384 is trained like CM2-GT (16,000 samples) on 384 x 384 maps. The "
             "data-scaling run trains CM2-GT again on 600 train episodes for 64,000 samples (8,000 x 8)."
+        ),
+    ),
+    # R2R-CE's scale on 2 CPU cores, over several sessions (every stage resumes; put --work outside the tree):
+    # the default 30 houses (same val_seen / val_unseen / test files) plus 130 train-only houses = 152 train
+    # houses, 13,680 train episodes. CM2-GT samples come from the ground truth while training (no store).
+    "large": Budget(
+        name="large",
+        dataset=GenerationParams(extra_train_scenes=130),
+        data_root="data/large",
+        eval_episodes_per_split=-1,  # the whole splits
+        seg_frames=2000,
+        seg_updates=1500,
+        train_episodes=-1,
+        cm2_train_episodes=2000,  # ~110K camera samples collected, read ~1.4 times by each 150K-sample training
+        cm2_updates=18_750,  # x 8 = 150K samples
+        cm2_gt_updates=37_500,  # x 8 = 300K samples
+        scaled_train_episodes=-1,  # already at scale: the scaled rows are not part of this budget
+        cm2_gt_scaled_updates=37_500,
+        batch_size=8,
+        map_eval_episodes=-1,
+        map_eval_samples=400,
+        num_environments=2,
+        segmenter_downsample=2,
+        max_episode_steps=500,
+        checkpoints=6,
+        gt_samples_from_store=False,
+        default_variants=LARGE_DEFAULT,
+        notes=(
+            "CPU, 2 cores, bf16 autocast training, cpu_small preset: 152 train houses / 13,680 train episodes "
+            "(the default dataset's 30 houses plus 130 train-only houses; val_seen / val_unseen / test are the "
+            "default dataset's files). CM2-GT trained on 300,000 samples (37,500 updates x 8; paper: ~500K) made "
+            "from the ground truth at the replayed reference poses of every train episode; CM2 and "
+            "CM2-w/o-MapAttn on 150,000 each (paper: ~700K) from a store of 2,000 collected train episodes. "
+            "Every row on the whole val_seen (198) and val_unseen (360) splits with the 500-step budget."
         ),
     ),
     # A wiring check of every variant kind in minutes (numbers are meaningless): `--budget smoke --out /tmp/x`.
@@ -295,7 +364,12 @@ def model_overrides(budget: Budget, model: str) -> dict[str, Any]:
 # The store a training collects into: keyed by what the samples depend on (variant inputs, map size, episodes:
 # the budget field naming how many train episodes, train_episodes unless given).
 STORE_SPECS: dict[str, dict[str, Any]] = {
-    "cm2": {"config_name": "cm2", "overrides": {}, "needs_segmenter": True},
+    "cm2": {
+        "config_name": "cm2",
+        "overrides": {},
+        "needs_segmenter": True,
+        "episodes": "cm2_train_episodes",
+    },
     "cm2_gt": {"config_name": "cm2_gt", "overrides": {}, "needs_segmenter": False},
     # A superset of the cm2_gt store: episodes are taken in id order.
     "cm2_gt_scaled": {
@@ -482,11 +556,10 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
         "seed": seed,
     }
     out["segmenter"] = Variant("segmenter", "segmenter", cfg)
-    store_episodes = {
-        store: int(getattr(budget, spec.get("episodes", "train_episodes")))
-        for store, spec in STORE_SPECS.items()
-    }
+    store_episodes = {store: _store_episodes(budget, spec) for store, spec in STORE_SPECS.items()}
     for store, spec in STORE_SPECS.items():
+        if not spec["needs_segmenter"] and not budget.gt_samples_from_store:
+            continue  # CM2-GT trains on samples made from the ground truth
         cfg = {
             "config_name": spec["config_name"],
             "overrides": spec["overrides"],
@@ -509,7 +582,12 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
             "train_episodes": store_episodes[spec["store"]],
             "seed": seed,
         }
-        deps = (f"store_{spec['store']}",) + (("segmenter",) if spec["config_name"] == "cm2" else ())
+        uses_store = spec["config_name"] == "cm2" or budget.gt_samples_from_store
+        if not uses_store:
+            cfg["data_source"] = "ground_truth"
+        deps = ((f"store_{spec['store']}",) if uses_store else ()) + (
+            ("segmenter",) if spec["config_name"] == "cm2" else ()
+        )
         out[f"model_{model}"] = Variant(f"model_{model}", "train", cfg, depends=deps)
     for name, spec in NAV_EVALS.items():
         cfg = {
@@ -557,6 +635,12 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
         "qualitative", "qualitative", cfg, depends=("model_cm2", "eval_subset"), splits=("val_unseen",)
     )
     return out
+
+
+def _store_episodes(budget: Budget, spec: dict[str, Any]) -> int:
+    """Train episodes of a store: the budget field the spec names, falling back to ``train_episodes``."""
+    value = getattr(budget, spec.get("episodes", "train_episodes"))
+    return int(budget.train_episodes if value is None else value)
 
 
 def closure(variants: dict[str, Variant], names: list[str]) -> list[str]:

@@ -428,3 +428,26 @@ def test_scaling_section_and_checks() -> None:
         == "not held (within noise)"
     )
     assert "## Data scaling" in report.render(res, budget, Path("."))
+
+
+def test_large_budget_plan() -> None:
+    """R2R-CE scale: the default world plus train-only houses, whole splits at 500 steps, CM2-GT without a store."""
+    large = BUDGETS["large"]
+    assert large.dataset.total_scenes - round(0.12 * 30) * 2 >= 150  # train houses: 22 base + 130 extra
+    assert large.dataset.extra_train_scenes == 130 and large.dataset.scenes == 30
+    assert large.cm2_gt_updates * large.batch_size >= 300_000
+    assert large.cm2_updates * large.batch_size >= 150_000
+    assert (large.eval_episodes_per_split, large.max_episode_steps) == (-1, 500)
+    v = plan(large)
+    assert v["model_cm2_gt"].depends == () and v["model_cm2_gt"].config["data_source"] == "ground_truth"
+    assert "store_cm2_gt" not in v
+    assert v["model_cm2"].depends == ("store_cm2", "segmenter") and "data_source" not in v["model_cm2"].config
+    assert v["store_cm2"].config["episodes"] == large.cm2_train_episodes == 2000
+    for name in large.default_variants or ():
+        assert name in v, name
+    # The older budgets keep their stores and their hashes (cached results stay valid).
+    medium = plan(BUDGETS["medium"])
+    assert medium["model_cm2_gt"].depends == ("store_cm2_gt",)
+    assert medium["store_cm2"].config["episodes"] == BUDGETS["medium"].train_episodes
+    assert "cm2_train_episodes" not in BUDGETS["medium"].to_dict()
+    assert "extra_train_scenes" not in BUDGETS["medium"].dataset.to_dict()
