@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import json
 import os
@@ -321,3 +322,35 @@ def test_checked_loader_matches_stock_and_names_bad_episodes(tiny_root, tmp_path
     path.write_bytes(b"not gzip")
     with pytest.raises(DatasetError, match=r"unreadable or truncated gzip"):
         CheckedVLNDatasetV1(cfg(pattern))
+
+
+def test_extra_train_houses_leave_the_evaluation_splits_unchanged(tiny_root, tmp_path):
+    """More train-only houses (the large budget's world): train grows, every other split file is the same."""
+    params = dataclasses.replace(TINY, extra_train_scenes=2)
+    manifest = gen.generate(tmp_path, params, workers=1, progress=False)
+    base = read_json_gz(gen.Layout(tiny_root).dataset_dir / "manifest.json")
+    assert manifest["params"]["extra_train_scenes"] == 2 and "extra_train_scenes" not in base["params"]
+    roles = manifest["scene_splits"]
+    assert [roles[gen.scene_name(i, TINY.seed)] for i in (3, 4)] == [gen.EXTRA_TRAIN_ROLE] * 2
+    assert {s: r for s, r in roles.items() if r != gen.EXTRA_TRAIN_ROLE} == base["scene_splits"]
+    for split in ("val_seen", "val_unseen", "test"):
+        for path in sorted((gen.Layout(tiny_root).dataset_dir / split).iterdir()):
+            assert read_json_gz(path) == read_json_gz(gen.Layout(tmp_path).dataset_dir / split / path.name), (
+                path
+            )
+    train_base = read_json_gz(gen.Layout(tiny_root).dataset_dir / "train" / "train.json.gz")["episodes"]
+    train = read_json_gz(gen.Layout(tmp_path).dataset_dir / "train" / "train.json.gz")["episodes"]
+    assert train[: len(train_base)] == train_base
+    extra = train[len(train_base) :]
+    assert len(extra) == 2 * TINY.episodes_per_scene
+    assert {e["scene_id"] for e in extra} == {gen.scene_id_for(gen.scene_name(i, TINY.seed)) for i in (3, 4)}
+    last_id = max(
+        e["episode_id"] for s in ("val_seen", "val_unseen", "test") for e in _episodes(tiny_root, s)
+    )
+    assert min(e["episode_id"] for e in extra) == last_id + 1  # numbered after every base episode
+    assert manifest["statistics"]["episodes"]["train"] == len(train)
+    assert set(manifest["statistics"]["scenes"]["train"]) >= {gen.scene_name(i, TINY.seed) for i in (3, 4)}
+
+
+def _episodes(root: Path, split: str) -> list[dict]:
+    return read_json_gz(gen.Layout(root).dataset_dir / split / f"{split}.json.gz")["episodes"]

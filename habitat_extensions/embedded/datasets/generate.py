@@ -84,9 +84,19 @@ class GenerationParams:
     min_rooms: int = 4
     max_rooms: int = 10
     max_follower_steps: int = MAX_EPISODE_STEPS
+    # Train-only houses added after the ``scenes`` above (indices scenes .. scenes + extra - 1): more training
+    # data while val_seen / val_unseen / test stay the base dataset's, file for file (see :func:`assemble`).
+    extra_train_scenes: int = 0
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        if not d["extra_train_scenes"]:
+            del d["extra_train_scenes"]  # datasets (and experiment hashes) from before the field stay valid
+        return d
+
+    @property
+    def total_scenes(self) -> int:
+        return self.scenes + self.extra_train_scenes
 
 
 @dataclass
@@ -149,8 +159,13 @@ def scene_id_for(scene: str) -> str:
     return f"{SCENE_DATASET}/{scene}/{scene}.glb"
 
 
+# The role of the extra train houses: train trajectories only (no val_seen paths, so val_seen stays the base's).
+EXTRA_TRAIN_ROLE = "train_extra"
+
+
 def assign_scene_splits(params: GenerationParams) -> dict[str, str]:
-    """Scene -> "train" | "val_unseen" | "test" (disjoint scene sets, as in R2R), deterministic from the seed."""
+    """Scene -> "train" | "val_unseen" | "test" (disjoint scene sets, as in R2R), deterministic from the seed;
+    the extra train houses (``params.extra_train_scenes``) are ``train_extra``."""
     n = params.scenes
     order = np.random.default_rng(np.random.SeedSequence([params.seed, 0xC0FFEE])).permutation(n)
     n_unseen = max(1, round(params.val_unseen_fraction * n)) if n >= 2 else 0
@@ -159,12 +174,16 @@ def assign_scene_splits(params: GenerationParams) -> dict[str, str]:
     for rank, idx in enumerate(order):
         role = "val_unseen" if rank < n_unseen else "test" if rank < n_unseen + n_test else "train"
         roles[scene_name(int(idx), params.seed)] = role
+    for idx in range(n, params.total_scenes):
+        roles[scene_name(idx, params.seed)] = EXTRA_TRAIN_ROLE
     return dict(sorted(roles.items()))
 
 
 def trajectories_per_split(params: GenerationParams, role: str) -> dict[str, int]:
     """How many paths a scene of ``role`` gets per split (each path gets ``instructions_per_path`` episodes)."""
     n = max(1, math.ceil(params.episodes_per_scene / params.instructions_per_path))
+    if role == EXTRA_TRAIN_ROLE:
+        return {"train": n}
     if role == "train":
         return {"train": n, "val_seen": max(1, round(params.val_seen_fraction * n))}
     return {role: n}
@@ -356,11 +375,17 @@ def _histogram(values: Sequence[float], edges: Sequence[float]) -> dict[str, int
 def assemble(shards: Sequence[dict[str, Any]]) -> Assembled:
     """Shards (sorted by scene index) -> the final split files; episode / trajectory ids unique across splits."""
     shards = sorted(shards, key=lambda s: s["index"])
+    base = [s for s in shards if s["role"] != EXTRA_TRAIN_ROLE]
+    extra = [s for s in shards if s["role"] == EXTRA_TRAIN_ROLE]
     by_split: dict[str, list[tuple[str, dict[str, Any]]]] = {s: [] for s in SPLITS}
-    for shard in shards:
+    for shard in base:
         for traj in shard["trajectories"]:
             by_split[traj["split"]].append((shard["scene"], traj))
+    # The vocabulary and every id come from the base houses first, so a dataset with extra train houses has
+    # the base's val_seen / val_unseen / test files unchanged; the extra train episodes are numbered after.
     vocab = instr.build_vocab(text for _, t in by_split["train"] for text in t["instructions"])
+    ordered = [(split, scene, traj) for split in SPLITS for scene, traj in by_split[split]]
+    ordered += [("train", s["scene"], traj) for s in extra for traj in s["trajectories"]]
     out = Assembled()
     episode_id = 0
     trajectory_id = 0
@@ -369,61 +394,69 @@ def assemble(shards: Sequence[dict[str, Any]]) -> Assembled:
     nodes: list[int] = []
     steps: list[int] = []
     counts: dict[str, int] = {}
-    for split in SPLITS:
-        episodes: list[dict[str, Any]] = []
-        gt: dict[str, Any] = {}
-        for scene, traj in by_split[split]:
-            trajectory_id += 1
-            goals = [{"position": traj["goal"], "radius": GOAL_RADIUS_M}]
-            forward_steps = sum(1 for a in traj["actions"] if a == Action.MOVE_FORWARD)
-            lengths.append(traj["geodesic_distance"])
-            nodes.append(len(traj["reference_path"]))
-            steps.append(len(traj["actions"]))
-            for text in traj["instructions"]:
-                episode_id += 1
-                words.append(instr.word_count(text))
-                withheld = split == "test"
-                episodes.append(
-                    {
-                        "episode_id": episode_id,
-                        "trajectory_id": trajectory_id,
-                        "scene_id": scene_id_for(scene),
-                        "start_position": traj["start_position"],
-                        "start_rotation": traj["start_rotation"],
-                        "info": {} if withheld else {"geodesic_distance": traj["geodesic_distance"]},
-                        "goals": [] if withheld else goals,
-                        "reference_path": [] if withheld else traj["reference_path"],
-                        "instruction": {
-                            "instruction_text": text,
-                            "instruction_tokens": instr.encode(text, vocab),
-                        },
-                    }
-                )
-                entry = {
-                    "locations": traj["locations"],
-                    "actions": traj["actions"],
-                    "forward_steps": forward_steps,
+    split_episodes: dict[str, list[dict[str, Any]]] = {s: [] for s in SPLITS}
+    split_gt: dict[str, dict[str, Any]] = {s: {} for s in SPLITS}
+    for split, scene, traj in ordered:
+        episodes, gt = split_episodes[split], split_gt[split]
+        trajectory_id += 1
+        goals = [{"position": traj["goal"], "radius": GOAL_RADIUS_M}]
+        forward_steps = sum(1 for a in traj["actions"] if a == Action.MOVE_FORWARD)
+        lengths.append(traj["geodesic_distance"])
+        nodes.append(len(traj["reference_path"]))
+        steps.append(len(traj["actions"]))
+        for text in traj["instructions"]:
+            episode_id += 1
+            words.append(instr.word_count(text))
+            withheld = split == "test"
+            episodes.append(
+                {
+                    "episode_id": episode_id,
+                    "trajectory_id": trajectory_id,
+                    "scene_id": scene_id_for(scene),
+                    "start_position": traj["start_position"],
+                    "start_rotation": traj["start_rotation"],
+                    "info": {} if withheld else {"geodesic_distance": traj["geodesic_distance"]},
+                    "goals": [] if withheld else goals,
+                    "reference_path": [] if withheld else traj["reference_path"],
+                    "instruction": {
+                        "instruction_text": text,
+                        "instruction_tokens": instr.encode(text, vocab),
+                    },
                 }
-                if withheld:
-                    entry = {
-                        "goals": goals,
-                        "reference_path": traj["reference_path"],
-                        "info": {"geodesic_distance": traj["geodesic_distance"]},
-                        **entry,
-                    }
-                gt[str(episode_id)] = entry
-        counts[split] = len(episodes)
-        out.files[f"{split}/{split}.json.gz"] = {"episodes": episodes, "instruction_vocab": vocab}
+            )
+            entry = {
+                "locations": traj["locations"],
+                "actions": traj["actions"],
+                "forward_steps": forward_steps,
+            }
+            if withheld:
+                entry = {
+                    "goals": goals,
+                    "reference_path": traj["reference_path"],
+                    "info": {"geodesic_distance": traj["geodesic_distance"]},
+                    **entry,
+                }
+            gt[str(episode_id)] = entry
+    for split in SPLITS:
+        counts[split] = len(split_episodes[split])
+        out.files[f"{split}/{split}.json.gz"] = {
+            "episodes": split_episodes[split],
+            "instruction_vocab": vocab,
+        }
         out.files[
             f"{split}/{split}_withheld.json.gz" if split == "test" else f"{split}/{split}_gt.json.gz"
-        ] = gt
+        ] = split_gt[split]
     w = np.asarray(words, dtype=np.float64)
     out.stats = {
         "episodes": counts,
         "trajectories": trajectory_id,
         "scenes": {
-            s: sorted({sh["scene"] for sh in shards if sh["role"] == s})
-            for s in ("train", "val_unseen", "test")
+            s: sorted({sh["scene"] for sh in shards if sh["role"] in roles})
+            for s, roles in (
+                ("train", ("train", EXTRA_TRAIN_ROLE)),
+                ("val_unseen", ("val_unseen",)),
+                ("test", ("test",)),
+            )
         },
         "vocab_size": vocab["num_vocab"],
         "instruction_words_mean": float(w.mean()) if w.size else 0.0,
@@ -527,7 +560,7 @@ def _generate_locked(
 
     shards: dict[str, dict[str, Any]] = {}
     pending: list[tuple[int, str, dict[str, Any], str, str]] = []
-    for index in range(params.scenes):
+    for index in range(params.total_scenes):
         scene = scene_name(index, params.seed)
         path = layout.shard(scene)
         if path.is_file():
@@ -541,7 +574,9 @@ def _generate_locked(
         pending.append((index, roles[scene], params.to_dict(), str(layout.out), name))
     _restore_scene_files(sorted(shards), params, layout)
 
-    bar = tqdm(total=params.scenes, initial=len(shards), desc="scenes", unit="scene", disable=not progress)
+    bar = tqdm(
+        total=params.total_scenes, initial=len(shards), desc="scenes", unit="scene", disable=not progress
+    )
     if workers <= 1 or len(pending) <= 1:
         for job in pending:
             scene = _scene_job(job)
@@ -601,6 +636,12 @@ def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     p.add_argument(
         "--episodes-per-scene", type=int, default=None, help="episodes per house (default 90; 333 --large)"
     )
+    p.add_argument(
+        "--extra-train-scenes",
+        type=int,
+        default=0,
+        help="train-only houses added after --scenes; val_seen / val_unseen / test stay those of --scenes alone",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None, help="processes (default 1; all cores with --large)")
     p.add_argument("--large", action="store_true", help="hundreds of scenes / ~1e5 episodes")
@@ -618,7 +659,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if scenes < 1 or eps < 1 or workers < 1:
         print("error: --scenes, --episodes-per-scene and --workers must be >= 1", file=sys.stderr)
         return 2
-    params = GenerationParams(scenes=scenes, episodes_per_scene=eps, seed=args.seed)
+    if args.extra_train_scenes < 0:
+        print("error: --extra-train-scenes must be >= 0", file=sys.stderr)
+        return 2
+    params = GenerationParams(
+        scenes=scenes, episodes_per_scene=eps, seed=args.seed, extra_train_scenes=args.extra_train_scenes
+    )
     t0 = time.perf_counter()
     try:
         manifest = generate(
