@@ -24,24 +24,35 @@ from cm2_habitat.episodes import (
     run_episodes,
     split_episode_ids,
 )
-from cm2_habitat.evaluation import PolicyAgent, eval_config, rank_file, read_rank_files, with_checkpoint_model
+from cm2_habitat.evaluation import (
+    PolicyAgent,
+    eval_config,
+    evaluation_settings,
+    rank_file,
+    read_rank_files,
+    settings_key,
+    with_checkpoint_model,
+)
 from cm2_habitat.policy import CM2Policy
 from habitat_extensions.conventions import heading_from_yaw, yaw_from_quaternion_coeffs
 from habitat_extensions.utils import atomic_write_json
 
 
 class InferenceAgent(PolicyAgent):
-    """Appends each finished episode's leaderboard path to the partial file."""
+    """Appends each finished episode's leaderboard path to the partial file, under the run's settings key."""
 
-    def __init__(self, policy: CM2Policy, partial: Path, predictions: dict[str, list[dict]]) -> None:
+    def __init__(
+        self, policy: CM2Policy, partial: Path, predictions: dict[str, list[dict]], settings_key: str
+    ) -> None:
         super().__init__(policy, record_states=True)
-        self.partial, self.predictions = partial, predictions
+        self.partial, self.predictions, self.settings_key = partial, predictions, settings_key
 
     def finished(self, episode_id: str, info: dict, states: list[dict], stopped: bool) -> None:
         path = leaderboard_path(states, stopped)
         self.predictions[episode_id] = path
+        record = {"episode_id": episode_id, "path": path, "settings_key": self.settings_key}
         with open(self.partial, "a") as f:
-            f.write(json.dumps({"episode_id": episode_id, "path": path}) + "\n")
+            f.write(json.dumps(record) + "\n")
 
 
 def run_inference(config: Any, device: torch.device) -> str:
@@ -64,7 +75,11 @@ def run_inference(config: Any, device: torch.device) -> str:
         }
     out_path = Path(inf.predictions_file.format(split=inf.split))
     partial = out_path.with_name(out_path.name + ".partial.jsonl")
-    predictions: dict[str, list[dict]] = read_rank_files(partial, "path")
+    # A resume keeps only the paths made with the same checkpoint content, split, step budget, controller,
+    # model and precision: paths of other settings are made again (as evaluation's per-episode records).
+    settings = {**evaluation_settings(config, ckpt_path, checkpoint, device), "split": str(inf.split)}
+    key = settings_key(settings)
+    predictions: dict[str, list[dict]] = read_rank_files(partial, "path", key)
     wanted = split_episode_ids(cfg, int(config.habitat_baselines.test_episode_count))
     rank, world_size = distributed_ranks()
     todo = [e for e in episode_share(wanted, rank, world_size) if e not in predictions]
@@ -73,7 +88,7 @@ def run_inference(config: Any, device: torch.device) -> str:
         policy = CM2Policy.from_config(config, device=device, num_envs=max(n_env, 1))
         policy.load_checkpoint(ckpt_path)
         partial.parent.mkdir(parents=True, exist_ok=True)
-        agent = InferenceAgent(policy, rank_file(partial, rank, world_size), predictions)
+        agent = InferenceAgent(policy, rank_file(partial, rank, world_size), predictions, key)
         run_episodes(cfg, todo, agent, desc=f"inference {inf.split}")
     predictions = gather_episode_results(predictions)
     if rank != 0:
