@@ -76,6 +76,14 @@ class CM2Env(habitat.RLEnv):
         self._semantic_frames, self._to_class = True, InstanceToClass()
         return True
 
+    def scene_map(self) -> Any:
+        """The ground-truth map of the current episode's floor (a task/gt_maps SceneMap, from the task's
+        ground-truth map sensor; None without one), for the episode pictures."""
+        for sensor in self.habitat_env.task.sensor_suite.sensors.values():
+            if callable(getattr(sensor, "scene_map", None)):
+                return sensor.scene_map(self.habitat_env.current_episode)[0]
+        return None
+
     def _extras(self, observations: Any) -> Any:
         if self._semantic_frames:
             semantic = np.asarray(observations["semantic"])

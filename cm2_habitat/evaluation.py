@@ -51,13 +51,16 @@ from cm2_habitat.episodes import (
 from cm2_habitat.models.precision import resolve_precision
 from cm2_habitat.observations import (
     CAMERA_UUIDS,
+    GT_SEMANTIC_MAP,
+    INSTRUCTION,
     REFERENCE_WAYPOINTS,
-    RELATIVE_POSE,
     RGB,
     policy_observations,
 )
-from cm2_habitat.pictures import EpisodeFrames, step_picture
+from cm2_habitat.pictures import EpisodeFrames, EpisodeView, step_picture
 from cm2_habitat.policy import CM2Policy, episode_to_world_xyz
+from habitat_extensions.conventions import yaw_from_quaternion_coeffs
+from habitat_extensions.task.sensors import get_tokenizer
 from habitat_extensions.utils import atomic_write_json, folder_lock
 
 
@@ -110,13 +113,15 @@ class PolicyAgent(EpisodeAgent):
     ) -> None:
         self.policy, self.frames, self.record_states = policy, frames, record_states
         self.states: list[list[dict]] = []
-        self.trajectories: list[list[np.ndarray]] = []
+        self.views: list[EpisodeView | None] = []
+        self.envs: VectorEnv | None = None
 
     def begin(self, envs: VectorEnv) -> None:
         if self.policy.num_envs != envs.num_envs:
             self.policy.pause(list(range(envs.num_envs)))
+        self.envs = envs
         self.states = [[] for _ in range(envs.num_envs)]
-        self.trajectories = [[] for _ in range(envs.num_envs)]
+        self.views = [None] * envs.num_envs
 
     def act(
         self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
@@ -125,7 +130,9 @@ class PolicyAgent(EpisodeAgent):
         actions = []
         for i, episode in enumerate(episodes):
             if first[i]:
-                self.states[i], self.trajectories[i] = [_start_state(episode)], []
+                self.states[i] = [_start_state(episode)]
+                if self.frames is not None and RGB in observations:
+                    self.views[i] = self._episode_view(i, episode, observations)
             world = episode_to_world_xyz(
                 out.waypoints_episode_xz[i], episode.start_position, episode.start_rotation
             )
@@ -135,17 +142,30 @@ class PolicyAgent(EpisodeAgent):
                     "action_args": {"predicted_waypoints": world.astype(np.float32)},
                 }
             )
-            self.trajectories[i].append(observations[RELATIVE_POSE][i, :2].cpu().numpy())
-            if self.frames is not None and RGB in observations:
-                self._picture(observations, out, i, str(episode.episode_id))
+            if self.views[i] is not None:
+                self._picture(observations, out, i, str(episode.episode_id), steps[i])
         return actions
 
-    def _picture(self, observations: dict, out: Any, i: int, episode_id: str) -> None:
+    def _episode_view(self, i: int, episode: Any, observations: dict) -> EpisodeView:
+        """The episode's fixed picture parts: its house map (from env ``i``'s worker) and instruction tokens."""
+        assert self.envs is not None
+        ids, mask = observations[INSTRUCTION][i].cpu().numpy()
+        tokenizer = get_tokenizer(self.policy.model.config.text_encoder_name_or_path)
+        tokens = tokenizer.convert_ids_to_tokens(ids[mask.astype(bool)].tolist())
+        return EpisodeView.of(self.envs.call_at(i, "scene_map"), episode, tokens)
+
+    def _picture(self, observations: dict, out: Any, i: int, episode_id: str, step: int) -> None:
         gt = (
             observations[REFERENCE_WAYPOINTS][i].cpu().numpy()
             if REFERENCE_WAYPOINTS in observations
             else None
         )
+        states = self.states[i]
+        path = np.asarray([s["position"] for s in states], dtype=np.float64)
+        yaw = yaw_from_quaternion_coeffs(np.asarray(states[-1]["rotation"], dtype=np.float64))
+        pose = np.array([path[-1, 0], path[-1, 2], yaw])
+        view = self.views[i]
+        assert view is not None
         image = step_picture(
             observations[RGB][i].cpu().numpy(),
             out.extras["outputs"],
@@ -153,12 +173,16 @@ class PolicyAgent(EpisodeAgent):
             i,
             self.policy.geometry,
             gt,
-            self.trajectories[i],
+            view,
+            path,
+            pose,
+            step,
+            observations[GT_SEMANTIC_MAP][i].cpu().numpy() if GT_SEMANTIC_MAP in observations else None,
         )
         self.frames.add(episode_id, image)
 
     def after_step(self, infos: list[dict]) -> None:
-        if self.record_states:
+        if self.record_states or self.frames is not None:
             for i, info in enumerate(infos):
                 self.states[i].append(info[AGENT_STATE_KEY])
 
@@ -171,7 +195,7 @@ class PolicyAgent(EpisodeAgent):
 
     def drop_env(self, i: int) -> None:
         self.policy.pause([j for j in range(self.policy.num_envs) if j != i])
-        del self.states[i], self.trajectories[i]
+        del self.states[i], self.views[i]
 
 
 class EvaluationAgent(PolicyAgent):

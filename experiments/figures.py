@@ -70,8 +70,9 @@ def learning_curves_png(curves: dict[str, dict[str, list[list[float]]]], path: P
 
 
 def episode_strips(video_dir: Path, out_dir: Path, frames_per_strip: int = 5) -> list[str]:
-    """Evenly spaced frames of each episode GIF the evaluation wrote (RGB | predicted map + waypoints |
-    path attention | top-down path), stacked into one PNG per episode."""
+    """Evenly spaced frames of each episode GIF the evaluation wrote (cm2_habitat.pictures.step_picture: RGB |
+    the house with reference path, goal and agent path | predicted map + waypoints | attention to the current
+    landmark word, over the instruction), stacked into one PNG per episode."""
     import imageio.v2 as imageio
 
     from experiments.cm2_runs import save_png
@@ -91,13 +92,6 @@ def episode_strips(video_dir: Path, out_dir: Path, frames_per_strip: int = 5) ->
     return written
 
 
-def _landmark_token(tokens: list[str], words: set[str]) -> Optional[int]:
-    for j, t in enumerate(tokens):
-        if t.lower().lstrip("#") in words:
-            return j
-    return None
-
-
 def attention_figures(
     store_path: Path, checkpoint_path: Path, out_dir: Path, max_figures: int = 2
 ) -> list[str]:
@@ -108,14 +102,14 @@ def attention_figures(
     from cm2_habitat.checkpoints import model_from_checkpoint
     from cm2_habitat.data.dataset import CM2SampleDataset, collate
     from cm2_habitat.models import decode_waypoints
-    from habitat_extensions.semantics import CM2_CLASS_COLORS, CM2_CLASS_NAMES
+    from cm2_habitat.pictures import landmark_tokens
+    from habitat_extensions.semantics import CM2_CLASS_COLORS
     from habitat_extensions.text import load_tokenizer
 
     model = model_from_checkpoint(str(checkpoint_path))
     geometry = model.config.geometry
     tokenizer = load_tokenizer(model.config.text_encoder_name_or_path)
     dataset = CM2SampleDataset(str(store_path), geometry, model.config.variant)
-    words = {n for n in CM2_CLASS_NAMES if n not in ("void", "floor", "wall", "ceiling")}
     plt = _plt()
     written: list[str] = []
     seen_keys: set[str] = set()
@@ -127,9 +121,10 @@ def attention_figures(
         tokens = tokenizer.convert_ids_to_tokens(
             item["instruction_ids"][item["instruction_mask"].bool()].tolist()
         )
-        j = _landmark_token(tokens, words)
-        if j is None:
+        landmarks = landmark_tokens(tokens)
+        if not landmarks:
             continue
+        j = landmarks[0]
         seen_keys.add(key)
         batch = collate([item])
         with torch.no_grad():

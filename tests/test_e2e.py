@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from tiny_config import TINY_MODEL
 
@@ -100,7 +101,15 @@ def test_train_eval_inference_end_to_end(workdir: Path) -> None:
         "cm2.eval.max_frame_episodes=1",
     )
     gifs = list((workdir / "data/cm2/cm2/videos").rglob("episode_*.gif"))
-    assert len(gifs) == 2  # one episode per checkpoint: RGB | map + waypoints | attention | top-down path
+    assert len(gifs) == 2  # one episode per checkpoint: RGB | house + paths | map + waypoints | attention
+    import imageio.v2 as imageio
+
+    from habitat_extensions.task.visualization import GOAL_COLOR
+
+    frames = imageio.mimread(gifs[0], memtest=False)
+    assert frames[0].shape[1] == 4 * 64  # four 64 x 64 panels, the instruction below
+    house = np.asarray(frames[-1])[16 : 16 + 64, 64:128, :3].reshape(-1, 3).astype(int)
+    assert (np.abs(house - GOAL_COLOR).sum(1) < 80).any()  # the goal's success circle on the house map
     for ckpt_id in (0, 1):
         stats = json.loads((workdir / f"data/cm2/cm2/eval/stats_ckpt{ckpt_id}_val_unseen.json").read_text())
         assert stats["num_episodes"] == 1
@@ -121,7 +130,15 @@ def test_train_eval_inference_end_to_end(workdir: Path) -> None:
     assert again["settings"]["controller"]["gamma"] == 0.9 and again["settings_key"] != first["settings_key"]
     aside = workdir / f"data/cm2/cm2/eval/stats_ckpt1_val_unseen.settings-{first['settings_key']}.json"
     assert json.loads(aside.read_text()) == first
-    # 4. Leaderboard inference on the test split (no goals).
+    # 4. Leaderboard inference on the test split (no goals). A path left by a killed run with other settings
+    # (another checkpoint, controller or step budget) is not taken: the episode is run again.
+    from habitat_extensions.io import read_json_gz
+
+    (test_file,) = (workdir / "data/datasets").glob("*/test/test.json.gz")
+    first_id = str(sorted(int(e["episode_id"]) for e in read_json_gz(test_file)["episodes"])[0])
+    stale = {"position": [9.0, 9.0, 9.0], "heading": 0.0, "stop": True}
+    partial = workdir / "data/cm2/cm2/predictions_test.json.partial.jsonl"
+    partial.write_text(json.dumps({"episode_id": first_id, "path": [stale], "settings_key": "other"}) + "\n")
     run(
         workdir,
         "habitat_baselines.evaluate=True",
@@ -131,6 +148,8 @@ def test_train_eval_inference_end_to_end(workdir: Path) -> None:
     )
     predictions = json.loads((workdir / "data/cm2/cm2/predictions_test.json").read_text())
     assert len(predictions) == 2
+    assert predictions[first_id] != [stale] and len(predictions[first_id]) >= 2
+    assert not partial.exists()
     for path in predictions.values():
         assert 2 <= len(path) <= 11  # start state + one entry per step
         for n, entry in enumerate(path):

@@ -1,8 +1,8 @@
 """Pictures of maps and episodes (numpy RGB uint8, writable with ``imageio.imwrite``).
 
 - :func:`colorize_semantic_map`, :func:`colorize_occupancy`: class ids -> colours (semantics.CM2_CLASS_COLORS).
-- :func:`draw_episode`: a top-down view of the scene map with the reference path, the agent path and its
-  pose, plus optionally a panel of a (predicted) egocentric semantic map with predicted and ground-truth
+- :func:`draw_episode`: a top-down view of the scene map with the reference path, the goal and its success
+  circle, the agent path and its pose, plus optionally a panel of a (predicted) egocentric semantic map with predicted and ground-truth
   waypoints. Paths and the agent marker are drawn with habitat's ``maps.draw_path`` / ``maps.draw_agent``.
 """
 
@@ -28,6 +28,7 @@ REFERENCE_PATH_COLOR = (0, 160, 0)
 AGENT_PATH_COLOR = (30, 60, 230)
 PREDICTED_WAYPOINT_COLOR = (220, 20, 20)
 GT_WAYPOINT_COLOR = (0, 160, 0)
+GOAL_COLOR = (230, 120, 0)
 # habitat's TopDownMap passes (heading + pi) to maps.draw_agent: its sprite points down at angle 0 and turns
 # counter-clockwise on screen, as yaw does on our maps (rows +z, columns +x).
 _HABITAT_SPRITE_OFFSET = math.pi
@@ -104,19 +105,30 @@ def draw_episode(
     predicted_waypoints: Optional[np.ndarray] = None,
     gt_waypoints: Optional[np.ndarray] = None,
     geometry: MapGeometry = DEFAULT_MAP,
+    goal: Optional[np.ndarray] = None,
+    success_radius_m: float = 0.0,
+    thickness: Optional[int] = None,
 ) -> np.ndarray:
     """Top-down picture of an episode (RGB uint8).
 
     scene_map: the scene's :class:`~habitat_extensions.task.gt_maps.SceneMap`; agent_path / reference_path:
     world points (n, 3); agent_pose: world [x, z, yaw] (drawn with habitat's agent marker); layer: "semantic"
-    or "occupancy". With ``egocentric_semantic`` ((S, S) ids or (C, S, S) probabilities) a second panel shows
-    it with the predicted / ground-truth world waypoints (k, 3), scaled to the top-down view's height.
+    or "occupancy"; goal: world (3,), drawn as a dot with its success circle of ``success_radius_m``. With
+    ``egocentric_semantic`` ((S, S) ids or (C, S, S) probabilities) a second panel shows it with the predicted /
+    ground-truth world waypoints (k, 3), scaled to the top-down view's height. thickness: of the lines in map
+    cells (default 10 cm; thicker for a picture that is shrunk afterwards).
     """
     grid = scene_map.layer(layer)
     image = np.ascontiguousarray(
         colorize_semantic_map(grid) if layer == "semantic" else colorize_occupancy(grid)
     )
-    thickness = max(1, round(0.05 / scene_map.cell_size * 2))
+    thickness = thickness or max(1, round(0.05 / scene_map.cell_size * 2))
+    if goal is not None:
+        (r, c) = _to_pixels(scene_map, goal)[0]
+        if success_radius_m > 0:
+            radius = round(success_radius_m / scene_map.cell_size)
+            cv2.circle(image, (c, r), radius, GOAL_COLOR, thickness=thickness, lineType=cv2.LINE_AA)
+        cv2.circle(image, (c, r), 2 * thickness, GOAL_COLOR, thickness=-1)
     if reference_path is not None and len(reference_path) > 1:
         maps.draw_path(image, _to_pixels(scene_map, reference_path), REFERENCE_PATH_COLOR, thickness)
     if agent_path is not None and len(agent_path) > 1:
@@ -129,7 +141,7 @@ def draw_episode(
         )
     if agent_pose is not None:
         (r, c) = _to_pixels(scene_map, np.array([agent_pose[0], 0.0, agent_pose[1]]))[0]
-        radius = max(3, round(0.2 / scene_map.cell_size))
+        radius = max(3, round(0.2 / scene_map.cell_size), 2 * thickness)
         maps.draw_agent(image, (r, c), float(agent_pose[2]) + _HABITAT_SPRITE_OFFSET, agent_radius_px=radius)
     if egocentric_semantic is None:
         return image
@@ -143,6 +155,7 @@ def draw_episode(
 
 
 __all__ = [
+    "GOAL_COLOR",
     "OCCUPANCY_COLORS",
     "colorize_occupancy",
     "colorize_semantic_map",
