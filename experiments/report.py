@@ -30,7 +30,7 @@ free-form English with ~3K words). Episodes follow R2R-CE's protocol (5-15 m geo
 nodes, success = STOP within 3 m, 500-step budget, 0.25 m / 15° actions, 90° HFOV RGB-D), and the metrics are
 VLN-CE's definitions (nDTW with exact DTW). What carries over is the *shape* of the results -- orderings and
 gaps between variants; absolute values do not: the houses are smaller and more regular than MP3D scans, the
-instructions are more literal, and the CPU budgets (`small`, `medium`) train each model on 800 to 64K samples
+instructions are more literal, and the CPU budgets (`small`, `medium`, `large`) train each model on 800 to 300K samples
 instead of the paper's ~700K (CM2) / ~500K (CM2-GT). The paper's numbers are printed beside ours only as a reference
 point. Baseline rows need no training and are exact for this dataset; their rows on the evaluation subset
 use the very episodes the CM2 variants were evaluated on."""
@@ -66,7 +66,13 @@ def header_section(results: Results, budget: Any, dataset_stats: Optional[dict[s
         eps = dataset_stats.get("episodes", {})
         L += [
             f"Dataset: {params.get('scenes', '?')} houses × {params.get('episodes_per_scene', '?')} episodes "
-            f"(seed {params.get('seed', '?')}): "
+            + (
+                f"plus {params['extra_train_scenes']} train-only houses × {params.get('episodes_per_scene', '?')} "
+                "(val_seen / val_unseen / test are the base houses' files) "
+                if params.get("extra_train_scenes")
+                else ""
+            )
+            + f"(seed {params.get('seed', '?')}): "
             + ", ".join(f"{k} {v}" for k, v in eps.items())
             + f"; instructions {dataset_stats.get('instruction_words_mean', math.nan):.1f} words, vocabulary "
             f"{dataset_stats.get('vocab_size', '–')}; mean geodesic {dataset_stats.get('geodesic_m_mean', math.nan):.2f} m.",

@@ -69,13 +69,18 @@ class Budget:
         return d
 
 
-# The small budget's default run: Table 1 (baselines, CM2, CM2-GT, no-language), Table 3, Table 4's tau rows.
-SMALL_DEFAULT: tuple[str, ...] = (
+# Every default run starts with the baselines and the evaluation subset the CM2 rows are measured on.
+BASELINES_AND_SUBSET: tuple[str, ...] = (
     "random",
     "handcrafted",
     "oracle_shortest",
     "oracle_reference",
     "eval_subset",
+)
+
+# The small budget's default run: Table 1 (baselines, CM2, CM2-GT, no-language), Table 3, Table 4's tau rows.
+SMALL_DEFAULT: tuple[str, ...] = (
+    *BASELINES_AND_SUBSET,
     "cm2_gt",
     "cm2_gt_tau1.0",
     "cm2_gt_tau1.5",
@@ -91,11 +96,7 @@ SMALL_DEFAULT: tuple[str, ...] = (
 # appendix's path-prediction ablations (three more CM2-GT trainings), CM2-GT-384 and the data-scaling run, against
 # the baselines on a 10-episode subset per split (~5 h of 2 CPU cores, bf16 training).
 MEDIUM_DEFAULT: tuple[str, ...] = (
-    "random",
-    "handcrafted",
-    "oracle_shortest",
-    "oracle_reference",
-    "eval_subset",
+    *BASELINES_AND_SUBSET,
     "cm2_gt",
     "cm2_gt_no_language",
     "cm2_gt_tau1.0",
@@ -128,11 +129,7 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
 # no-language controls and tau rows, Table 3, against the baselines, every row on the whole val_seen (198) and
 # val_unseen (360) splits at the protocol's 500 steps.
 LARGE_DEFAULT: tuple[str, ...] = (
-    "random",
-    "handcrafted",
-    "oracle_shortest",
-    "oracle_reference",
-    "eval_subset",
+    *BASELINES_AND_SUBSET,
     "cm2_gt",
     "cm2_gt_no_language",
     "cm2_gt_tau1.0",

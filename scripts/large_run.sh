@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# The large budget (issue 17) on the embedded benchmark, resumable across sessions on one machine: the world,
+# checkpoints, stores and evaluation records live outside the work tree (CM2_LARGE_WORK, default
+# ~/.cache/cm2-habitat/large); the report goes to results/large/. Every stage resumes where it stopped (the
+# trainer from its resume point, evaluations per episode), so rerunning this after a kill carries on.
+#   bash scripts/large_run.sh                      # everything (days on 2 CPU cores; see results/large/README.md)
+#   bash scripts/large_run.sh --only cm2_gt        # one row and what it needs
+set -euo pipefail
+cd "$(dirname "$0")/.."
+WORK="${CM2_LARGE_WORK:-$HOME/.cache/cm2-habitat/large}"
+bash scripts/setup_env.sh >/dev/null
+mkdir -p "$WORK"
+exec .venv/bin/python -m experiments.run --budget large --data-root "$WORK/data" --work "$WORK/work" \
+    --out results/large "$@"
