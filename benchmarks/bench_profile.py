@@ -6,13 +6,16 @@ For every network part (text encoder, map encoders, map UNets, attention, waypoi
 and backward on its own, on the inputs it received in a real forward pass, under the trainer's autocast; its
 FLOPs per sample come from ``torch.utils.flop_counter`` (matmuls and convolutions, forward + backward). The loss,
 the optimizer step and data loading (the trainer's dataset + collate on a synthetic store of the real layout)
-are timed the same way, and the whole update is timed as the trainer runs it. The peak is a large GEMM
-(bf16 and fp32) measured in the same run with the same threads. Prints a table, writes JSON atomically.
+are timed the same way, and the whole update is timed as the trainer runs it. The peak (bf16 and fp32) is the
+faster of a large GEMM and a large 3x3 convolution, measured in the same run with the same threads; the JSON
+names the CPU and whether it has AMX / AVX512-BF16. Prints a table, writes JSON atomically.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import platform
 import statistics
 import sys
 import tempfile
@@ -50,6 +53,40 @@ def gemm_peak_tflops(dtype: torch.dtype, n: int = 4096, repeats: int = 3) -> flo
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     ms = timed(lambda: a @ b, repeats)
     return 2 * n**3 / (ms / 1000) / 1e12
+
+
+def conv_peak_tflops(dtype: torch.dtype, repeats: int = 3) -> float:
+    """A large 3x3 convolution through oneDNN (channels_last, 256 -> 256 channels at 48 x 48, batch 8)."""
+    x = torch.randn(8, 256, 48, 48, dtype=dtype).contiguous(memory_format=torch.channels_last)
+    w = torch.randn(256, 256, 3, 3, dtype=dtype).contiguous(memory_format=torch.channels_last)
+    ms = timed(lambda: torch.nn.functional.conv2d(x, w, padding=1), repeats)
+    return 2 * 8 * 48 * 48 * 256 * 256 * 9 / (ms / 1000) / 1e12
+
+
+def machine_peaks() -> dict[str, dict[str, float]]:
+    """Per dtype: a large GEMM, a large convolution, and the peak (the larger). Both, because the GEMM goes
+    through MKL, which on AMD CPUs takes slower paths than oneDNN's convolutions (measured: fp32 GEMM 0.08 vs
+    3x3 convolution 0.11 TFLOP/s on a 2-core EPYC), and the networks here are mostly convolutions."""
+    out = {}
+    for name, dtype in (("bf16", torch.bfloat16), ("fp32", torch.float32)):
+        gemm, conv = gemm_peak_tflops(dtype), conv_peak_tflops(dtype)
+        out[name] = {"gemm": gemm, "conv3x3": conv, "peak": max(gemm, conv)}
+    return out
+
+
+def cpu_description() -> dict[str, Any]:
+    """The CPU's model name and the matrix instructions torch sees (what bounds bf16 speed)."""
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    probes = {"amx": "_is_amx_tile_supported", "avx512_bf16": "_is_avx512_bf16_supported"}
+    isa = {k: bool(getattr(torch.cpu, fn, lambda: False)()) for k, fn in probes.items()}
+    return {"model_name": name, "cores": os.cpu_count(), **isa}
 
 
 def _tensors(value: Any) -> Iterator[torch.Tensor]:
@@ -185,6 +222,25 @@ def profile_variant(
     }
 
 
+# The throughput issue's training targets (samples/s on 2 CPU cores, cpu_small preset).
+TARGET_SAMPLES_PER_S = {"cm2_gt": 80.0, "cm2": 20.0}
+
+
+def throughput_bound(result: dict[str, Any], peak_tflops: float, preset: str) -> dict[str, Any]:
+    """What the machine allows: samples/s at 100 % of the measured peak, and the share of the peak the target
+    would need (above 1: no implementation of this network reaches it on this machine)."""
+    gflop = result["update_gflop_per_sample"]
+    at_peak = peak_tflops * 1e3 / gflop
+    target = TARGET_SAMPLES_PER_S.get(result["variant"]) if preset == "cpu_small" else None
+    out: dict[str, Any] = {"samples_per_s_at_peak": at_peak, "target_samples_per_s": target}
+    text = f"{at_peak:.1f} samples/s at 100 % of the peak ({gflop:.2f} GFLOP/sample)"
+    if target is not None:
+        out["target_fraction_of_peak"] = target / at_peak
+        text += f"; the target {target:g} samples/s needs {100 * target / at_peak:.0f} % of the peak"
+    out["text"] = text
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -201,8 +257,9 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     dtype = resolve_precision(args.precision, torch.device("cpu"))
-    peaks = {"bf16": gemm_peak_tflops(torch.bfloat16), "fp32": gemm_peak_tflops(torch.float32)}
-    peak = peaks["bf16"] if dtype == torch.bfloat16 else peaks["fp32"]
+    cpu = cpu_description()
+    peaks = machine_peaks()
+    peak = peaks["bf16" if dtype == torch.bfloat16 else "fp32"]["peak"]
     with tempfile.TemporaryDirectory() as tmp:
         store = Path(tmp) / "store"
         write_synthetic_store(str(store), episodes=16, steps=8, map_size=args.map_size)
@@ -212,15 +269,22 @@ def main(argv: list[str] | None = None) -> int:
         ]
 
     print(
-        f"matmul peak ({args.threads} threads): bf16 {peaks['bf16']:.2f} TFLOP/s, fp32 {peaks['fp32']:.2f} TFLOP/s"
+        f"cpu: {cpu['model_name']} ({cpu['cores']} cores; AMX {cpu['amx']}, AVX512-BF16 {cpu['avx512_bf16']})"
     )
+    for name, p in peaks.items():
+        print(
+            f"{name} peak ({args.threads} threads): {p['peak']:.3f} TFLOP/s "
+            f"(GEMM {p['gemm']:.3f}, 3x3 convolution {p['conv3x3']:.3f})"
+        )
     for result in results:
         result["fraction_of_peak"] = result["achieved_tflops"] / peak
+        result["bound"] = throughput_bound(result, peak, args.preset)
         print(
             f"\n{result['variant']} ({args.preset}): batch {result['batch_size']}, {dtype}, update {result['update_ms']:.0f} ms "
             f"= {result['samples_per_s']:.1f} samples/s, {result['update_gflop_per_sample']:.2f} GFLOP/sample, "
             f"{result['achieved_tflops']:.3f} TFLOP/s = {100 * result['fraction_of_peak']:.1f} % of peak"
         )
+        print(f"  bound: {result['bound']['text']}")
         print(f"  {'part':58} {'ms':>8} {'GFLOP/sample':>13} {'% of peak':>10}")
         for row in result["parts"]:
             tflops = (
@@ -235,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
             "torch": torch.__version__,
             "threads": args.threads,
             "precision": str(dtype),
+            "cpu": cpu,
             "matmul_peak_tflops": peaks,
             "map_size": args.map_size,
             "preset": args.preset,

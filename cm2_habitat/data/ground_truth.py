@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import tqdm
 from habitat import logger
 from habitat.config import read_write
 from habitat.core.registry import registry
@@ -167,7 +168,7 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
     collisions = 0
     try:
         sensors = _lab_sensors(cfg, sim)
-        for i in order:
+        for i in tqdm.tqdm(order, desc=f"replaying {dc.split} reference paths", unit="episode", mininterval=10):
             episode = episodes[i]
             key, actions = str(episode.episode_id), gt[str(episode.episode_id)]
             end = last_step(actions, max_steps, max_episode_steps)
