@@ -192,15 +192,10 @@ def test_navmesh_geodesics_match_the_embedded_fmm(pair) -> None:
     assert not bad
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known mismatch on the habitat-sim side of gt_maps: build_from_habitat_sim marks free only the "
-    "navmesh's (radius-eroded) cells, paints a 0.25 m wall ring and object boxes only on non-navigable cells; the "
-    "house's exact map has the whole floor free and every box. Per-class IoU 0.0-0.92 (free space ~0.80)",
-)
 def test_gt_maps_from_habitat_sim_annotations_match_the_house(pair) -> None:
     """The scene map built from habitat-sim's navmesh + semantic scene against the house's exact one:
-    IoU >= 0.9 for every class present (free space, structure, each object class)."""
+    IoU >= 0.9 for every class present (free space, structure, each object class). Measured: 1.0 for every
+    object class, structure 0.92, free space 0.98 (walls differ by a cell at the floor's edge)."""
     house, hsim, emb = pair
     cell = 0.05
     bands = HeightBands()

@@ -134,18 +134,17 @@ def centres(scene):
 
 def test_habitat_sim_scene_map_layers():
     scene = _SCENE
-    assert scene.semantic.shape == (60, 80)
+    assert scene.semantic.shape == (60 + 4, 80 + 4)  # the sampled area and a margin of 2 cells for walls
     assert scene.semantic[cell_of(0.0, 0.0)] == CM2_CLASS_ID["free-space"]
     assert scene.semantic[cell_of(0.85, 0.4)] == CM2_CLASS_ID["table"]
-    assert scene.semantic[cell_of(1.0, 0.5)] == CM2_CLASS_ID["chair"]
-    assert scene.semantic[cell_of(-1.0, -1.4)] == CM2_CLASS_ID["structure"]  # the wall ring, not the picture
+    assert scene.semantic[cell_of(1.0, 0.5)] == CM2_CLASS_ID["chair"]  # its top is higher: on top
+    # One cell of wall closes the floor (|z| <= 1.29) off; the picture above the obstacle band is not painted.
+    assert scene.semantic[cell_of(-1.0, -1.31)] == CM2_CLASS_ID["structure"]
+    assert scene.semantic[cell_of(-1.0, -1.4)] == 0
     assert scene.semantic[cell_of(0.0, 0.0)] != CM2_CLASS_ID["sofa"] and not np.any(scene.semantic == 5)
-    assert scene.semantic[0, 0] == CM2_CLASS_ID["structure"]  # inside the ring's 0.25 m
     assert scene.occupancy[cell_of(0.85, 0.4)] == Occupancy.OCCUPIED
     assert scene.occupancy[cell_of(0.0, 0.0)] == Occupancy.FREE
-    # Outside the house (beyond the ring) is void.
-    big = SceneMap(np.pad(scene.mpcat40, 10), scene.origin_xz - 10 * CELL, CELL)
-    assert big.occupancy[0, 0] == Occupancy.VOID and big.semantic[0, 0] == 0
+    assert scene.occupancy[0, 0] == Occupancy.VOID and scene.semantic[0, 0] == 0  # outside the house
 
 
 def test_egocentric_crop_of_the_scene_map_follows_the_pose():
@@ -167,18 +166,21 @@ def test_egocentric_crop_of_the_scene_map_follows_the_pose():
 
 
 def test_cell_centres_are_the_topdown_sample_points():
-    """A half-cell shift of the origin puts the free/occupied edge one cell off on one side: caught here."""
+    """The cells' corner is the navmesh's lower bound, and their centres are get_topdown_view samples (taken at
+    half the cell size): a half-cell shift puts the free/occupied edge one cell off on one side: caught here."""
     sim = FakeHabitatSim()
     scene = _SCENE
-    np.testing.assert_allclose(scene.origin_xz, LOWER[[0, 2]] - CELL / 2)
+    np.testing.assert_allclose(scene.origin_xz, LOWER[[0, 2]] - 2 * CELL)  # 2 cells of margin
     xs, zs = centres(scene)
     for r, z in enumerate(zs):
         for c, x in enumerate(xs):
             assert (scene.occupancy[r, c] == Occupancy.FREE) == sim.navigable_at(x, z), (r, c, x, z)
-    # The table's edge x = 0.71 (between the cell centres 0.70 and 0.75) lands in the exact cell.
+    # The table's edge x = 0.71 lands in the exact cell: the first centre at or past it is table, the one
+    # before is not.
     row = cell_of(0.85, 0.5)[0]
-    assert scene.semantic[row, cell_of(0.75, 0.5)[1]] == CM2_CLASS_ID["table"]
-    assert scene.semantic[row, cell_of(0.70, 0.5)[1]] != CM2_CLASS_ID["table"]
+    first = int(np.searchsorted(xs, 0.71))
+    assert scene.semantic[row, first] == CM2_CLASS_ID["table"]
+    assert scene.semantic[row, first - 1] != CM2_CLASS_ID["table"]
     table = [
         (r, c)
         for r, z in enumerate(zs)
@@ -299,7 +301,7 @@ def test_pictures(tmp_path):
         egocentric_semantic=ego, predicted_waypoints=path, gt_waypoints=path,
     )  # fmt: skip
     assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[0] == scene.semantic.shape[0]
-    assert image.shape[1] == 80 + 4 + 60  # the top-down view, a gap, the egocentric panel scaled to 60 px
+    assert image.shape[1] == 84 + 4 + 64  # the top-down view, a gap, the egocentric panel scaled to 64 px
     # The reference path is drawn in its colour through the free floor.
     r, c = cell_of(0.0, 0.0)
     from habitat_extensions.task.visualization import REFERENCE_PATH_COLOR

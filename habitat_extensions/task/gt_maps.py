@@ -7,10 +7,11 @@ outside the house, free where the floor class -- floor / stairs -- is on top, oc
 
 Sources:
 - the embedded simulator: its exact geometry, ``sim.get_topdown_semantics(cell_size, max_height)``;
-- habitat-sim (``Sim-v0``, MP3D): ``pathfinder.get_topdown_view`` at the floor height for the floor (cell
-  centres = its sample points), a one-wall-thick ring of ``wall`` around the navigable area, and over the
-  non-navigable cells the footprints (OBB where given, else AABB) of ``semantic_scene.objects`` whose box meets
-  the obstacle height band (largest first, so small objects stay on top; floors and ceilings skipped).
+- habitat-sim (``Sim-v0``, MP3D): ``pathfinder.get_topdown_view`` at the floor height, grown back by the
+  navmesh's agent radius, for the floor (cell centres = its sample points), one cell of ``wall`` into the void
+  around it, and over everything the footprints (OBB where given, else AABB) of ``semantic_scene.objects``
+  that start below the obstacle band's top (walls first, then by the height of their top, so higher objects
+  stay on top; floors and ceilings skipped).
   Built once per (scene, scene-file fingerprint, cell size, floor) and cached on disk (``cache_dir``, atomic
   ``.npz`` writes; an unreadable cache file is rebuilt with a warning) and in memory.
 """
@@ -40,6 +41,10 @@ _FLOOR_KEY_RESOLUTION_M = 0.1
 # Thickness of the wall ring painted around habitat-sim's navigable area where annotations leave a gap.
 WALL_RING_M = 0.25
 _SKIP_MPCAT40 = {0, MPCAT40_ID["floor"], MPCAT40_ID["ceiling"]}
+# Painted before the other objects (which stand in front of them, seen from above).
+_STRUCTURE_MPCAT40 = {MPCAT40_ID["wall"], MPCAT40_ID["window"], MPCAT40_ID["column"]}
+# Bump when build_from_habitat_sim changes what it makes: habitat-sim maps cached by an older one are rebuilt.
+HABITAT_SIM_MAP_VERSION = 2
 
 logger = logging.getLogger(__name__)
 
@@ -147,32 +152,59 @@ def _value(v: Any) -> Any:
     return v() if callable(v) else v
 
 
-def _footprint_corners(obj: Any, centre: np.ndarray, sizes: np.ndarray) -> np.ndarray:
-    """Ground-plane (x, z) corners of an object: its oriented box (habitat-sim ``obj.obb``: ``center``,
-    ``half_extents``, ``rotation`` as [x, y, z, w]) projected to the floor when it has one, else its AABB."""
+def _object_box(obj: Any) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """(centre (3,), sizes (3,)) of an object's extent: the bounds of its OBB's corners where it has one (for
+    ``.house`` scenes habitat-sim's ``aabb``, and ``obb.to_aabb()``, span from the origin to the box), else its
+    AABB."""
+    corners = _obb_corners(obj)
+    if corners is None:
+        return _aabb(obj)
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    return (lo + hi) / 2, hi - lo
+
+
+def _obb_corners(obj: Any) -> Optional[np.ndarray]:
+    """(8, 3) world corners of habitat-sim's ``obj.obb`` (``center``, ``half_extents``, ``rotation`` as
+    [x, y, z, w]), or None without one."""
     obb = getattr(obj, "obb", None)
     half = getattr(obb, "half_extents", None) if obb is not None else None
     rotation = getattr(obb, "rotation", None) if obb is not None else None
-    if half is not None and rotation is not None:
-        import quaternion as npq
+    if half is None or rotation is None:
+        return None
+    import quaternion as npq
 
-        rot = npq.as_rotation_matrix(quaternion_from_coeffs(_value(rotation)))
-        c = np.asarray(_value(obb.center), dtype=np.float64).reshape(3)
-        h = np.asarray(_value(half), dtype=np.float64).reshape(3)
-        signs = np.array(list(itertools.product((-1.0, 1.0), repeat=3)))
-        return (c + (signs * h) @ rot.T)[:, [0, 2]]
+    rot = npq.as_rotation_matrix(quaternion_from_coeffs(_value(rotation)))
+    c = np.asarray(_value(obb.center), dtype=np.float64).reshape(3)
+    h = np.asarray(_value(half), dtype=np.float64).reshape(3)
+    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=3)))
+    return c + (signs * h) @ rot.T
+
+
+def _footprint_corners(obj: Any, centre: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """Ground-plane (x, z) corners of an object: its oriented box (habitat-sim ``obj.obb``) projected to the
+    floor when it has one, else its AABB (``centre``, ``sizes``)."""
+    corners = _obb_corners(obj)
+    if corners is not None:
+        return corners[:, [0, 2]]
     lo, hi = centre - sizes / 2, centre + sizes / 2
     return np.array([[lo[0], lo[2]], [hi[0], lo[2]], [hi[0], hi[2]], [lo[0], hi[2]]])
 
 
+# Cell centres this close outside a footprint still count as inside: habitat-sim keeps boxes in float32, and
+# box faces often lie exactly on cell centres (the embedded houses' 5 mm grid against 2.5 cm offsets).
+_RASTER_TOLERANCE_M = 1e-5
+
+
 def _rasterise(corners_xz: np.ndarray, origin: np.ndarray, cell: float, shape: tuple[int, int]) -> np.ndarray:
-    """Boolean (rows, cols) mask of the cells whose centres lie in the convex hull of ``corners_xz``."""
+    """Boolean (rows, cols) mask of the cells whose centres lie in the convex hull of ``corners_xz`` (its
+    boundary included, within :data:`_RASTER_TOLERANCE_M`)."""
     mask = np.zeros(shape, dtype=bool)
+    tol = _RASTER_TOLERANCE_M / cell
     lo, hi = corners_xz.min(axis=0), corners_xz.max(axis=0)
-    c0 = max(0, math.ceil((lo[0] - origin[0]) / cell - 0.5))
-    c1 = min(shape[1], math.floor((hi[0] - origin[0]) / cell - 0.5) + 1)
-    r0 = max(0, math.ceil((lo[1] - origin[1]) / cell - 0.5))
-    r1 = min(shape[0], math.floor((hi[1] - origin[1]) / cell - 0.5) + 1)
+    c0 = max(0, math.ceil((lo[0] - origin[0]) / cell - 0.5 - tol))
+    c1 = min(shape[1], math.floor((hi[0] - origin[0]) / cell - 0.5 + tol) + 1)
+    r0 = max(0, math.ceil((lo[1] - origin[1]) / cell - 0.5 - tol))
+    r1 = min(shape[0], math.floor((hi[1] - origin[1]) / cell - 0.5 + tol) + 1)
     if c1 <= c0 or r1 <= r0:
         return mask
     xs = origin[0] + (np.arange(c0, c1) + 0.5) * cell
@@ -185,50 +217,69 @@ def _rasterise(corners_xz: np.ndarray, origin: np.ndarray, cell: float, shape: t
     except (ImportError, QhullError, ValueError):
         inside = np.ones(len(pts), dtype=bool)  # a degenerate (flat) footprint: its bounding rectangle
     else:
-        inside = np.all(pts @ equations[:, :2].T + equations[:, 2] <= 1e-9, axis=1)
+        inside = np.all(pts @ equations[:, :2].T + equations[:, 2] <= _RASTER_TOLERANCE_M, axis=1)
     mask[r0:r1, c0:c1] = inside.reshape(r1 - r0, c1 - c0)
     return mask
 
 
 def build_from_habitat_sim(sim: Any, floor_height: float, cell_size: float, bands: HeightBands) -> SceneMap:
-    """A :class:`SceneMap` from habitat-sim's pathfinder and semantic annotations (see the module docstring).
+    """A :class:`SceneMap` from habitat-sim's pathfinder and semantic annotations, as seen from above.
 
     ``get_topdown_view`` pixel (h, w) is the navigability of the point (min_x + w * mpp, min_z + h * mpp) (its
-    corner rule), so the map's origin is half a cell below the navmesh's lower bound: cell centres are the
-    sample points. Objects are painted only on non-navigable cells (the navmesh is eroded by the agent radius,
-    so a navigable cell holds no obstacle): a rotated object's oversized AABB never covers the floor, and its
-    OBB footprint is used where habitat-sim gives one.
+    corner rule); sampled at half the cell size, every other sample is a cell centre of a grid whose corner is
+    the navmesh's lower bound. The floor is the navigable area grown back by the navmesh's agent radius (recast erodes the
+    walkable floor by it). Over it, every annotated object whose box starts below the obstacle band's top is
+    painted on its footprint (OBB where given, else AABB): walls, windows and columns first, then the others by
+    the height of their top, so what is higher stays on top (a cushion on a sofa, a tv on a cabinet), as the
+    embedded simulator's exact map does. Walls (whose one box spans their doorways) and objects known only by
+    an AABB (too large when rotated) are painted off the floor only. Where no annotation closes the floor off, one cell of wall does.
     """
-    lower, _ = (np.asarray(v, dtype=np.float64) for v in sim.pathfinder.get_bounds())
-    navigable = np.asarray(sim.pathfinder.get_topdown_view(cell_size, floor_height), dtype=bool)
-    # get_topdown_view: rows follow z, columns x, from the navmesh's lower bound.
-    nrows, ncols = navigable.shape
-    origin = np.array([lower[0], lower[2]]) - 0.5 * cell_size
-    ids = np.where(navigable, MPCAT40_ID["floor"], 0).astype(np.int16)
-    # The ring of walls: non-navigable cells within WALL_RING_M of navigable ones.
     from scipy import ndimage
 
-    ring = max(1, math.ceil(WALL_RING_M / cell_size))
-    near = ndimage.binary_dilation(navigable, structure=np.ones((3, 3), bool), iterations=ring) & ~navigable
+    lower, _ = (np.asarray(v, dtype=np.float64) for v in sim.pathfinder.get_bounds())
+    # get_topdown_view: rows follow z, columns x, sampled at the navmesh's lower bound + k * mpp. Sampled at half
+    # the cell size, its odd samples are the centres of cells whose corner is that bound: the grid of cells starts
+    # at the bound itself (for the embedded houses that is also the exact map's grid, so thin objects -- doors,
+    # pictures -- fall on the same cells), with a margin for the walls beyond.
+    fine = np.asarray(sim.pathfinder.get_topdown_view(cell_size / 2, floor_height), dtype=bool)
+    margin = 2
+    navigable = np.pad(fine[1::2, 1::2], margin)
+    nrows, ncols = navigable.shape
+    origin = np.array([lower[0], lower[2]]) - margin * cell_size
+    radius = (
+        float(getattr(getattr(sim.pathfinder, "nav_mesh_settings", None), "agent_radius", 0.0)) / cell_size
+    )
+    floor = navigable
+    if radius > 0:
+        k = math.ceil(radius)
+        rows, cols = np.mgrid[-k : k + 1, -k : k + 1]
+        floor = ndimage.binary_dilation(navigable, structure=(rows**2 + cols**2) <= (radius + 0.5) ** 2)
+    ids = np.where(floor, MPCAT40_ID["floor"], 0).astype(np.int16)
+    # One cell of wall closes the floor off where no annotation does (the annotated walls cover it elsewhere).
+    near = ndimage.binary_dilation(floor, structure=np.ones((3, 3), bool)) & ~floor
     ids[near] = MPCAT40_ID["wall"]
-    band_lo, band_hi = floor_height + bands.obstacle_min, floor_height + bands.obstacle_max
+    band_hi = floor_height + bands.obstacle_max
     footprints = []
     for obj in getattr(sim.semantic_annotations(), "objects", []) or []:
         if obj is None:
             continue
         index = _category_index(obj)
-        box = _aabb(obj)
+        box = _object_box(obj)
         if index in _SKIP_MPCAT40 or box is None:
             continue
         centre, sizes = box
-        if centre[1] + sizes[1] / 2 < band_lo or centre[1] - sizes[1] / 2 > band_hi:
-            continue  # another storey, or entirely below / above the obstacle band
+        bottom, top = centre[1] - sizes[1] / 2, centre[1] + sizes[1] / 2
+        if bottom >= band_hi or top < floor_height - _FLOOR_KEY_RESOLUTION_M:
+            continue  # above the obstacle band (lintels, lamps), or another storey below
         mask = _rasterise(_footprint_corners(obj, centre, sizes), origin, cell_size, (nrows, ncols))
+        # A wall's box spans its doorways (one box per annotated object), and a rotated object's AABB (where
+        # there is no OBB) reaches past it: neither covers the floor. Other objects stand on it.
+        if index in _STRUCTURE_MPCAT40 or _obb_corners(obj) is None:
+            mask &= ~floor
         if mask.any():
-            footprints.append((int(mask.sum()), index, mask))
-    # Largest first, so small objects stay on top; never over navigable floor.
-    for _, index, mask in sorted(footprints, key=lambda f: -f[0]):
-        ids[mask & ~navigable] = index
+            footprints.append((index not in _STRUCTURE_MPCAT40, top, index, mask))
+    for _, _, index, mask in sorted(footprints, key=lambda f: (f[0], f[1])):
+        ids[mask] = index
     return SceneMap(ids, origin, cell_size)
 
 
@@ -300,6 +351,8 @@ class SceneMapProvider:
         scene_map = None
         if self.cache_dir is not None:
             fingerprint = scene_fingerprint(sim, scene_id)
+            if getattr(sim, "get_topdown_semantics", None) is None:
+                fingerprint += f"|habitat-sim map {HABITAT_SIM_MAP_VERSION}"
             path = self.cache_dir / _cache_name(scene_id, self.cell_size, floor_key, self.bands, fingerprint)
             if path.is_file():
                 try:
