@@ -69,3 +69,39 @@ def test_cm2_node_is_typed() -> None:
     assert cfg.cm2.train.batch_size == 3
     with pytest.raises(Exception, match="batch_size"):
         _compose("cm2", ("cm2.train.batch_size=three",))
+
+
+def _flat(tree: object, prefix: str = "") -> dict[str, object]:
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() for k, v in _flat(sub, f"{prefix}{key}.").items()}
+    return {prefix[:-1]: tree}
+
+
+# What the MP3D configs choose besides data paths: the paper's scale and network.
+MP3D_SCALE_KEYS = {
+    "cm2.model.preset",  # faithful (the embedded configs: cpu_small)
+    "cm2.model.text_encoder_name_or_path",  # bert-base-uncased, and its tokenizer for the instruction sensor
+    "habitat.task.lab_sensors.instruction_tokens.tokenizer",
+    "habitat_baselines.num_environments",
+    "habitat_baselines.num_updates",
+    "cm2.segmenter.num_frames",  # the segmenter's pretraining: 10x the frames and updates, batch 16
+    "cm2.segmenter.num_updates",
+    "cm2.segmenter.batch_size",
+    "cm2.data.lmdb_map_size_gb",
+}
+
+
+@pytest.mark.parametrize(
+    ("embedded", "mp3d"),
+    [("cm2", "mp3d/cm2"), ("cm2_gt", "mp3d/cm2_gt"), ("rgb_segmentation", "mp3d/rgb_segmentation")],
+)
+def test_mp3d_configs_are_the_habitat_sim_backend_with_other_data(embedded: str, mp3d: str) -> None:
+    """config/mp3d/ is the embedded pipeline on habitat-sim (+backend=habitat_sim) with MP3D's data paths and the
+    paper's scale: the simulator, task, sensors, measures, model shapes, losses and controller are the same."""
+    a = _flat(OmegaConf.to_container(_compose(embedded, ("+backend=habitat_sim",)), resolve=True))
+    b = _flat(OmegaConf.to_container(_compose(mp3d), resolve=True))
+    differ = {k for k in a.keys() | b.keys() if a.get(k, "<absent>") != b.get(k, "<absent>")}
+    paths = {k for k in differ if all(isinstance(c.get(k), str) and "data/" in c[k] for c in (a, b))}
+    assert differ - paths <= MP3D_SCALE_KEYS, sorted(differ - paths - MP3D_SCALE_KEYS)
+    assert {"cm2.model.preset", "habitat.dataset.data_path", "habitat.dataset.scenes_dir"} <= differ
+    assert a["habitat.simulator.type"] == b["habitat.simulator.type"] == "Sim-v0"

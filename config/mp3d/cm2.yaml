@@ -3,16 +3,15 @@
 #   data/datasets/R2R_VLNCE_v1-3_preprocessed/{split}/{split}.json.gz (+ {split}_gt.json.gz)
 #   data/scene_datasets/mp3d/<scene>/<scene>.glb
 #   python -m habitat_baselines.run --config-name=mp3d/cm2
+# The embedded pipeline on habitat-sim (+backend=habitat_sim: Sim-v0, each scan's own .navmesh) with MP3D's data
+# paths and the paper's scale: faithful preset, BERT, 8 environments, ~700K samples
+# (tests/test_trainer_configs.py checks that nothing else differs).
 defaults:
   - /cm2
+  - /backend: habitat_sim
   - _self_
 
 habitat:
-  simulator:
-    type: Sim-v0
-    # Use each scan's <scan>.navmesh (VLN-CE's episodes were built on it). habitat-lab's default recomputes a
-    # navmesh from the render mesh at load (0.2 m voxel height: agents stand 0.2 m up, furniture tops walkable).
-    default_agent_navmesh: false
   dataset:
     type: CM2R2RVLN-v1  # R2RVLN-v1 with the dataset checks at load time
     data_path: data/datasets/R2R_VLNCE_v1-3_preprocessed/{split}/{split}.json.gz
