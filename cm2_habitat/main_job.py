@@ -77,17 +77,31 @@ def metrics_table(stats: dict) -> str:
     return f"{'split':<10} | {'eps':>4} | {head}\n{stats.get('split', '?'):<10} | {stats['num_episodes']:>4} | {row}"
 
 
+def work_folder(path: str | Path) -> Path:
+    """``path`` resolved, made if missing; NotADirectoryError naming it if it is something else."""
+    folder = Path(path).resolve()
+    if folder.exists() and not folder.is_dir():
+        raise NotADirectoryError(f"--workdir {path}: {folder} exists and is not a folder")
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m cm2_habitat.main_job", description=__doc__.split("\n")[0]
     )
     parser.add_argument("--budget", choices=sorted(BUDGETS), default="check")
     parser.add_argument(
-        "--workdir", default=".", help="folder whose data/ holds datasets, stores, checkpoints"
+        "--workdir",
+        default=".",
+        help="folder whose data/ holds datasets, stores, checkpoints (made if missing)",
     )
     args = parser.parse_args(argv)
     budget = BUDGETS[args.budget]
-    cwd = Path(args.workdir).resolve()
+    try:
+        cwd = work_folder(args.workdir)
+    except NotADirectoryError as err:
+        parser.error(str(err))
     py = sys.executable
     hb = [py, "-m", "habitat_baselines.run"]
     t0 = time.time()

@@ -236,3 +236,19 @@ def test_a_failing_worker_is_one_error_naming_episode_and_scene(generated: Path,
     )
     assert expected in out, out[-3000:]
     assert "EOFError" not in out and "BrokenPipeError" not in out and "Exception ignored" not in out
+
+
+def test_main_job_work_folder_is_made_or_refused_by_name(tmp_path: Path) -> None:
+    """``--workdir`` that does not exist yet is made (it crashed with FileNotFoundError); a file there is a
+    usage error naming it, before any work."""
+    from cm2_habitat.main_job import main, work_folder
+
+    made = work_folder(tmp_path / "new" / "work")
+    assert made.is_dir() and made == (tmp_path / "new" / "work").resolve()
+    afile = tmp_path / "a_file"
+    afile.write_text("x")
+    with pytest.raises(NotADirectoryError, match="a_file"):
+        work_folder(afile)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--workdir", str(afile)])
+    assert exit_info.value.code == 2
