@@ -131,7 +131,8 @@ class PolicyAgent(EpisodeAgent):
         for i, episode in enumerate(episodes):
             if first[i]:
                 self.states[i] = [_start_state(episode)]
-                if self.frames is not None and RGB in observations:
+                self.views[i] = None
+                if self.frames is not None and self.frames.accepting() and RGB in observations:
                     self.views[i] = self._episode_view(i, episode, observations)
             world = episode_to_world_xyz(
                 out.waypoints_episode_xz[i], episode.start_position, episode.start_rotation

@@ -31,6 +31,10 @@ class EpisodeFrames:
         self.frames: dict[str, list[np.ndarray]] = {}
         self.done = 0
 
+    def accepting(self) -> bool:
+        """Whether another episode's frames would still be kept."""
+        return self.done + len(self.frames) < self.max_episodes
+
     def add(self, episode_id: str, image: np.ndarray) -> None:
         if self.done < self.max_episodes:
             self.frames.setdefault(episode_id, []).append(image)
