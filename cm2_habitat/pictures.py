@@ -18,9 +18,9 @@ from habitat_baselines.common.tensorboard_utils import TensorboardWriter
 
 from cm2_habitat.models import decode_waypoints
 from habitat_extensions.conventions import SUCCESS_DISTANCE_M, MapGeometry
-from habitat_extensions.semantics import CM2_CLASS_COLORS, CM2_CLASS_NAMES
+from habitat_extensions.semantics import CM2_CLASS_NAMES
 from habitat_extensions.task.gt_maps import SceneMap
-from habitat_extensions.task.visualization import draw_episode
+from habitat_extensions.task.visualization import colorize_semantic_map, draw_episode
 
 
 class EpisodeFrames:
@@ -50,10 +50,6 @@ class EpisodeFrames:
             imageio.imwrite(self.out_dir / f"episode_{episode_id}_last.png", frames[-1])
         if "tensorboard" in video_option:
             writer.add_video_from_np_images(f"episode_{episode_id}", step, frames, fps=self.fps)
-
-
-def _colorize(ids: np.ndarray) -> np.ndarray:
-    return CM2_CLASS_COLORS[np.clip(ids, 0, len(CM2_CLASS_COLORS) - 1)]
 
 
 def _draw_points(image: np.ndarray, rc: np.ndarray, color: tuple[int, int, int], radius: int = 2) -> None:
@@ -192,26 +188,22 @@ def _titled(image: np.ndarray, text: str) -> np.ndarray:
 def instruction_band(instruction: str, highlight: str | None, width: int, footer: str) -> np.ndarray:
     """The instruction word-wrapped to ``width`` (the highlighted word in red), then ``footer``."""
     font, scale, line = cv2.FONT_HERSHEY_SIMPLEX, 0.42, 16
-    lines: list[list[str]] = [[]]
-    x = 6
+    placed: list[tuple[int, int, str]] = []  # (line, x, word)
+    row, x = 0, 6
     for word in instruction.split():
         w = cv2.getTextSize(word + " ", font, scale, 1)[0][0]
-        if x + w > width - 6 and lines[-1]:
-            lines.append([])
-            x = 6
-        lines[-1].append(word)
+        if x + w > width - 6 and x > 6:
+            row, x = row + 1, 6
+        placed.append((row, x, word))
         x += w
-    band = np.full((line * (len(lines) + 1) + 8, width, 3), 255, dtype=np.uint8)
+    lines = row + 1
+    band = np.full((line * (lines + 1) + 8, width, 3), 255, dtype=np.uint8)
     key = (highlight or "").lower()
-    for n, words in enumerate(lines):
-        x = 6
-        for word in words:
-            hit = key and re.sub(r"[^a-z]", "", word.lower()) == key
-            color, thick = ((210, 0, 0), 1) if hit else ((40, 40, 40), 1)
-            cv2.putText(band, word, (x, line * (n + 1)), font, scale, color, thick, cv2.LINE_AA)
-            x += cv2.getTextSize(word + " ", font, scale, 1)[0][0]
-    y = line * (len(lines) + 1) + 2
-    cv2.putText(band, footer, (6, y), font, scale, (90, 90, 90), 1, cv2.LINE_AA)
+    for row, x, word in placed:
+        hit = key and re.sub(r"[^a-z]", "", word.lower()) == key
+        color = (210, 0, 0) if hit else (40, 40, 40)
+        cv2.putText(band, word, (x, line * (row + 1)), font, scale, color, 1, cv2.LINE_AA)
+    cv2.putText(band, footer, (6, line * (lines + 1) + 2), font, scale, (90, 90, 90), 1, cv2.LINE_AA)
     return band
 
 
@@ -237,10 +229,10 @@ def step_picture(
     """
     size = geometry.size
     if "semantic_logits" in outputs:
-        sem = _colorize(outputs["semantic_logits"][index].argmax(0).cpu().numpy())
+        sem = colorize_semantic_map(outputs["semantic_logits"][index].argmax(0).cpu().numpy())
         sem_title = "predicted map + waypoints"
     elif input_map is not None:
-        sem = _colorize(np.asarray(input_map).astype(np.int64))
+        sem = colorize_semantic_map(input_map)
         sem_title = "ground-truth map + waypoints"
     else:
         sem = np.full((size, size, 3), 255, dtype=np.uint8)
@@ -268,8 +260,7 @@ def step_picture(
         idx = (np.arange(size) * rgb_img.shape[0] / size).astype(int)
         jdx = (np.arange(size) * rgb_img.shape[1] / size).astype(int)
         rgb_img = rgb_img[idx][:, jdx]
-    heatmaps = outputs["waypoint_heatmaps"][index]
-    confidence = float(heatmaps[-1].max())
+    confidence = float(decoded.confidence[index, -1])  # the goal's, as the controller reads it
     tiles = [
         _titled(rgb_img, "RGB"),
         _titled(view.top_down(agent_path, agent_pose, size), "house: reference, goal 3 m, agent"),
@@ -283,9 +274,9 @@ def step_picture(
 
 def training_example_image(batch: dict, outputs: dict, geometry: MapGeometry) -> np.ndarray:
     """TensorBoard picture of the first training sample: GT map | predicted map | predicted vs GT waypoints."""
-    gt = _colorize(batch["semantic_target"][0].cpu().numpy())
+    gt = colorize_semantic_map(batch["semantic_target"][0].cpu().numpy())
     if "semantic_logits" in outputs:
-        pred = _colorize(outputs["semantic_logits"][0].detach().argmax(0).cpu().numpy())
+        pred = colorize_semantic_map(outputs["semantic_logits"][0].detach().argmax(0).cpu().numpy())
     else:
         pred = gt.copy()
     pred = pred.copy()

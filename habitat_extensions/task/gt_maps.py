@@ -38,8 +38,6 @@ from habitat_extensions.task.mapping import HeightBands
 
 # Floor heights are rounded to this for cache keys: one key per storey (agents on a floor share its height).
 _FLOOR_KEY_RESOLUTION_M = 0.1
-# Thickness of the wall ring painted around habitat-sim's navigable area where annotations leave a gap.
-WALL_RING_M = 0.25
 _SKIP_MPCAT40 = {0, MPCAT40_ID["floor"], MPCAT40_ID["ceiling"]}
 # Painted before the other objects (which stand in front of them, seen from above).
 _STRUCTURE_MPCAT40 = {MPCAT40_ID["wall"], MPCAT40_ID["window"], MPCAT40_ID["column"]}
@@ -387,7 +385,6 @@ class SceneMapProvider:
 
 
 __all__ = [
-    "WALL_RING_M",
     "SceneMap",
     "SceneMapProvider",
     "build_from_habitat_sim",
