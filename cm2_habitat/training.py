@@ -23,6 +23,7 @@ import torch
 import tqdm
 from habitat import logger
 from habitat_baselines.common.tensorboard_utils import TensorboardWriter, get_writer
+from habitat_baselines.utils.common import get_checkpoint_id
 from omegaconf import OmegaConf
 from torch.nn.parallel import DistributedDataParallel
 
@@ -145,7 +146,7 @@ def resume(folder: str, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ran
     resume point when that is further on than the latest numbered checkpoint, else that checkpoint."""
     checkpoints = list_checkpoints(folder)
     latest = checkpoints[-1] if checkpoints else None
-    path, checkpoint = latest, load_checkpoint_file(latest) if latest else None
+    path, checkpoint = latest, None
     point = os.path.join(folder, RESUME_POINT)
     if os.path.isfile(point):
         try:
@@ -153,10 +154,16 @@ def resume(folder: str, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ran
         except CheckpointError as err:  # a damaged resume point costs its updates, not the run
             logger.warning(f"ignoring the resume point {point}: {err}")
         else:
-            if checkpoint is None or candidate["extra_state"]["update"] > checkpoint["extra_state"]["update"]:
+            # A resume point holds the id the next numbered checkpoint gets, which removes it: a numbered one
+            # with that id or later (a kill between its save and the removal) is further on. Only one file loads.
+            if latest is None or int(get_checkpoint_id(latest) or 0) < int(
+                candidate["extra_state"]["checkpoint_id"]
+            ):
                 path, checkpoint = point, candidate
-    if checkpoint is None or path is None:
+    if path is None:
         return Progress()
+    if checkpoint is None:
+        checkpoint = load_checkpoint_file(path)
     check_geometry(
         checkpoint_geometry(checkpoint), model.config.geometry, f"checkpoint {path!r}", "cm2.model's"
     )
