@@ -24,12 +24,12 @@ import sys
 import tempfile
 import time
 from collections import defaultdict
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from ab import ROOT, Timers, baseline_tree, load_average, medians, prepare_world, run_child
 from habitat_baselines.common.tensorboard_utils import TensorboardWriter
 from omegaconf import OmegaConf
 
@@ -45,7 +45,6 @@ from cm2_habitat.policy import CM2Policy
 from cm2_habitat.registration import compose_config
 from habitat_extensions.utils import atomic_write_json
 
-ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = ("cm2_gt", "cm2")
 
 
@@ -117,18 +116,8 @@ def eval_run(variant: str, work: Path, ckpts: Path, out: Path, episodes: int, st
 def child(
     tree: Path | None, work: Path, *args: str, threads: int | None = None
 ) -> subprocess.CompletedProcess:
-    """This script in a fresh process; ``tree``: a source tree put first on PYTHONPATH (the baseline);
-    ``threads``: OMP_NUM_THREADS for it (None: unset, so the evaluation picks its own thread count)."""
-    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
-    if threads is not None:
-        env["OMP_NUM_THREADS"] = str(threads)
-    if tree is not None:
-        env["PYTHONPATH"] = os.pathsep.join([str(tree), env.get("PYTHONPATH", "")])
-    cmd = [sys.executable, __file__, "--work", str(work), *args]
-    proc = subprocess.run(cmd, cwd=work / "cwd", env=env, capture_output=True, text=True, check=False)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(args)} ({tree or 'today'}) failed:\n{proc.stderr[-4000:]}")
-    return proc
+    """This script in a fresh process (:func:`ab.run_child`) with ``--work``."""
+    return run_child(__file__, tree, work / "cwd", ["--work", str(work), *args], threads)
 
 
 def measure(
@@ -144,24 +133,6 @@ def measure(
 
 
 # ---- the profile of one step -----------------------------------------------------------------------------------
-class Timers:
-    def __init__(self) -> None:
-        self.ms: dict[str, list[float]] = defaultdict(list)
-
-    def wrap(self, name: str, fn: Callable) -> Callable:
-        def timed(*args: Any, **kwargs: Any) -> Any:
-            start = time.perf_counter()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                self.ms[name].append((time.perf_counter() - start) * 1000)
-
-        return timed
-
-    def per_step(self, name: str, steps: int) -> float:
-        return sum(self.ms.get(name, [])) / steps
-
-
 def _batch(obs: dict) -> dict[str, torch.Tensor]:
     return {k: torch.as_tensor(np.asarray(v))[None] for k, v in obs.items()}
 
@@ -262,10 +233,6 @@ def profile_step(variant: str, work: Path, steps: int) -> dict:
     }
 
 
-def _load() -> str:
-    return " ".join(f"{v:.2f}" for v in os.getloadavg())
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -298,25 +265,18 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(eval_run(args.child, args.work, args.ckpts, args.out, args.episodes, args.steps)))
         return 0
 
-    result: dict[str, Any] = {"cpu_count": os.cpu_count(), "load_before": _load(), "baseline": args.baseline}
+    result: dict[str, Any] = {
+        "cpu_count": os.cpu_count(),
+        "load_before": load_average(),
+        "baseline": args.baseline,
+    }
     with tempfile.TemporaryDirectory(prefix="cm2_eval_bench_") as tmp:
         work = Path(tmp)
-        data = args.data or work / "data"
-        if args.data is None:
-            gen = [sys.executable, "-m", "habitat_extensions.embedded.datasets.generate", "--out", str(data)]
-            subprocess.run([*gen, "--scenes", "6", "--episodes-per-scene", "4", "--no-progress"], check=True)
-        (work / "cwd" / "data").mkdir(parents=True)
-        for name in ("datasets", "scene_datasets"):
-            (work / "cwd" / "data" / name).symlink_to(Path(data).resolve() / name)
+        prepare_world(work, args.data, 6, 4)
         os.chdir(work / "cwd")
         trees: dict[str, Path | None] = {"today": None}
         if args.baseline:
-            base = work / "baseline"
-            base.mkdir()
-            archive = subprocess.run(
-                ["git", "-C", str(ROOT), "archive", args.baseline], capture_output=True, check=True
-            )
-            subprocess.run(["tar", "-x", "-C", str(base)], input=archive.stdout, check=True)
+            base = baseline_tree(args.baseline, work / "baseline")
             trees = {f"baseline {args.baseline}": base, "today": None}
         for tree in trees.values():
             child(
@@ -335,19 +295,9 @@ def main(argv: list[str] | None = None) -> int:
                         runs[variant][row].append(
                             measure(variant, tree, work, args.episodes, args.steps, tag, threads)
                         )
-        result["steps_per_s"] = {
-            variant: {
-                name: {
-                    "median_steps_per_s": statistics.median(m["steps_per_s"] for m in ms),
-                    "median_loop_steps_per_s": statistics.median(m["loop_steps_per_s"] for m in ms),
-                    "runs": ms,
-                }
-                for name, ms in by_tree.items()
-            }
-            for variant, by_tree in runs.items()
-        }
+        result["steps_per_s"] = medians(runs, ("steps_per_s", "loop_steps_per_s"))
         result["profile"] = {v: profile_step(v, work, args.profile_steps) for v in args.variant}
-    result["load_after"] = _load()
+    result["load_after"] = load_average()
     args.json.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.json, result, sort_keys=True)
 

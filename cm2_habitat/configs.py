@@ -102,6 +102,9 @@ class DataConfig:
     source: str = "auto"
     split: str = "train"
     num_episodes: int = -1  # -1: all episodes of the split
+    # Which num_episodes: False, the first ids in sorted order (a few houses: ids are numbered house by house);
+    # True, spread over the split's houses (round-robin over scenes), for the most varied training data.
+    spread_over_scenes: bool = False
     # "gt_actions": replay the actions of {split}_gt.json.gz; "follower": the greedy geodesic follower.
     path_source: str = "gt_actions"
     every_n_steps: int = 1  # keep one sample every n steps

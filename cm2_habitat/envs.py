@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import random
+from collections import Counter
 from collections.abc import Collection
 from typing import Any
 
@@ -221,10 +222,7 @@ class CM2VectorEnvFactory(VectorEnvFactory):
             )
         if shuffle_scenes:
             random.Random(config.habitat.seed).shuffle(scenes)
-        num_environments = min(num_environments, len(scenes))
-        splits: list[list[str]] = [[] for _ in range(num_environments)]
-        for i, scene in enumerate(scenes):
-            splits[i % num_environments].append(scene)
+        splits = balanced_scene_splits(scenes, [e.scene_id for e in episodes], num_environments)
 
         configs = []
         for index, scene_split in enumerate(splits):
@@ -239,7 +237,7 @@ class CM2VectorEnvFactory(VectorEnvFactory):
             configs.append(proc_config)
         ids = None if episode_ids is None else [str(e.episode_id) for e in episodes]
         if leave_cores:
-            leave_cores_to_workers(num_environments)
+            leave_cores_to_workers(len(splits))
         else:
             use_all_cores()
         vector_env_cls = ThreadedVectorEnv if int(os.environ.get("HABITAT_ENV_DEBUG", 0)) else VectorEnv
@@ -250,6 +248,20 @@ class CM2VectorEnvFactory(VectorEnvFactory):
             env_fn_args=tuple((c, ids) for c in configs),
             workers_ignore_signals=workers_ignore_signals,
         )
+
+
+def balanced_scene_splits(scenes: list[str], episode_scenes: list[str], num_splits: int) -> list[list[str]]:
+    """``scenes`` in at most ``num_splits`` disjoint groups with episode counts as even as the scenes allow
+    (largest scene first into the group with the fewest episodes, ties to the first group): the workers finish
+    together instead of one running alone at the end. Each group keeps the order of ``scenes``."""
+    counts = Counter(episode_scenes)
+    num_splits = min(num_splits, len(scenes))
+    load, groups = [0] * num_splits, [set() for _ in range(num_splits)]
+    for scene in sorted(scenes, key=lambda sc: -counts[sc]):  # stable: equal counts keep the given order
+        k = load.index(min(load))
+        groups[k].add(scene)
+        load[k] += counts[scene]
+    return [[sc for sc in scenes if sc in group] for group in groups]
 
 
 def construct_envs(config: DictConfig, **kwargs: Any) -> VectorEnv:

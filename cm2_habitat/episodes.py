@@ -51,14 +51,36 @@ def split_config(config: Any, split: str) -> Any:
     return cfg
 
 
-def split_episode_ids(cfg: Any, limit: int = -1) -> list[str]:
-    """The sorted episode ids of ``cfg``'s split (the first ``limit`` when > 0); an empty split is an error."""
-    ids = sorted(str(e.episode_id) for e in dataset_episodes(cfg))
+def split_episode_ids(cfg: Any, limit: int = -1, spread_over_scenes: bool = False) -> list[str]:
+    """The sorted episode ids of ``cfg``'s split; an empty split is an error. With ``limit`` > 0 only that many:
+    the first ids, or with ``spread_over_scenes`` a round-robin over the scenes (sorted) of each scene's sorted
+    ids, so that every scene gives its share."""
+    episodes = dataset_episodes(cfg)
+    ids = sorted(str(e.episode_id) for e in episodes)
     if not ids:
         raise ValueError(
             f"split {cfg.habitat.dataset.split!r} of {cfg.habitat.dataset.data_path} has no episodes"
         )
-    return ids[:limit] if limit > 0 else ids
+    if limit <= 0 or limit >= len(ids):
+        return ids
+    if not spread_over_scenes:
+        return ids[:limit]
+    by_scene: dict[str, list[str]] = {}
+    for e in episodes:
+        by_scene.setdefault(str(e.scene_id), []).append(str(e.episode_id))
+    queues = [sorted(by_scene[scene]) for scene in sorted(by_scene)]
+    picked: list[str] = []
+    for depth in range(max(len(q) for q in queues)):
+        picked += [q[depth] for q in queues if depth < len(q)]
+    return sorted(picked[:limit])
+
+
+def data_episode_ids(config: Any) -> list[str]:
+    """The episodes training data comes from: ``cm2.data.num_episodes`` of ``cm2.data.split``, picked as
+    ``cm2.data.spread_over_scenes`` says (collection and ground-truth samples alike)."""
+    dc = config.cm2.data
+    cfg = split_config(config, dc.split)
+    return split_episode_ids(cfg, int(dc.num_episodes), bool(dc.spread_over_scenes))
 
 
 def distributed_ranks() -> tuple[int, int]:
@@ -121,6 +143,17 @@ class EpisodeAgent:
     ) -> list[Any]:
         """The actions of every running env. observations: batched (``batch_obs``); episodes: each env's
         current episode (all info); steps: the step index within it; first (B,) bool: an episode's first step."""
+        raise NotImplementedError
+
+    def planned_actions(self, episodes: list[Any], steps: list[int]) -> list[Any] | None:
+        """This step's actions when they do not depend on its observations (replayed reference actions), else
+        None. With them the loop sends the actions first, so the workers render the next step while
+        :meth:`observe` takes this one in."""
+        return None
+
+    def observe(self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor) -> None:
+        """Take a step's observations in; called instead of :meth:`act` when :meth:`planned_actions` gave the
+        actions (same arguments)."""
         raise NotImplementedError
 
     def should_stop(self) -> bool:
@@ -190,12 +223,20 @@ def _run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: s
         steps, first = [0] * envs.num_envs, [True] * envs.num_envs
         bar = tqdm.tqdm(total=sum(remaining), desc=desc, dynamic_ncols=True)
         while envs.num_envs > 0:
-            actions = agent.act(batch_obs(observations), episodes, steps, torch.tensor(first))
+            planned = agent.planned_actions(episodes, steps)
+            if planned is None:
+                actions = agent.act(batch_obs(observations), episodes, steps, torch.tensor(first))
+            else:  # the workers step while this process takes the observations in
+                actions = planned
+                envs.async_step(actions)
+                agent.observe(batch_obs(observations), episodes, steps, torch.tensor(first))
             if agent.should_stop():
+                if planned is not None:
+                    envs.wait_step()  # drain the pipes; the step is not counted
                 for i in range(envs.num_envs):
                     agent.end_episode(i, episodes[i], {}, stopped=False)
                 break
-            results = envs.step(actions)
+            results = envs.step(actions) if planned is None else envs.wait_step()
             observations = [r[0] for r in results]
             first = [bool(r[2]) for r in results]
             infos = [r[3] for r in results]
@@ -232,6 +273,7 @@ __all__ = [
     "EnvironmentWorkerError",
     "EpisodeAgent",
     "action_of",
+    "data_episode_ids",
     "distributed_ranks",
     "episode_share",
     "from_rank0",

@@ -104,7 +104,9 @@ def segment(
         image = F.interpolate(image, scale_factor=1.0 / downsample, mode="bilinear", align_corners=False)
     logits = segmenter(image)
     if downsample > 1:
-        logits = F.interpolate(logits, size=size, mode="bilinear", align_corners=False)
+        # The net's logits are channels-last; upsampled and softmaxed in that layout they cost ~2.5x more on
+        # the CPU (softmax over the class dim converts the full-size tensor), for the same bits.
+        logits = F.interpolate(logits.contiguous(), size=size, mode="bilinear", align_corners=False)
     return logits.softmax(dim=1)
 
 

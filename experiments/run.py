@@ -259,6 +259,7 @@ class Runner:
             "cm2.stage": "collect",
             "cm2.data.split": "train",
             "cm2.data.num_episodes": v.config["episodes"],
+            "cm2.data.spread_over_scenes": bool(v.config.get("spread_over_scenes", False)),
             "cm2.data.store_path": str(wd / "store"),
             "habitat_baselines.tensorboard_dir": str(wd / "tb"),
         }

@@ -50,6 +50,9 @@ class Budget:
     model_preset: str = "cpu_small"
     # Train episodes collected (with cameras and the segmenter) for CM2's store; None: train_episodes.
     cm2_train_episodes: Optional[int] = None
+    # Whether a store of fewer than all train episodes spreads them over the houses (cm2.data.spread_over_scenes)
+    # instead of taking the first ids, which come from a few houses (large: 2,000 of 26 of the 152 houses).
+    spread_store_episodes: bool = False
     # CM2-GT's samples: from a collected store (the budgets before ground-truth sampling, whose cached results
     # were trained that way) or made from the houses' ground truth while training (cm2.data.source, no store).
     gt_samples_from_store: bool = True
@@ -59,7 +62,8 @@ class Budget:
 
     def to_dict(self) -> dict[str, Any]:
         skip = ("notes", "default_variants")
-        defaults = {"cm2_train_episodes": None, "gt_samples_from_store": True}  # absent from older results
+        # Absent from older results (their hashes stay as they were).
+        defaults = {"cm2_train_episodes": None, "gt_samples_from_store": True, "spread_store_episodes": False}
         d = {
             k: v
             for k, v in self.__dict__.items()
@@ -216,6 +220,7 @@ BUDGETS: dict[str, Budget] = {
         seg_updates=1500,
         train_episodes=-1,
         cm2_train_episodes=2000,  # ~110K camera samples collected, read ~1.4 times by each 150K-sample training
+        spread_store_episodes=True,  # ~13 from each of the 152 train houses
         cm2_updates=18_750,  # x 8 = 150K samples
         cm2_gt_updates=37_500,  # x 8 = 300K samples
         scaled_train_episodes=-1,  # already at scale: the scaled rows are not part of this budget
@@ -565,6 +570,8 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
             "dataset": data,
             "seed": seed,
         }
+        if budget.spread_store_episodes:
+            cfg["spread_over_scenes"] = True
         deps = ("segmenter",) if spec["needs_segmenter"] else ()
         out[f"store_{store}"] = Variant(f"store_{store}", "store", cfg, depends=deps)
     for model, spec in MODEL_SPECS.items():

@@ -52,3 +52,42 @@ def test_the_policy_loop_takes_every_core(monkeypatch: pytest.MonkeyPatch, resto
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     torch.set_num_threads(1)
     assert use_all_cores() == 1
+
+
+def test_scenes_are_split_so_the_workers_get_even_episode_counts() -> None:
+    from cm2_habitat.envs import balanced_scene_splits
+
+    scenes = ["a", "b", "c", "d"]
+    episodes = ["a"] * 2 + ["b"] * 1 + ["c"] * 7 + ["d"] * 3  # round-robin would give 9 and 4
+    splits = balanced_scene_splits(scenes, episodes, 2)
+    assert splits == [["c"], ["a", "b", "d"]]  # 7 and 6, each in the given scene order
+    assert balanced_scene_splits(scenes, episodes, 8) == [["c"], ["d"], ["a"], ["b"]]  # one scene per worker
+    assert sorted(s for split in balanced_scene_splits(scenes, episodes, 3) for s in split) == scenes
+
+
+def test_fewer_training_episodes_spread_over_the_houses(monkeypatch: pytest.MonkeyPatch) -> None:
+    """cm2.data.num_episodes takes the first ids (numbered house by house) unless spread_over_scenes picks a
+    round-robin over the houses; the store records the choice."""
+    from types import SimpleNamespace
+
+    import cm2_habitat.episodes as episodes
+    from cm2_habitat.data.store_settings import store_settings
+    from cm2_habitat.registration import compose_config
+
+    houses = {"h1": range(0, 6), "h2": range(6, 9), "h3": range(9, 15)}  # ids numbered house by house
+    fake = [SimpleNamespace(episode_id=i, scene_id=h) for h, ids in houses.items() for i in ids]
+    monkeypatch.setattr(episodes, "dataset_episodes", lambda cfg: fake)
+    scene_of = {str(e.episode_id): e.scene_id for e in fake}
+
+    def pick(*overrides: str) -> list[str]:
+        return episodes.data_episode_ids(compose_config("cm2_gt", list(overrides)))
+
+    first = pick("cm2.data.num_episodes=6")
+    assert first == sorted(str(i) for i in range(15))[:6]  # string order: 0, 1, 10, 11, 12, 13
+    spread = pick("cm2.data.num_episodes=7", "cm2.data.spread_over_scenes=True")
+    assert sorted(scene_of[e] for e in spread) == ["h1"] * 3 + ["h2"] * 2 + ["h3"] * 2  # round-robin
+    assert spread == sorted(["0", "6", "10", "1", "7", "11", "2"])  # each house's ids in string order
+    assert pick("cm2.data.spread_over_scenes=True") == sorted(scene_of)  # all of them either way
+    assert store_settings(compose_config("cm2_gt", ["cm2.data.spread_over_scenes=True"]))[
+        "spread_over_scenes"
+    ]

@@ -443,6 +443,7 @@ def test_large_budget_plan() -> None:
     assert "store_cm2_gt" not in v
     assert v["model_cm2"].depends == ("store_cm2", "segmenter") and "data_source" not in v["model_cm2"].config
     assert v["store_cm2"].config["episodes"] == large.cm2_train_episodes == 2000
+    assert v["store_cm2"].config["spread_over_scenes"] is True  # from every house, not the first 26
     for name in large.default_variants or ():
         assert name in v, name
     # The older budgets keep their stores and their hashes (cached results stay valid).
@@ -450,4 +451,6 @@ def test_large_budget_plan() -> None:
     assert medium["model_cm2_gt"].depends == ("store_cm2_gt",)
     assert medium["store_cm2"].config["episodes"] == BUDGETS["medium"].train_episodes
     assert "cm2_train_episodes" not in BUDGETS["medium"].to_dict()
+    assert "spread_store_episodes" not in BUDGETS["medium"].to_dict()
+    assert "spread_over_scenes" not in medium["store_cm2"].config
     assert "extra_train_scenes" not in BUDGETS["medium"].dataset.to_dict()

@@ -150,3 +150,60 @@ def test_ground_truth_training_resumes_to_the_same_losses(in_work: Path) -> None
         return [json.loads(line)["loss"] for line in (out / "tb" / "losses.jsonl").read_text().splitlines()]
 
     assert len(losses(full)) == 4 and losses(interrupted) == losses(full)  # bitwise, dropout included
+
+
+def test_pipelined_collection_stores_what_the_stepwise_loop_stores(
+    in_work: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Replayed GT actions are known before a step's observations: the loop sends them first and the workers
+    render while the segmenter runs. The CM2 store (segmenter chi_hat, occupancy) is the same, bit for bit, as
+    with the act-then-step loop."""
+    from habitat import VectorEnv
+
+    from cm2_habitat.checkpoints import atomic_torch_save
+    from cm2_habitat.data.collect import SampleCollector
+    from cm2_habitat.models import RGBSegmentationUNet
+
+    torch.manual_seed(0)
+    segmenter = RGBSegmentationUNet(use_depth=False, widths=(4, 8, 8, 16))
+    atomic_torch_save(
+        {"state_dict": segmenter.state_dict(), "use_depth": False, "widths": [4, 8, 8, 16]},
+        in_work / "tiny_segmenter.pth",
+    )
+    stepwise_steps = []
+    step = VectorEnv.step
+    monkeypatch.setattr(VectorEnv, "step", lambda self, data: stepwise_steps.append(1) or step(self, data))
+
+    def collect(name: str) -> SampleStore:
+        config = compose_config(
+            "cm2",
+            [
+                *TINY_MODEL,
+                *CAMERAS,
+                "cm2.data.every_n_steps=3",
+                "cm2.data.num_episodes=4",
+                f"cm2.data.store_path={in_work / name}",
+                f"cm2.segmenter.checkpoint={in_work / 'tiny_segmenter.pth'}",
+                "cm2.segmenter.widths=[4,8,8,16]",
+                "cm2.segmenter.input_downsample=2",
+                "habitat_baselines.num_environments=2",
+            ],
+        )
+        collect_training_data(config)
+        return SampleStore(str(in_work / name), readonly=True)
+
+    pipelined = collect("store_pipelined")
+    assert not stepwise_steps  # every step was sent before the observations were taken in
+    monkeypatch.setattr(SampleCollector, "planned_actions", lambda self, episodes, steps: None)
+    stepwise = collect("store_stepwise")
+    assert stepwise_steps
+    try:
+        assert pipelined.index() == stepwise.index() and len(pipelined.index()) > 20
+        for key, t in pipelined.index():
+            a, b = pipelined.get_sample(key, t), stepwise.get_sample(key, t)
+            assert sorted(a) == sorted(b) and "semantic_projection" in a
+            assert all(np.array_equal(a[k], b[k]) for k in a), (key, t)
+        assert any(pipelined.get_sample(*k)["semantic_projection"].any() for k in pipelined.index())
+    finally:
+        pipelined.close()
+        stepwise.close()

@@ -185,6 +185,44 @@ def test_labels_follow_the_depth_projection():
     assert torch.allclose(sem.probs.sum(1), torch.ones(1, 192, 192))
 
 
+def _reference_semantics(hist: torch.Tensor, free_class):
+    """The per-cell rule written out plainly (the projection computes it with fewer passes)."""
+    counts = hist.sum(1)
+    seen = counts > 1e-6
+    probs = hist / counts.clamp(min=1e-12).unsqueeze(1)
+    probs[:, 0] = torch.where(seen, probs[:, 0], torch.ones_like(counts))
+    ranked = hist.clone()
+    ranked[:, 0] = -1.0
+    if free_class is not None:
+        others = ranked.clone()
+        others[:, free_class] = -1.0
+        has_other = others.amax(1) > 1e-6
+        ranked[:, free_class] = torch.where(has_other, torch.full_like(counts, -0.5), ranked[:, free_class])
+    ids = torch.where(seen, ranked.argmax(1), torch.zeros_like(counts, dtype=torch.long)).to(torch.uint8)
+    return probs, ids
+
+
+@pytest.mark.parametrize("free_class", [None, CM2_CLASS_ID["free-space"]])
+def test_semantic_ids_follow_the_per_cell_rule_on_ties_and_empty_cells(free_class):
+    from habitat_extensions.task.mapping import SemanticProjection
+
+    gen = torch.Generator().manual_seed(0)
+    # Small integer masses: many ties, cells with only void, only free-space, nothing at all, or tiny masses.
+    hist = torch.randint(0, 3, (3, NUM_CM2_CLASSES, 40, 40), generator=gen).float()
+    hist *= torch.rand(3, NUM_CM2_CLASSES, 40, 40, generator=gen) < 0.15
+    hist[0, :, :10] = 0.0
+    hist[0, 0, :5] = 1.0  # only void
+    hist[1, :, :10] = 0.0
+    hist[1, CM2_CLASS_ID["free-space"], :10] = 2.0  # only free-space
+    hist[1, 5, :5] = 1e-7  # free-space against a negligible other class
+    probs, ids = _reference_semantics(hist, free_class)
+    sem = SemanticProjection(hist, free_class)
+    assert torch.equal(sem.ids, ids)
+    assert torch.equal(sem.probs, probs)
+    assert torch.equal(sem.counts, hist.sum(1))
+    assert (ids == 0).sum() > 0 and len(torch.unique(ids)) > 10  # the cases above all occur
+
+
 # ---------------------------------------------------------------------------------------------- poses
 def test_relative_pose_matches_conventions_local_to_world():
     start = np.array([2.0, -1.0, 0.3])

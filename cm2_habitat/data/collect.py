@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from habitat import VectorEnv, logger
 
-from cm2_habitat.configs import check_geometry, check_sensor_geometry, geometry_record
-from cm2_habitat.episodes import EpisodeAgent, run_episodes, split_config, split_episode_ids
+from cm2_habitat.configs import check_geometry, check_sensor_geometry
+from cm2_habitat.episodes import EpisodeAgent, data_episode_ids, run_episodes, split_config, split_episode_ids
 from cm2_habitat.observations import (
     GT_OCCUPANCY_MAP,
     GT_SEMANTIC_MAP,
@@ -36,7 +36,7 @@ from habitat_extensions.utils import folder_lock, lock_file_of
 from .dataset import gt_sample_arrays, instruction_arrays
 from .ground_truth import load_gt_actions, reference_action
 from .store import SampleStore, describe, store_geometry
-from .store_settings import check_store_for_collection
+from .store_settings import GROUND_TRUTH_SEMANTICS, check_store_for_collection
 
 
 class ReferencePathDriver:
@@ -49,15 +49,17 @@ class ReferencePathDriver:
         self.source, self.max_steps = source, max_steps
         self.gt = load_gt_actions(config, split) if source == "gt_actions" else None
 
+    def known_actions(self, episodes: list[Any], steps: list[int]) -> list[int] | None:
+        """The replayed GT actions, known before the step's observations; None for the follower."""
+        if self.gt is None:
+            return None
+        return [reference_action(self.gt[str(e.episode_id)], t, self.max_steps) for e, t in zip(episodes, steps)]
+
     def actions(self, envs: VectorEnv, episodes: list[Any], steps: list[int]) -> list[int]:
-        if self.source == "follower":
-            out = envs.call(["follower_action"] * envs.num_envs)
-        else:
-            out = []
-            return [
-                reference_action(self.gt[str(e.episode_id)], t, self.max_steps)
-                for e, t in zip(episodes, steps)
-            ]
+        known = self.known_actions(episodes, steps)
+        if known is not None:
+            return known
+        out = envs.call(["follower_action"] * envs.num_envs)
         return [int(Action.STOP) if t + 1 >= self.max_steps else a for a, t in zip(out, steps)]
 
 
@@ -99,9 +101,10 @@ class SampleCollector(EpisodeAgent):
         )
         self.per_env = [{"samples": [], "episode": None} for _ in range(envs.num_envs)]
 
-    def act(
-        self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
-    ) -> list[Any]:
+    def planned_actions(self, episodes: list[Any], steps: list[int]) -> list[Any] | None:
+        return self.driver.known_actions(episodes, steps)
+
+    def observe(self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor) -> None:
         if self.mapper.num_envs != len(episodes):  # paused envs' state is dropped in drop_env
             raise RuntimeError("mapping state out of sync with the vector env")
         maps = self.mapper.step(observations, first)
@@ -110,6 +113,11 @@ class SampleCollector(EpisodeAgent):
                 self.per_env[i] = {"samples": [], "episode": self._episode_arrays(observations, i)}
             if t % self.every == 0:
                 self.per_env[i]["samples"].append(self._sample(observations, maps, i))
+
+    def act(
+        self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
+    ) -> list[Any]:
+        self.observe(observations, episodes, steps, first)
         return self.driver.actions(self.envs, episodes, steps)
 
     @staticmethod
@@ -149,20 +157,6 @@ class SampleCollector(EpisodeAgent):
             self.pending.clear()
 
 
-def _store_meta(config: Any, geometry: MapGeometry, use_gt: bool, settings: dict[str, Any]) -> dict[str, Any]:
-    dc = config.cm2.data
-    return {
-        "split": dc.split,
-        "variant": config.cm2.model.variant,
-        "use_gt_semantics": use_gt,
-        "map_size": geometry.size,
-        "geometry": geometry_record(geometry),
-        "path_source": dc.path_source,
-        "every_n_steps": int(dc.every_n_steps),
-        "settings": settings,
-    }
-
-
 def collect_training_data(config: Any) -> dict[str, Any]:
     """Fill ``cm2.data.store_path`` with the samples of every (remaining) episode of ``cm2.data.split``; one
     collection at a time per store (a second gets a clear error; a killed one's lock is taken over)."""
@@ -174,7 +168,7 @@ def collect_training_data(config: Any) -> dict[str, Any]:
 def _collect_training_data(config: Any) -> dict[str, Any]:
     dc = config.cm2.data
     geometry = check_sensor_geometry(config)  # validates the model settings before any collecting
-    wanted = split_episode_ids(split_config(config, dc.split), int(dc.num_episodes))
+    wanted = data_episode_ids(config)
     store = SampleStore(
         dc.store_path, map_size_gb=float(dc.lmdb_map_size_gb), compression_level=int(dc.compression_level)
     )
@@ -194,10 +188,10 @@ def _collect_training_data(config: Any) -> dict[str, Any]:
         stats = describe(dc.store_path)
         logger.info(f"sample store {dc.store_path} is complete: {stats}")
         return stats
-    use_gt = bool(config.cm2.segmenter.use_gt_semantics) or config.cm2.model.variant == "cm2_gt"
+    use_gt = settings["semantics"] == GROUND_TRUTH_SEMANTICS
     device = torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
     segmenter = None if use_gt else load_segmenter(config.cm2, device)
-    store.write_meta(_store_meta(config, geometry, use_gt, settings))
+    store.write_meta({"settings": settings})  # geometry, semantics source, episodes, sampling
     logger.info(f"collecting {len(todo)} episodes ({len(done)} already stored) into {dc.store_path}")
     collector = SampleCollector(config, geometry, store, segmenter, use_gt, device)
     t0 = time.time()
@@ -232,9 +226,10 @@ class FrameCollector(EpisodeAgent):
         envs.call(["enable_semantic_frames"] * envs.num_envs)
         self.envs, self.per_env = envs, [[] for _ in range(envs.num_envs)]
 
-    def act(
-        self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
-    ) -> list[Any]:
+    def planned_actions(self, episodes: list[Any], steps: list[int]) -> list[Any] | None:
+        return self.driver.known_actions(episodes, steps)
+
+    def observe(self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor) -> None:
         if SEMANTIC_FRAME not in observations:
             raise KeyError(
                 f"segmenter frames need the {SEMANTIC_FRAME!r} observation (cm2_habitat.envs.CM2Env)"
@@ -251,9 +246,12 @@ class FrameCollector(EpisodeAgent):
                     frame["depth"] = observations["depth"][i].cpu().numpy().astype(np.float16)
                 self.per_env[i].append(frame)
                 self.count += 1
-        if self.should_stop():
-            return []
-        return self.driver.actions(self.envs, episodes, steps)
+
+    def act(
+        self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
+    ) -> list[Any]:
+        self.observe(observations, episodes, steps, first)
+        return [] if self.should_stop() else self.driver.actions(self.envs, episodes, steps)
 
     def should_stop(self) -> bool:
         return self.count >= self.budget  # enough frames: the loop ends the in-flight episodes

@@ -32,7 +32,7 @@ from habitat.sims import make_sim
 from torch.utils.data import Dataset
 
 from cm2_habitat.envs import dataset_episodes
-from cm2_habitat.episodes import split_config, split_episode_ids
+from cm2_habitat.episodes import data_episode_ids, split_config
 from habitat_extensions.conventions import Action, MapGeometry
 from habitat_extensions.registration import register_all
 from habitat_extensions.task.gt_maps import SceneMap
@@ -146,7 +146,7 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
         )
     register_all()
     cfg = split_config(config, dc.split)
-    wanted = set(split_episode_ids(cfg, int(dc.num_episodes)))
+    wanted = set(data_episode_ids(config))
     episodes = sorted(
         (e for e in dataset_episodes(cfg) if str(e.episode_id) in wanted), key=lambda e: str(e.episode_id)
     )

@@ -230,8 +230,11 @@ class SampleStore:
 
 
 def store_geometry(meta: Mapping[str, Any]) -> dict[str, Any] | None:
-    """The map geometry record of a store's meta (``geometry``; older stores name only ``map_size``), or None
-    for a store that records none."""
+    """The map geometry record of a store's meta (in its ``settings``; older stores record ``geometry`` beside
+    them or only ``map_size``), or None for a store that records none."""
+    settings = meta.get("settings") or {}
+    if "geometry" in settings:
+        return dict(settings["geometry"])
     if "geometry" in meta:
         return dict(meta["geometry"])
     if "map_size" not in meta:

@@ -17,11 +17,14 @@ from habitat_extensions.utils import file_sha256
 TRAINING_KEYS = ("geometry", "semantics")
 
 
+GROUND_TRUTH_SEMANTICS = "ground truth"
+
+
 def semantics_source(config: Any) -> Any:
     """Where chi_hat comes from: the ground truth, or the segmenter checkpoint (by its content)."""
     cm2 = config.cm2
     if bool(cm2.segmenter.use_gt_semantics) or cm2.model.variant == "cm2_gt":
-        return "ground truth"
+        return GROUND_TRUTH_SEMANTICS
     path = cm2.segmenter.checkpoint
     return {"segmenter_sha256": file_sha256(path) if os.path.isfile(path) else None}
 
@@ -39,6 +42,7 @@ def store_settings(config: Any) -> dict[str, Any]:
         "path_source": str(dc.path_source),
         "every_n_steps": int(dc.every_n_steps),
         "max_steps_per_episode": int(dc.max_steps_per_episode),
+        "spread_over_scenes": bool(dc.spread_over_scenes),
     }
 
 
@@ -58,7 +62,7 @@ def check_store_for_training(config: Any, path: str) -> None:
         return
     expected = {k: v for k, v in store_settings(config).items() if k in TRAINING_KEYS}
     no_segmenter_file = (
-        expected["semantics"] != "ground truth" and expected["semantics"]["segmenter_sha256"] is None
+        expected["semantics"] != GROUND_TRUTH_SEMANTICS and expected["semantics"]["segmenter_sha256"] is None
     )
     if no_segmenter_file and isinstance(recorded.get("semantics"), dict):
         expected.pop("semantics")  # segmenter chi_hat either way; no file to compare the store's with

@@ -173,13 +173,25 @@ class _CropOccupancy(OccupancyProjection):
         return self._probs
 
 
-class SemanticProjection(NamedTuple):
-    """Projected labels: probs (B, C, S, S) per-cell mean class probabilities (class 0 = void where no point
-    fell); ids (B, S, S) uint8 per-cell class; counts (B, S, S) float number of points per cell."""
+class SemanticProjection:
+    """Projected labels: ids (B, S, S) uint8 per-cell class; counts (B, S, S) float number of points (class
+    mass) per cell; probs (B, C, S, S) per-cell mean class probabilities (class 0 = void where no point fell),
+    computed on first access (chi_hat needs only the ids)."""
 
-    probs: torch.Tensor
-    ids: torch.Tensor
-    counts: torch.Tensor
+    def __init__(self, hist: torch.Tensor, free_class: Optional[int]) -> None:
+        self._hist = hist
+        self.counts = hist.sum(1)
+        self.ids = _histogram_to_ids(hist, self.counts, free_class)
+        self._probs: Optional[torch.Tensor] = None
+
+    @property
+    def probs(self) -> torch.Tensor:
+        if self._probs is None:
+            counts = self.counts
+            probs = self._hist / counts.clamp(min=1e-12).unsqueeze(1)
+            probs[:, 0] = torch.where(counts > 1e-6, probs[:, 0], torch.ones_like(counts))
+            self._probs = probs
+        return self._probs
 
 
 class _Workspace:
@@ -401,15 +413,18 @@ class GroundProjector:
         class other than ``free_class`` (the floor class, e.g. CM2's free-space) beats ``free_class`` --
         the top-down view shows objects over the floor, as the ground-truth maps do.
         """
-        s, batch, index = self.geometry.size, points.cell.shape[0], points.cell
+        s, batch = self.geometry.size, points.cell.shape[0]
         cells = (s + 2) ** 2
-        use = points.code > 0
+        # Unused pixels go to the padded grid's corner cell, which is cropped away: adding nothing is exact
+        # and skips a (B, C, N) multiply by the mask.
+        index = torch.where(points.code > 0, points.cell, torch.zeros_like(points.cell))
         if not labels.is_floating_point():
             ids = labels.reshape(batch, -1).to(device=self.device, dtype=torch.long)
             if ids.numel() and (ids.min() < 0 or ids.max() >= num_classes):
                 raise ValueError(f"label ids must be in [0, {num_classes}), got [{ids.min()}, {ids.max()}]")
             hist = torch.zeros(batch, num_classes * cells, device=self.device)
-            hist.scatter_add_(1, ids * cells + index, (use & (ids > 0)).float())
+            index = torch.where(ids > 0, index, torch.zeros_like(index))  # void pixels add nothing either
+            hist.scatter_add_(1, ids * cells + index, torch.ones_like(index, dtype=hist.dtype))
         else:
             if labels.dim() != 4 or labels.shape[1] != num_classes:
                 raise ValueError(
@@ -417,27 +432,37 @@ class GroundProjector:
                 )
             probs_px = labels.reshape(batch, num_classes, -1).to(device=self.device, dtype=torch.float32)
             hist = torch.zeros(batch, num_classes, cells, device=self.device)
-            hist.scatter_add_(2, index.unsqueeze(1).expand(-1, num_classes, -1), probs_px * use.unsqueeze(1))
+            hist.scatter_add_(2, index.unsqueeze(1).expand(-1, num_classes, -1), probs_px)
         hist = hist.view(batch, num_classes, s + 2, s + 2)[:, :, 1:-1, 1:-1]
-        return _histogram_to_semantics(hist, free_class)
+        return SemanticProjection(hist, free_class)
 
 
-def _histogram_to_semantics(hist: torch.Tensor, free_class: Optional[int]) -> SemanticProjection:
-    """Per-cell class mass (B, C, S, S) -> :class:`SemanticProjection` (void where the mass is 0)."""
-    counts = hist.sum(1)
-    seen = counts > 1e-6
-    probs = hist / counts.clamp(min=1e-12).unsqueeze(1)
-    probs[:, 0] = torch.where(seen, probs[:, 0], torch.ones_like(counts))
+def _first_argmax(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(argmax over dim 1, the first index on a tie, as torch.argmax; the max) of a (B, C, ...) float tensor.
+
+    On the CPU torch.argmax along the strided class dim is ~4x slower than this amax, a compare and a weighted
+    amax (index C - c for class c, so the first maximal class has the largest weight)."""
+    num = x.shape[1]
+    best = x.amax(1, keepdim=True)
+    weights = torch.arange(num, 0, -1, dtype=x.dtype, device=x.device).view(1, num, *([1] * (x.dim() - 2)))
+    first = num - torch.eq(x, best).to(x.dtype).mul_(weights).amax(1)
+    return first.long().clamp_(0, num - 1), best.squeeze(1)  # (clamped: a NaN row matches no class)
+
+
+def _histogram_to_ids(hist: torch.Tensor, counts: torch.Tensor, free_class: Optional[int]) -> torch.Tensor:
+    """Per-cell class mass (B, C, S, S) and its sum over classes -> (B, S, S) uint8 class ids: the class of
+    most mass (the first on a tie), never void where something was seen (void = 0 where nothing was); any class
+    other than ``free_class`` beats ``free_class``, which competes as itself only where no other has mass."""
     ranked = hist.clone()
-    ranked[:, 0] = -1.0  # void never wins where something was seen
+    ranked[:, 0] = -1.0
     if free_class is not None:
-        # The floor class only wins where nothing else was seen.
-        others = ranked.clone()
-        others[:, free_class] = -1.0
-        has_other = others.amax(1) > 1e-6
-        ranked[:, free_class] = torch.where(has_other, torch.full_like(counts, -0.5), ranked[:, free_class])
-    ids = torch.where(seen, ranked.argmax(1), torch.zeros_like(counts, dtype=torch.long)).to(torch.uint8)
-    return SemanticProjection(probs, ids, counts)
+        ranked[:, free_class] = -1.0
+    best, best_mass = _first_argmax(ranked)
+    if free_class is not None:
+        free = hist[:, free_class]
+        free_wins = (best_mass <= 1e-6) & ((free > best_mass) | ((free == best_mass) & (best > free_class)))
+        best = torch.where(free_wins, torch.full_like(best, free_class), best)
+    return torch.where(counts > 1e-6, best, torch.zeros_like(best)).to(torch.uint8)
 
 
 def occupancy_one_hot(ids: torch.Tensor) -> torch.Tensor:
@@ -706,7 +731,7 @@ class GlobalMap:
         sampled = F.grid_sample(
             self.semantics, self._crop_grid(pose, size), mode=mode, padding_mode="zeros", align_corners=False
         )
-        return _histogram_to_semantics(sampled, free_class)
+        return SemanticProjection(sampled, free_class)
 
 
 __all__ = [
