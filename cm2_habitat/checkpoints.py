@@ -148,6 +148,13 @@ def content_sha256(checkpoint: dict) -> str:
     return tensors_sha256(leaves, list(leaves))
 
 
+def weights_sha256(checkpoint: dict) -> str:
+    """sha256 of the weights alone: what an evaluation's numbers depend on (unlike :func:`content_sha256`, it
+    stays the same when the next checkpoint drops this one's optimizer state)."""
+    leaves = _tensor_leaves(checkpoint["state_dict"], "state_dict")
+    return tensors_sha256(leaves, list(leaves))
+
+
 def _save_hashed(checkpoint: dict, path: str | Path) -> None:
     atomic_torch_save({**checkpoint, "content_sha256": content_sha256(checkpoint)}, path)
 
@@ -245,4 +252,5 @@ __all__ = [
     "set_rng_state",
     "text_encoder_record",
     "trainable_state_dict",
+    "weights_sha256",
 ]

@@ -33,7 +33,7 @@ from habitat.config import read_write
 from habitat_baselines.common.tensorboard_utils import TensorboardWriter, get_writer
 from omegaconf import OmegaConf
 
-from cm2_habitat.checkpoints import CheckpointError, content_sha256, list_checkpoints, load_checkpoint_file
+from cm2_habitat.checkpoints import CheckpointError, list_checkpoints, load_checkpoint_file, weights_sha256
 from cm2_habitat.configs import check_sensor_geometry
 from cm2_habitat.data.store_settings import semantics_source
 from cm2_habitat.envs import AGENT_STATE_KEY, dataset_episodes
@@ -61,7 +61,7 @@ from cm2_habitat.pictures import EpisodeFrames, EpisodeView, step_picture
 from cm2_habitat.policy import CM2Policy, episode_to_world_xyz
 from habitat_extensions.conventions import yaw_from_quaternion_coeffs
 from habitat_extensions.task.sensors import get_tokenizer
-from habitat_extensions.utils import atomic_write_json, folder_lock
+from habitat_extensions.utils import atomic_write_json, folder_lock, lock_file_of
 
 
 def with_checkpoint_model(config: Any, checkpoint: dict) -> Any:
@@ -260,7 +260,10 @@ def evaluation_settings(config: Any, checkpoint_path: str, checkpoint: dict, dev
     model merged in). Its hash (:func:`settings_key`) keys the stats file and the per-episode records."""
     hb, cm2 = config.habitat_baselines, config.cm2
     return {
-        "checkpoint": {"file": os.path.basename(checkpoint_path), "sha256": content_sha256(checkpoint)},
+        "checkpoint": {
+            "file": os.path.basename(checkpoint_path),
+            "weights_sha256": weights_sha256(checkpoint),
+        },
         "split": str(hb.eval.split),
         "test_episode_count": int(hb.test_episode_count),
         "max_episode_steps": int(config.habitat.environment.max_episode_steps),
@@ -322,7 +325,7 @@ def evaluate_checkpoint(
     if todo:
         n_env = min(int(hb.num_environments), len({e.scene_id for e in dataset_episodes(cfg)}), len(todo))
         policy = CM2Policy.from_config(config, device=device, num_envs=max(n_env, 1))
-        policy.load_checkpoint(checkpoint_path)
+        policy.load_checkpoint(checkpoint_path, checkpoint)
         frames = None
         if config.cm2.eval.save_frames:
             frames = EpisodeFrames(
@@ -365,7 +368,9 @@ def evaluate_checkpoint(
 def evaluate_checkpoints(config: Any, device: torch.device) -> list[dict[str, Any]]:
     out_dir = Path(config.cm2.eval.output_dir)
     rank = distributed_ranks()[0]
-    lock = out_dir / (".lock" if rank == 0 else f".lock.rank{rank}")  # rank 0's excludes another run
+    lock = lock_file_of(out_dir)  # beside the folder, as every output folder's; rank 0's excludes another run
+    if rank > 0:
+        lock = lock.with_name(f"{lock.name}.rank{rank}")
     with folder_lock(lock, f"evaluation output folder {out_dir} (cm2.eval.output_dir)"):
         return _evaluate_checkpoints_locked(config, device)
 

@@ -86,7 +86,7 @@ def run_inference(config: Any, device: torch.device) -> str:
     if todo:
         n_env = min(int(config.habitat_baselines.num_environments), len(todo))
         policy = CM2Policy.from_config(config, device=device, num_envs=max(n_env, 1))
-        policy.load_checkpoint(ckpt_path)
+        policy.load_checkpoint(ckpt_path, checkpoint)
         partial.parent.mkdir(parents=True, exist_ok=True)
         agent = InferenceAgent(policy, rank_file(partial, rank, world_size), predictions, key)
         run_episodes(cfg, todo, agent, desc=f"inference {inf.split}")

@@ -126,9 +126,11 @@ class CM2Policy(nn.Module, Policy):
             device,
         )
 
-    def load_checkpoint(self, path: str) -> dict:
-        """Load a checkpoint's weights (its map geometry must be this model's), then prepare for inference."""
-        checkpoint = load_checkpoint_file(path)
+    def load_checkpoint(self, path: str, checkpoint: dict | None = None) -> dict:
+        """Load a checkpoint's weights (its map geometry must be this model's), then prepare for inference.
+        ``checkpoint``: the file's contents when already loaded (:func:`load_checkpoint_file`)."""
+        if checkpoint is None:
+            checkpoint = load_checkpoint_file(path)
         check_geometry(
             checkpoint_geometry(checkpoint),
             self.geometry,

@@ -3,14 +3,13 @@ loading of checkpoints written the older way, and the map geometry recorded and 
 
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
 import pytest
 import torch
 from habitat_baselines.common.tensorboard_utils import TensorboardWriter
-from tiny_config import TINY_MODEL
+from tiny_config import logged_losses, tiny_training_config
 
 import cm2_habitat.evaluation as evaluation
 from cm2_habitat.checkpoints import (
@@ -25,38 +24,17 @@ from cm2_habitat.data.dataset import CM2SampleDataset
 from cm2_habitat.data.synthetic import write_synthetic_store
 from cm2_habitat.evaluation import evaluate_checkpoint
 from cm2_habitat.policy import CM2Policy
-from cm2_habitat.registration import compose_config, register_all
+from cm2_habitat.registration import register_all
 from cm2_habitat.trainer import CM2Trainer
 from habitat_extensions.conventions import MapGeometry
 
 register_all()
 
-TINY = [
-    "cm2.stage=train",
-    *TINY_MODEL,
-    "cm2.train.batch_size=2",
-    "cm2.train.image_interval=0",
-    "habitat_baselines.log_interval=1",
-    "habitat_baselines.checkpoint_interval=2",
-    "cm2.segmenter.use_gt_semantics=True",
-]
+CHECKPOINTED = ["habitat_baselines.checkpoint_interval=2", "cm2.segmenter.use_gt_semantics=True"]
 
 
 def make_config(tmp: Path, *overrides: str):
-    return compose_config(
-        "cm2",
-        [
-            *TINY,
-            f"cm2.data.store_path={tmp / 'store'}",
-            f"habitat_baselines.checkpoint_folder={tmp / 'ckpt'}",
-            f"habitat_baselines.tensorboard_dir={tmp / 'tb'}",
-            *overrides,
-        ],
-    )
-
-
-def losses(tmp: Path) -> list[dict]:
-    return [json.loads(line) for line in (tmp / "tb" / "losses.jsonl").read_text().splitlines()]
+    return tiny_training_config(tmp, *CHECKPOINTED, *overrides)
 
 
 @pytest.fixture(scope="module")
@@ -83,6 +61,27 @@ def test_checkpoints_hold_trainable_weights_and_the_optimizer_only_in_the_latest
     # The frozen transformer is most of the tiny model: the saved weights are under a third of its parameters.
     saved = sum(v.numel() for v in last["state_dict"].values())
     assert saved < sum(v.numel() for v in model.state_dict().values()) / 3
+
+
+def test_the_evaluation_key_follows_the_weights_not_the_optimizer_state(trained: Path) -> None:
+    """A checkpoint's optimizer state is dropped once the next one is written: its evaluation settings (which
+    key the stats and per-episode records) must not change then, and must change with any weight."""
+    from cm2_habitat.checkpoints import weights_sha256
+
+    latest = load_checkpoint_file(str(trained / "ckpt" / "ckpt.1.pth"))
+    assert "optimizer" in latest
+    stripped = {k: v for k, v in latest.items() if k != "optimizer"}
+    config = evaluation.with_checkpoint_model(make_config(trained), latest)
+    settings = [
+        evaluation.evaluation_settings(config, "ckpt.1.pth", c, torch.device("cpu"))
+        for c in (latest, stripped)
+    ]
+    assert settings[0] == settings[1] and settings[0]["checkpoint"]["weights_sha256"] == weights_sha256(
+        latest
+    )
+    name = next(iter(latest["state_dict"]))
+    changed = {**stripped, "state_dict": {**latest["state_dict"], name: latest["state_dict"][name] + 1.0}}
+    assert weights_sha256(changed) != weights_sha256(latest)
 
 
 def _write_old_style(checkpoint_path: Path, out: Path) -> None:
@@ -116,8 +115,8 @@ def test_a_checkpoint_written_the_old_way_still_loads_and_resumes(trained: Path,
 
     for run in (old_run, new_run):  # resume both to update 6: the same losses
         CM2Trainer(make_config(run, "habitat_baselines.num_updates=6")).train()
-    assert [r["update"] for r in losses(old_run)] == [4, 5]
-    assert losses(old_run) == losses(new_run)
+    assert [r["update"] for r in logged_losses(old_run)] == [4, 5]
+    assert logged_losses(old_run) == logged_losses(new_run)
 
 
 def test_another_frozen_encoder_is_a_clear_error(trained: Path, tmp_path: Path) -> None:

@@ -17,6 +17,7 @@ import torch
 from tiny_config import TINY_MODEL
 
 from cm2_habitat.data.collect import collect_training_data
+from cm2_habitat.evaluation import evaluate_checkpoints
 from cm2_habitat.registration import compose_config
 from cm2_habitat.training import Ranks, train_cm2
 from habitat_extensions.embedded.datasets import generate as gen
@@ -117,3 +118,8 @@ def test_collection_and_training_refuse_a_folder_another_run_holds(tmp_path: Pat
         with pytest.raises(FolderLockedError, match=rf"checkpoint folder {ckpts} .* is in use"):
             train_cm2(config, torch.device("cpu"), Ranks())
     assert not ckpts.exists() or not any(ckpts.iterdir())  # the lock lives beside the folder
+    out = tmp_path / "eval"
+    with folder_lock(lock_file_of(out), "an evaluation"):
+        with pytest.raises(FolderLockedError, match=rf"evaluation output folder {out} .* is in use"):
+            evaluate_checkpoints(compose_config("cm2", [f"cm2.eval.output_dir={out}"]), torch.device("cpu"))
+    assert not out.exists()  # beside the folder too: the output folder holds only outputs

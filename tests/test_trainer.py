@@ -13,40 +13,17 @@ from pathlib import Path
 import pytest
 import torch
 from hydra.errors import ConfigCompositionException
-from tiny_config import TINY_MODEL
+from tiny_config import TINY_TRAINING, logged_losses, tiny_training_config
 
 from cm2_habitat.checkpoints import list_checkpoints, load_checkpoint_file, model_from_checkpoint
 from cm2_habitat.data.synthetic import write_synthetic_store
-from cm2_habitat.registration import compose_config, register_all
+from cm2_habitat.registration import register_all
 from cm2_habitat.trainer import CM2Trainer
 from cm2_habitat.training import NonFiniteLossError
 
 register_all()
 
-TINY = [
-    "cm2.stage=train",
-    *TINY_MODEL,
-    "cm2.train.batch_size=2",
-    "cm2.train.image_interval=0",
-    "habitat_baselines.log_interval=1",
-]
-
-
-def make_config(tmp: Path, *overrides: str):
-    return compose_config(
-        "cm2",
-        [
-            *TINY,
-            f"cm2.data.store_path={tmp / 'store'}",
-            f"habitat_baselines.checkpoint_folder={tmp / 'ckpt'}",
-            f"habitat_baselines.tensorboard_dir={tmp / 'tb'}",
-            *overrides,
-        ],
-    )
-
-
-def losses(tmp: Path) -> list[dict]:
-    return [json.loads(line) for line in (tmp / "tb" / "losses.jsonl").read_text().splitlines()]
+make_config = tiny_training_config
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +51,7 @@ def test_resume_after_interruption_reproduces_losses(tmp_path: Path, store: Path
     with open(interrupted / "tb" / "losses.jsonl", "a") as f:
         f.write(json.dumps({"update": 4, "loss": -1.0}) + "\n")
     CM2Trainer(make_config(interrupted, *common, "habitat_baselines.num_updates=6")).train()
-    a, b = losses(full), losses(interrupted)
+    a, b = logged_losses(full), logged_losses(interrupted)
     assert [r["update"] for r in b] == list(range(6))
     assert [r["loss"] for r in a] == [r["loss"] for r in b]  # bitwise identical, dropout included
     assert len({r["loss"] for r in a}) > 1  # it did train
@@ -181,7 +158,7 @@ def test_ddp_two_cpu_processes_over_gloo(tmp_path: Path, store: Path) -> None:
         "-m",
         "habitat_baselines.run",
         "--config-name=cm2",
-        *TINY,
+        *TINY_TRAINING,
         f"cm2.data.store_path={tmp_path / 'store'}",
         f"habitat_baselines.checkpoint_folder={tmp_path / 'ckpt'}",
         f"habitat_baselines.tensorboard_dir={tmp_path / 'tb'}",
@@ -197,7 +174,7 @@ def test_ddp_two_cpu_processes_over_gloo(tmp_path: Path, store: Path) -> None:
     assert isinstance(ckpt["extra_state"]["rng"], list) and len(ckpt["extra_state"]["rng"]) == 2
     # Each rank consumed its own half of every epoch: 3 updates x batch 2 per rank.
     assert ckpt["extra_state"]["samples_seen"] == 6
-    assert [r["update"] for r in losses(tmp_path)] == [0, 1, 2]
+    assert [r["update"] for r in logged_losses(tmp_path)] == [0, 1, 2]
 
 
 def _train_cmd(d: Path, *overrides: str) -> list[str]:
@@ -206,7 +183,7 @@ def _train_cmd(d: Path, *overrides: str) -> list[str]:
         "-m",
         "habitat_baselines.run",
         "--config-name=cm2",
-        *TINY,
+        *TINY_TRAINING,
         f"cm2.data.store_path={d / 'store'}",
         f"habitat_baselines.checkpoint_folder={d / 'ckpt'}",
         f"habitat_baselines.tensorboard_dir={d / 'tb'}",
@@ -240,8 +217,8 @@ def test_sigkill_then_resume_reproduces_losses(tmp_path: Path, store: Path) -> N
     )
     _kill_when(proc, killed / "ckpt" / "ckpt.1.pth")
     subprocess.run(_train_cmd(killed, *overrides), cwd=killed, check=True, capture_output=True, timeout=600)
-    assert [r["loss"] for r in losses(full)] == [r["loss"] for r in losses(killed)]
-    assert [r["update"] for r in losses(killed)] == list(range(10))
+    assert [r["loss"] for r in logged_losses(full)] == [r["loss"] for r in logged_losses(killed)]
+    assert [r["update"] for r in logged_losses(killed)] == list(range(10))
 
 
 @pytest.mark.slow
@@ -272,8 +249,8 @@ def test_sigkill_after_a_resume_point_resumes_from_it(tmp_path: Path, store: Pat
     assert f"resuming from {killed / 'ckpt' / 'resume.pth'} at update {point['extra_state']['update']}" in (
         again.stdout + again.stderr
     )
-    assert [r["loss"] for r in losses(full)] == [r["loss"] for r in losses(killed)]
-    assert [r["update"] for r in losses(killed)] == list(range(8))
+    assert [r["loss"] for r in logged_losses(full)] == [r["loss"] for r in logged_losses(killed)]
+    assert [r["update"] for r in logged_losses(killed)] == list(range(8))
     assert sorted(p.name for p in (killed / "ckpt").iterdir()) == ["ckpt.0.pth"]
     a = load_checkpoint_file(str(full / "ckpt" / "ckpt.0.pth"))["state_dict"]
     b = load_checkpoint_file(str(killed / "ckpt" / "ckpt.0.pth"))["state_dict"]
