@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ab import ROOT, Timers, baseline_tree, load_average, medians, prepare_world, run_child
+from bench_common import ROOT, Timers, baseline_tree, load_average, medians, prepare_world, run_child
 
 from habitat_extensions.utils import atomic_write_json
 
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
                 "today": None,
             }
 
-        def measure(name: str, tree: Path | None, downsample: int, tag: str, profile: bool = False) -> dict:
+        def measure(tree: Path | None, downsample: int, tag: str, profile: bool = False) -> dict:
             child_args = ["--work", str(work), "--child", f"{tag}:{downsample}"] + ["--profile"] * profile
             proc = run_child(__file__, tree, cwd, child_args)
             return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -149,12 +149,11 @@ def main(argv: list[str] | None = None) -> int:
             runs: dict[str, list[dict]] = {name: [] for name in trees}
             for r in range(args.repeats):
                 for name, tree in trees.items():  # interleaved: baseline, today, baseline, today, ...
-                    runs[name].append(measure(name, tree, downsample, f"{name.split()[0]}-{downsample}-{r}"))
+                    runs[name].append(measure(tree, downsample, f"{name.split()[0]}-{downsample}-{r}"))
             rates[f"downsample {downsample}"] = runs
         result["rates"] = medians(rates, ("samples_per_s", "loop_samples_per_s"))
         result["profile"] = {
-            f"downsample {d}": measure("today", None, d, f"profile-{d}", profile=True)
-            for d in args.downsample
+            f"downsample {d}": measure(None, d, f"profile-{d}", profile=True) for d in args.downsample
         }
     result["load_after"] = load_average()
     args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from ab import ROOT, Timers, baseline_tree, load_average, medians, prepare_world, run_child
+from bench_common import ROOT, Timers, baseline_tree, load_average, medians, prepare_world, run_child
 from habitat_baselines.common.tensorboard_utils import TensorboardWriter
 from omegaconf import OmegaConf
 
@@ -116,7 +116,7 @@ def eval_run(variant: str, work: Path, ckpts: Path, out: Path, episodes: int, st
 def child(
     tree: Path | None, work: Path, *args: str, threads: int | None = None
 ) -> subprocess.CompletedProcess:
-    """This script in a fresh process (:func:`ab.run_child`) with ``--work``."""
+    """This script in a fresh process (:func:`bench_common.run_child`) with ``--work``."""
     return run_child(__file__, tree, work / "cwd", ["--work", str(work), *args], threads)
 
 

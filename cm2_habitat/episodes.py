@@ -3,7 +3,9 @@
 :func:`run_episodes` owns the environments (construction, reset, stepping, pausing an env once its episodes are
 done, closing); what happens at each step is an :class:`EpisodeAgent`'s: it chooses the actions and keeps its
 own per-environment state, which the loop tells it to reset (``first``), finish (:meth:`EpisodeAgent.end_episode`)
-or drop (:meth:`EpisodeAgent.drop_env`, when an env is paused).
+or drop (:meth:`EpisodeAgent.drop_env`, when an env is paused). An agent whose actions do not depend on the
+observations (collection replaying the reference actions) gives them first, and the workers step while it takes
+the observations in.
 
 Past one machine (torchrun or SLURM's variables, a torch.distributed group): :func:`episode_share` gives each rank
 its block of a split's sorted episode ids and :func:`gather_episode_results` merges what every rank finished, so
@@ -131,8 +133,8 @@ class EpisodeAgent:
     """What :func:`run_episodes` calls; the defaults do nothing. Env indices are those of the running envs."""
 
     # Whether this process's torch threads leave a core to every env worker (envs.leave_cores_to_workers), or
-    # take every core (envs.use_all_cores): the loop alternates act (here) and step (the workers), so the
-    # workers are idle while this process computes.
+    # take every core (envs.use_all_cores, right when the loop alternates act here and step in the workers, so
+    # that the workers are idle while this process computes; with planned actions both run at once).
     leaves_cores_to_workers: bool = True
 
     def begin(self, envs: VectorEnv) -> None:
@@ -153,11 +155,12 @@ class EpisodeAgent:
 
     def observe(self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor) -> None:
         """Take a step's observations in; called instead of :meth:`act` when :meth:`planned_actions` gave the
-        actions (same arguments)."""
+        actions (same arguments). The envs are stepping meanwhile: never call them (``envs.call``) here."""
         raise NotImplementedError
 
     def should_stop(self) -> bool:
-        """True ends every running episode after this step's :meth:`act` (with an empty info)."""
+        """True ends every running episode after this step's :meth:`act` or :meth:`observe` (with an empty
+        info)."""
         return False
 
     def after_step(self, infos: list[dict]) -> None:

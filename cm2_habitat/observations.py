@@ -105,7 +105,8 @@ def segment(
     logits = segmenter(image)
     if downsample > 1:
         # The net's logits are channels-last; upsampled and softmaxed in that layout they cost ~2.5x more on
-        # the CPU (softmax over the class dim converts the full-size tensor), for the same bits.
+        # the CPU (softmax over the class dim converts the full-size tensor). Same bits with bf16 weights;
+        # float32 logits differ by rounding (<= 3e-8 in a probability: the two upsampling kernels).
         logits = F.interpolate(logits.contiguous(), size=size, mode="bilinear", align_corners=False)
     return logits.softmax(dim=1)
 

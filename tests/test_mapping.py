@@ -221,6 +221,8 @@ def test_semantic_ids_follow_the_per_cell_rule_on_ties_and_empty_cells(free_clas
     assert torch.equal(sem.probs, probs)
     assert torch.equal(sem.counts, hist.sum(1))
     assert (ids == 0).sum() > 0 and len(torch.unique(ids)) > 10  # the cases above all occur
+    with pytest.raises(ValueError, match="other than void"):
+        SemanticProjection(hist, 0)
 
 
 # ---------------------------------------------------------------------------------------------- poses

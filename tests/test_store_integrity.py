@@ -120,6 +120,11 @@ def test_collection_never_appends_with_other_settings(tmp_path: Path) -> None:
     segmenter = _config(tmp_path, "cm2.segmenter.use_gt_semantics=False")
     with pytest.raises(StoreError, match=r"semantics: store 'ground truth', config \{'segmenter_sha256'"):
         check_store_for_collection(recorded, segmenter, "store")
+    # A store from before the episode pick was recorded took the first ids: it never grows by a spread pick.
+    older = {k: v for k, v in recorded.items() if k != "spread_over_scenes"}
+    assert check_store_for_collection(older, _config(tmp_path), "store") == recorded
+    with pytest.raises(StoreError, match=r"spread_over_scenes: store False, config True"):
+        check_store_for_collection(older, _config(tmp_path, "cm2.data.spread_over_scenes=True"), "store")
 
 
 def test_training_refuses_a_store_of_other_semantics_or_variant(tmp_path: Path) -> None:

@@ -46,9 +46,15 @@ def store_settings(config: Any) -> dict[str, Any]:
     }
 
 
+# What a store that records settings but not these (collected before they existed) was collected with.
+SETTINGS_BEFORE_RECORDED = {"spread_over_scenes": False}
+
+
 def check_store_for_collection(recorded: dict[str, Any] | None, config: Any, path: str) -> dict[str, Any]:
     """The config's store settings, after checking that a store being resumed was collected with them."""
     expected = store_settings(config)
+    if recorded:
+        recorded = {**SETTINGS_BEFORE_RECORDED, **recorded}
     check_store_settings(recorded, expected, path)
     return expected
 

@@ -453,6 +453,8 @@ def _histogram_to_ids(hist: torch.Tensor, counts: torch.Tensor, free_class: Opti
     """Per-cell class mass (B, C, S, S) and its sum over classes -> (B, S, S) uint8 class ids: the class of
     most mass (the first on a tie), never void where something was seen (void = 0 where nothing was); any class
     other than ``free_class`` beats ``free_class``, which competes as itself only where no other has mass."""
+    if free_class == 0:
+        raise ValueError("free_class must be a class other than void (0)")
     ranked = hist.clone()
     ranked[:, 0] = -1.0
     if free_class is not None:

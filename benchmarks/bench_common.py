@@ -31,7 +31,9 @@ def prepare_world(work: Path, data: Path | None, scenes: int, episodes_per_scene
             str(episodes_per_scene),
             "--no-progress",
         ]
-        subprocess.run(generate, check=True, capture_output=True)
+        proc = subprocess.run(generate, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise RuntimeError(f"generating the benchmark world failed:\n{proc.stderr[-4000:]}")
     cwd = work / "cwd"
     (cwd / "data").mkdir(parents=True, exist_ok=True)
     for name in ("datasets", "scene_datasets"):
