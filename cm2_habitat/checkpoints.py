@@ -139,20 +139,24 @@ def _tensor_leaves(value: Any, prefix: str) -> dict[str, torch.Tensor]:
     return out
 
 
-def content_sha256(checkpoint: dict) -> str:
-    """sha256 of the checkpoint's tensors (:data:`HASHED_KEYS`), independent of how torch lays out the file."""
+def _entries_sha256(checkpoint: dict, keys: tuple[str, ...]) -> str:
+    """sha256 of the tensors under ``keys``, independent of how torch lays out the file."""
     leaves: dict[str, torch.Tensor] = {}
-    for key in HASHED_KEYS:
+    for key in keys:
         if key in checkpoint:
             leaves.update(_tensor_leaves(checkpoint[key], key))
     return tensors_sha256(leaves, list(leaves))
 
 
+def content_sha256(checkpoint: dict) -> str:
+    """sha256 of the checkpoint's tensors (:data:`HASHED_KEYS`)."""
+    return _entries_sha256(checkpoint, HASHED_KEYS)
+
+
 def weights_sha256(checkpoint: dict) -> str:
     """sha256 of the weights alone: what an evaluation's numbers depend on (unlike :func:`content_sha256`, it
     stays the same when the next checkpoint drops this one's optimizer state)."""
-    leaves = _tensor_leaves(checkpoint["state_dict"], "state_dict")
-    return tensors_sha256(leaves, list(leaves))
+    return _entries_sha256(checkpoint, ("state_dict",))
 
 
 def _save_hashed(checkpoint: dict, path: str | Path) -> None:

@@ -53,36 +53,39 @@ def split_config(config: Any, split: str) -> Any:
     return cfg
 
 
-def split_episode_ids(cfg: Any, limit: int = -1, spread_over_scenes: bool = False) -> list[str]:
-    """The sorted episode ids of ``cfg``'s split; an empty split is an error. With ``limit`` > 0 only that many:
-    the first ids, or with ``spread_over_scenes`` a round-robin over the scenes (sorted) of each scene's sorted
-    ids, so that every scene gives its share."""
-    episodes = dataset_episodes(cfg)
-    ids = sorted(str(e.episode_id) for e in episodes)
-    if not ids:
+def split_episodes(cfg: Any, limit: int = -1, spread_over_scenes: bool = False) -> list[Any]:
+    """The episodes of ``cfg``'s split in sorted id order; an empty split is an error. With ``limit`` > 0 only
+    that many: the first ids, or with ``spread_over_scenes`` a round-robin over the scenes (sorted) of each
+    scene's sorted ids, so that every scene gives its share."""
+    episodes = sorted(dataset_episodes(cfg), key=lambda e: str(e.episode_id))
+    if not episodes:
         raise ValueError(
             f"split {cfg.habitat.dataset.split!r} of {cfg.habitat.dataset.data_path} has no episodes"
         )
-    if limit <= 0 or limit >= len(ids):
-        return ids
+    if limit <= 0 or limit >= len(episodes):
+        return episodes
     if not spread_over_scenes:
-        return ids[:limit]
-    by_scene: dict[str, list[str]] = {}
-    for e in episodes:
-        by_scene.setdefault(str(e.scene_id), []).append(str(e.episode_id))
-    queues = [sorted(by_scene[scene]) for scene in sorted(by_scene)]
-    picked: list[str] = []
+        return episodes[:limit]
+    by_scene: dict[str, list[Any]] = {}
+    for e in episodes:  # each scene's list stays in id order
+        by_scene.setdefault(str(e.scene_id), []).append(e)
+    queues = [by_scene[scene] for scene in sorted(by_scene)]
+    picked: list[Any] = []
     for depth in range(max(len(q) for q in queues)):
         picked += [q[depth] for q in queues if depth < len(q)]
-    return sorted(picked[:limit])
+    return sorted(picked[:limit], key=lambda e: str(e.episode_id))
 
 
-def data_episode_ids(config: Any) -> list[str]:
+def split_episode_ids(cfg: Any, limit: int = -1, spread_over_scenes: bool = False) -> list[str]:
+    """The ids of :func:`split_episodes`."""
+    return [str(e.episode_id) for e in split_episodes(cfg, limit, spread_over_scenes)]
+
+
+def data_episodes(config: Any) -> list[Any]:
     """The episodes training data comes from: ``cm2.data.num_episodes`` of ``cm2.data.split``, picked as
     ``cm2.data.spread_over_scenes`` says (collection and ground-truth samples alike)."""
     dc = config.cm2.data
-    cfg = split_config(config, dc.split)
-    return split_episode_ids(cfg, int(dc.num_episodes), bool(dc.spread_over_scenes))
+    return split_episodes(split_config(config, dc.split), int(dc.num_episodes), bool(dc.spread_over_scenes))
 
 
 def distributed_ranks() -> tuple[int, int]:
@@ -226,13 +229,14 @@ def _run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: s
         steps, first = [0] * envs.num_envs, [True] * envs.num_envs
         bar = tqdm.tqdm(total=sum(remaining), desc=desc, dynamic_ncols=True)
         while envs.num_envs > 0:
+            step = (batch_obs(observations), episodes, steps, torch.tensor(first))
             planned = agent.planned_actions(episodes, steps)
             if planned is None:
-                actions = agent.act(batch_obs(observations), episodes, steps, torch.tensor(first))
+                actions = agent.act(*step)
             else:  # the workers step while this process takes the observations in
                 actions = planned
                 envs.async_step(actions)
-                agent.observe(batch_obs(observations), episodes, steps, torch.tensor(first))
+                agent.observe(*step)
             if agent.should_stop():
                 if planned is not None:
                     envs.wait_step()  # drain the pipes; the step is not counted
@@ -276,7 +280,7 @@ __all__ = [
     "EnvironmentWorkerError",
     "EpisodeAgent",
     "action_of",
-    "data_episode_ids",
+    "data_episodes",
     "distributed_ranks",
     "episode_share",
     "from_rank0",
@@ -284,4 +288,5 @@ __all__ = [
     "run_episodes",
     "split_config",
     "split_episode_ids",
+    "split_episodes",
 ]

@@ -80,7 +80,7 @@ def test_fewer_training_episodes_spread_over_the_houses(monkeypatch: pytest.Monk
     scene_of = {str(e.episode_id): e.scene_id for e in fake}
 
     def pick(*overrides: str) -> list[str]:
-        return episodes.data_episode_ids(compose_config("cm2_gt", list(overrides)))
+        return [str(e.episode_id) for e in episodes.data_episodes(compose_config("cm2_gt", list(overrides)))]
 
     first = pick("cm2.data.num_episodes=6")
     assert first == sorted(str(i) for i in range(15))[:6]  # string order: 0, 1, 10, 11, 12, 13

@@ -18,7 +18,7 @@ import torch
 from habitat import VectorEnv, logger
 
 from cm2_habitat.configs import check_geometry, check_sensor_geometry
-from cm2_habitat.episodes import EpisodeAgent, data_episode_ids, run_episodes, split_config, split_episode_ids
+from cm2_habitat.episodes import EpisodeAgent, data_episodes, run_episodes, split_config, split_episode_ids
 from cm2_habitat.observations import (
     GT_OCCUPANCY_MAP,
     GT_SEMANTIC_MAP,
@@ -63,7 +63,25 @@ class ReferencePathDriver:
         return [int(Action.STOP) if t + 1 >= self.max_steps else a for a, t in zip(out, steps)]
 
 
-class SampleCollector(EpisodeAgent):
+class ReferencePathAgent(EpisodeAgent):
+    """An agent driven along the reference paths by ``self.driver`` (a :class:`ReferencePathDriver`): replayed
+    actions are planned (the loop steps the envs while :meth:`observe` runs), the follower's are asked for after
+    observing."""
+
+    driver: ReferencePathDriver
+    envs: VectorEnv | None
+
+    def planned_actions(self, episodes: list[Any], steps: list[int]) -> list[Any] | None:
+        return self.driver.known_actions(episodes, steps)
+
+    def act(
+        self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
+    ) -> list[Any]:
+        self.observe(observations, episodes, steps, first)
+        return [] if self.should_stop() else self.driver.actions(self.envs, episodes, steps)
+
+
+class SampleCollector(ReferencePathAgent):
     """Drives the envs along the reference paths and keeps one training sample every ``every_n_steps``; whole
     episodes go to the store ``episodes_per_commit`` at a time."""
 
@@ -101,9 +119,6 @@ class SampleCollector(EpisodeAgent):
         )
         self.per_env = [{"samples": [], "episode": None} for _ in range(envs.num_envs)]
 
-    def planned_actions(self, episodes: list[Any], steps: list[int]) -> list[Any] | None:
-        return self.driver.known_actions(episodes, steps)
-
     def observe(self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor) -> None:
         if self.mapper.num_envs != len(episodes):  # paused envs' state is dropped in drop_env
             raise RuntimeError("mapping state out of sync with the vector env")
@@ -113,12 +128,6 @@ class SampleCollector(EpisodeAgent):
                 self.per_env[i] = {"samples": [], "episode": self._episode_arrays(observations, i)}
             if t % self.every == 0:
                 self.per_env[i]["samples"].append(self._sample(observations, maps, i))
-
-    def act(
-        self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
-    ) -> list[Any]:
-        self.observe(observations, episodes, steps, first)
-        return self.driver.actions(self.envs, episodes, steps)
 
     @staticmethod
     def _episode_arrays(observations: dict, i: int) -> dict[str, np.ndarray]:
@@ -168,7 +177,7 @@ def collect_training_data(config: Any) -> dict[str, Any]:
 def _collect_training_data(config: Any) -> dict[str, Any]:
     dc = config.cm2.data
     geometry = check_sensor_geometry(config)  # validates the model settings before any collecting
-    wanted = data_episode_ids(config)
+    wanted = [str(e.episode_id) for e in data_episodes(config)]
     store = SampleStore(
         dc.store_path, map_size_gb=float(dc.lmdb_map_size_gb), compression_level=int(dc.compression_level)
     )
@@ -211,7 +220,7 @@ def _collect_training_data(config: Any) -> dict[str, Any]:
     return stats
 
 
-class FrameCollector(EpisodeAgent):
+class FrameCollector(ReferencePathAgent):
     """RGB (+ depth) frames with per-pixel class ids every ``every`` steps, until the store holds ``budget``."""
 
     def __init__(self, config: Any, store: SampleStore, have: int) -> None:
@@ -225,9 +234,6 @@ class FrameCollector(EpisodeAgent):
     def begin(self, envs: VectorEnv) -> None:
         envs.call(["enable_semantic_frames"] * envs.num_envs)
         self.envs, self.per_env = envs, [[] for _ in range(envs.num_envs)]
-
-    def planned_actions(self, episodes: list[Any], steps: list[int]) -> list[Any] | None:
-        return self.driver.known_actions(episodes, steps)
 
     def observe(self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor) -> None:
         if SEMANTIC_FRAME not in observations:
@@ -246,12 +252,6 @@ class FrameCollector(EpisodeAgent):
                     frame["depth"] = observations["depth"][i].cpu().numpy().astype(np.float16)
                 self.per_env[i].append(frame)
                 self.count += 1
-
-    def act(
-        self, observations: dict, episodes: list[Any], steps: list[int], first: torch.Tensor
-    ) -> list[Any]:
-        self.observe(observations, episodes, steps, first)
-        return [] if self.should_stop() else self.driver.actions(self.envs, episodes, steps)
 
     def should_stop(self) -> bool:
         return self.count >= self.budget  # enough frames: the loop ends the in-flight episodes
@@ -288,6 +288,7 @@ def collect_frames(config: Any) -> dict[str, Any]:
 
 __all__ = [
     "FrameCollector",
+    "ReferencePathAgent",
     "ReferencePathDriver",
     "SampleCollector",
     "collect_frames",

@@ -32,7 +32,7 @@ from habitat.sims import make_sim
 from torch.utils.data import Dataset
 
 from cm2_habitat.envs import dataset_episodes
-from cm2_habitat.episodes import data_episode_ids, split_config
+from cm2_habitat.episodes import data_episodes, split_config
 from habitat_extensions.conventions import Action, MapGeometry
 from habitat_extensions.registration import register_all
 from habitat_extensions.task.gt_maps import SceneMap
@@ -146,10 +146,7 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
         )
     register_all()
     cfg = split_config(config, dc.split)
-    wanted = set(data_episode_ids(config))
-    episodes = sorted(
-        (e for e in dataset_episodes(cfg) if str(e.episode_id) in wanted), key=lambda e: str(e.episode_id)
-    )
+    episodes = data_episodes(config)
     gt = load_gt_actions(config, dc.split)
     every, max_steps = int(dc.every_n_steps), int(dc.max_steps_per_episode)
     max_episode_steps = int(cfg.habitat.environment.max_episode_steps)
