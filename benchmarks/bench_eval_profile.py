@@ -8,6 +8,8 @@ Steps/s: ``evaluate_checkpoint`` on ``--episodes`` train episodes capped at ``--
 ``--baseline`` first on PYTHONPATH) interleaved; "loop" excludes the start (model build, env workers). The
 profile runs one environment in this process (simulator render, lab sensors, measures; the VectorEnv transport is
 a 1-env VectorEnv's step minus the in-process step) and times every part of ``CM2Policy.act`` by wrapping it.
+On a CPU-only machine CM2's segmenter runs in the env worker (``cm2.segmenter.runs_in=auto``): its time is then
+in "lab sensors", and the main process's "segmenter" rows read 0.
 Prints tables, writes benchmarks/results/eval_profile.json (atomically). The machine is shared: the JSON records
 the load average before and after.
 """

@@ -19,6 +19,7 @@ from cm2_habitat.configs import STAGES, CM2Config, model_config
 from cm2_habitat.models.cm2 import MODEL_PRESETS, VARIANTS
 from cm2_habitat.models.map_encoder import MAP_ENCODER_STRIDE, MAP_ENCODER_TRUNCATIONS
 from cm2_habitat.models.map_predictor import UNET_KINDS
+from cm2_habitat.observations import SEGMENTER_PLACES
 
 PRECISIONS = ("auto", "float32", "bfloat16")
 
@@ -91,6 +92,7 @@ RANGES: dict[str, Rule] = {
     "segmenter.batch_size": AT_LEAST_ONE,
     "segmenter.num_updates": NON_NEGATIVE,
     "segmenter.input_downsample": AT_LEAST_ONE,
+    "segmenter.runs_in": _one_of(*SEGMENTER_PLACES),
     "data.num_episodes": Rule(lambda v: v == -1 or v >= 1, "-1 (all) or >= 1"),
     "data.path_source": _one_of("gt_actions", "follower"),
     "data.source": _one_of("auto", "store", "ground_truth"),

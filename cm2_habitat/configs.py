@@ -89,6 +89,11 @@ class SegmenterConfig:
     num_updates: int = 500
     # Frames are downsampled by this factor for pretraining / inference speed (1 = full resolution).
     input_downsample: int = 1
+    # Where the segmenter runs in collection and evaluation: env_workers (the segmented_semantics lab sensor in
+    # every VectorEnv worker, so the workers' cores segment beside the main process: CPU collection with 2 envs
+    # ~1.2x faster, benchmarks/bench_collect.py), main (this process, batched over the envs: a GPU's place),
+    # or auto (main with CUDA, else env_workers). On a CPU the same chi_hat either way, bit for bit.
+    runs_in: str = "auto"
 
 
 @dataclass

@@ -6,7 +6,7 @@ workers like ``HabitatVectorEnvFactory`` but builds :class:`CM2Env` (a habitat `
 wrapper, because CM2 steps with ``{"action": a, "action_args": {"predicted_waypoints": ...}}`` for the PCW
 measure, which the gym wrapper's discrete action space rejects. Workers are separate processes and do not
 inherit the parent's registry: :func:`make_cm2_env` registers the Habitat extensions (sensors, measures, the
-embedded simulator and dataset) inside the worker.
+embedded simulator and dataset) and CM2's own ``segmented_semantics`` sensor inside the worker.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from habitat_baselines.common.env_factory import VectorEnvFactory
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
+import cm2_habitat.sensors  # noqa: F401  (registers CM2's lab sensor in the workers too)
 from habitat_extensions.conventions import quaternion_to_coeffs
 from habitat_extensions.registration import register_all
 from habitat_extensions.task.follower import GreedyFollower
@@ -40,12 +41,14 @@ WORKER_ERRORS_ENV = "CM2_WORKER_ERRORS_DIR"
 
 
 def report_worker_error(episode: Any, during: str, err: BaseException) -> None:
+    """Leave the line for the main process (``episode`` None: while the environment was being built)."""
     folder = os.environ.get(WORKER_ERRORS_ENV)
     if not folder or not os.path.isdir(folder):
         return
-    episode_id = getattr(episode, "episode_id", "?")
-    scene = getattr(episode, "scene_id", "?")
-    line = f"episode {episode_id} (scene {scene}), during {during}: {type(err).__name__}: {err}"
+    where = ""
+    if episode is not None:
+        where = f"episode {getattr(episode, 'episode_id', '?')} (scene {getattr(episode, 'scene_id', '?')}), "
+    line = f"{where}during {during}: {type(err).__name__}: {err}"
     with open(os.path.join(folder, f"worker_{os.getpid()}.txt"), "a") as f:
         f.write(line + "\n")
 
@@ -156,7 +159,11 @@ def make_cm2_env(config: DictConfig, episode_ids: Collection[str] | None = None)
     if episode_ids is not None:
         wanted = {str(e) for e in episode_ids}
         dataset.episodes = [e for e in dataset.episodes if str(e.episode_id) in wanted]
-    env = CM2Env(config, dataset)
+    try:  # the simulator, the task and its sensors (e.g. segmented_semantics' camera check) are built here
+        env = CM2Env(config, dataset)
+    except Exception as err:
+        report_worker_error(None, "the construction of the environment", err)
+        raise
     env.seed(config.habitat.seed)
     return env
 
@@ -186,6 +193,28 @@ def use_all_cores() -> int:
     if "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(os.cpu_count() or 1)
     return torch.get_num_threads()
+
+
+# How a dead env worker shows in the main process (its pipe).
+WORKER_GONE = (EOFError, BrokenPipeError, ConnectionResetError)
+
+
+class CM2VectorEnv(VectorEnv):
+    """habitat's VectorEnv that can be abandoned after a worker died: the others are ended without waiting on
+    the dead one's pipe, so no "Exception ignored in VectorEnv.__del__" follows the worker's own error."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        try:
+            super().__init__(*args, **kwargs)
+        except WORKER_GONE:  # a worker died while its environment was built
+            self.abandon()
+            raise
+
+    def abandon(self) -> None:
+        """End every worker process now (a worker has died; close() would wait on its pipe)."""
+        for process in [*self._workers, *(entry[3] for entry in getattr(self, "_paused", []))]:
+            process.terminate()
+        self._is_closed = True
 
 
 class CM2VectorEnvFactory(VectorEnvFactory):
@@ -240,7 +269,7 @@ class CM2VectorEnvFactory(VectorEnvFactory):
             leave_cores_to_workers(len(splits))
         else:
             use_all_cores()
-        vector_env_cls = ThreadedVectorEnv if int(os.environ.get("HABITAT_ENV_DEBUG", 0)) else VectorEnv
+        vector_env_cls = ThreadedVectorEnv if int(os.environ.get("HABITAT_ENV_DEBUG", 0)) else CM2VectorEnv
         if vector_env_cls is ThreadedVectorEnv:
             logger.warn("HABITAT_ENV_DEBUG: threaded vector env")
         return vector_env_cls(

@@ -27,7 +27,14 @@ from habitat.config import read_write
 from habitat_baselines.utils.common import batch_obs
 from omegaconf import OmegaConf
 
-from cm2_habitat.envs import WORKER_ERRORS_ENV, construct_envs, dataset_episodes, read_worker_errors
+from cm2_habitat.envs import (
+    WORKER_ERRORS_ENV,
+    WORKER_GONE,
+    CM2VectorEnv,
+    construct_envs,
+    dataset_episodes,
+    read_worker_errors,
+)
 from habitat_extensions.conventions import Action
 
 
@@ -185,7 +192,6 @@ class EnvironmentWorkerError(RuntimeError):
 
 
 # What the main process sees of a worker that died (habitat's VectorEnv pipes).
-_WORKER_GONE = (EOFError, BrokenPipeError, ConnectionResetError)
 
 
 @contextlib.contextmanager
@@ -197,7 +203,7 @@ def _worker_errors_reported(desc: str) -> Iterator[None]:
         os.environ[WORKER_ERRORS_ENV] = folder  # inherited by the workers started from here
         try:
             yield
-        except _WORKER_GONE as err:
+        except WORKER_GONE as err:
             reported = read_worker_errors(folder) or [f"no report (the worker died: {type(err).__name__})"]
             raise EnvironmentWorkerError(
                 f"an environment worker failed during {desc}: " + "; ".join(reported)
@@ -264,14 +270,14 @@ def _run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: s
                 for per_env in (remaining, episodes, steps, first, observations):
                     del per_env[i]
         bar.close()
-    except _WORKER_GONE:
+    except WORKER_GONE:
         failed = True
         raise
     finally:
-        if failed:  # the other workers are still alive: end them without waiting on the dead one's pipe
-            for process in [*envs._workers, *(p[3] for p in envs._paused)]:
-                process.terminate()
-            envs._is_closed = True  # (VectorEnv.__del__ would otherwise wait on the dead pipes again)
+        if failed and isinstance(
+            envs, CM2VectorEnv
+        ):  # the others are alive: end them, not wait on the dead pipe
+            envs.abandon()
         else:
             envs.close()
 

@@ -50,15 +50,16 @@ from cm2_habitat.episodes import (
 )
 from cm2_habitat.models.precision import resolve_precision
 from cm2_habitat.observations import (
-    CAMERA_UUIDS,
     GT_SEMANTIC_MAP,
     INSTRUCTION,
     REFERENCE_WAYPOINTS,
     RGB,
+    keep_observations,
     policy_observations,
 )
 from cm2_habitat.pictures import EpisodeFrames, EpisodeView, step_picture
 from cm2_habitat.policy import CM2Policy, episode_to_world_xyz
+from cm2_habitat.sensors import add_segmenter_sensor
 from habitat_extensions.conventions import yaw_from_quaternion_coeffs
 from habitat_extensions.task.sensors import get_tokenizer
 from habitat_extensions.utils import atomic_write_json, folder_lock, lock_file_of
@@ -76,20 +77,13 @@ def with_checkpoint_model(config: Any, checkpoint: dict) -> Any:
 
 
 def eval_config(config: Any, split: str, policy_only: bool) -> Any:
-    """The environments' config on ``split``; with ``policy_only`` only the lab sensors and cameras the policy
-    reads (:func:`~cm2_habitat.observations.policy_observations`): the workers neither compute, render nor ship
+    """The environments' config on ``split``, with ``segmented_semantics`` when the segmenter runs in the
+    workers; with ``policy_only`` only the lab sensors and cameras the policy reads
+    (:func:`~cm2_habitat.observations.policy_observations`): the workers neither compute, render nor ship
     the others (CM2-GT: 46 -> 14 ms per worker step, 800 -> 270 KB per observation)."""
-    cfg = split_config(config, split)
-    with read_write(cfg):
-        if policy_only:
-            lab, cameras = policy_observations(
-                config.cm2.model.variant, bool(config.cm2.segmenter.use_gt_semantics)
-            )
-            cfg.habitat.task.lab_sensors = {k: v for k, v in cfg.habitat.task.lab_sensors.items() if k in lab}
-            sim_sensors = cfg.habitat.simulator.agents.main_agent.sim_sensors
-            cfg.habitat.simulator.agents.main_agent.sim_sensors = {
-                k: v for k, v in sim_sensors.items() if CAMERA_UUIDS.get(v.type, "") in cameras
-            }
+    cfg = add_segmenter_sensor(split_config(config, split))
+    if policy_only:
+        keep_observations(cfg, *policy_observations(config.cm2))
     return cfg
 
 

@@ -3,7 +3,8 @@ one transform from maps (live or stored) to the float tensors the model takes.
 
 Data flows one way: simulator observations (depth, RGB, ``relative_pose``, ``instruction_tokens``) ->
 :class:`ObservationMapper` (ground projection, per-environment :class:`~habitat_extensions.task.mapping.GlobalMap`,
-egocentric crop, segmenter chi_hat; uint8 maps, what the sample store keeps) -> :func:`model_inputs`. The policy
+egocentric crop, chi_hat from the segmenter here or from the env workers' ``segmented_semantics`` /
+``projected_semantics``; uint8 maps, what the sample store keeps) -> :func:`model_inputs`. The policy
 calls it on live maps and the training dataset on stored ones, so training and navigation see identical inputs.
 """
 
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
+from habitat.config import read_write
 
 from cm2_habitat.models import RGBSegmentationUNet
 from cm2_habitat.models.inference import prepare_for_inference
@@ -29,6 +31,9 @@ RGB, DEPTH = "rgb", "depth"
 RELATIVE_POSE = "relative_pose"
 INSTRUCTION = "instruction_tokens"
 PROJECTED_SEMANTICS = "projected_semantics"
+# chi_hat computed by the RGB segmenter inside the env workers (this package's own lab sensor,
+# cm2_habitat.sensors.SegmentedSemanticsSensor).
+SEGMENTED_SEMANTICS = "segmented_semantics"
 GT_SEMANTIC_MAP = "gt_semantic_map"
 GT_OCCUPANCY_MAP = "gt_occupancy_map"
 REFERENCE_WAYPOINTS = "reference_waypoints"
@@ -44,21 +49,58 @@ CAMERA_UUIDS = {
     "HabitatSimSemanticSensor": SEMANTIC,
 }
 FREE_SPACE = CM2_CLASS_ID["free-space"]
+SEGMENTER_PLACES = ("auto", "main", "env_workers")  # cm2.segmenter.runs_in
 
 
-def policy_observations(variant: str, use_gt_semantics: bool) -> tuple[set[str], set[str]]:
-    """(lab sensor uuids, camera uuids) the policy of ``variant`` reads: depth for the occupancy map always;
-    CM2 its chi_hat source (RGB for the segmenter, or the semantic camera through ``projected_semantics``);
-    CM2-GT the ground-truth map and no chi_hat at all. What evaluation renders and ships from its workers."""
+def segmenter_runs_in_env_workers(cm2_cfg: Any) -> bool:
+    """Whether the RGB segmenter runs in the env workers (``cm2.segmenter.runs_in``; auto: on a CPU-only
+    machine, where the workers' cores segment beside the main process; with CUDA, batched on the GPU here)."""
+    runs_in = str(cm2_cfg.segmenter.runs_in)
+    if runs_in not in SEGMENTER_PLACES:
+        raise ValueError(f"cm2.segmenter.runs_in must be one of {SEGMENTER_PLACES}, got {runs_in!r}")
+    if runs_in == "auto":
+        return not torch.cuda.is_available()
+    return runs_in == "env_workers"
+
+
+def chi_hat_observation(cm2_cfg: Any) -> str | None:
+    """The observation uuid CM2 reads chi_hat from: ``projected_semantics`` (ground truth, with
+    ``cm2.segmenter.use_gt_semantics``), ``segmented_semantics`` (the segmenter in the env workers), or None:
+    the segmenter runs in this process (:class:`ObservationMapper`). CM2-GT has no chi_hat: None too."""
+    if cm2_cfg.model.variant == "cm2_gt":
+        return None
+    if cm2_cfg.segmenter.use_gt_semantics:
+        return PROJECTED_SEMANTICS
+    return SEGMENTED_SEMANTICS if segmenter_runs_in_env_workers(cm2_cfg) else None
+
+
+def policy_observations(cm2_cfg: Any) -> tuple[set[str], set[str]]:
+    """(lab sensor uuids, camera uuids) the policy reads: depth for the occupancy map always; CM2 its chi_hat
+    source (RGB for the segmenter, wherever it runs; or the semantic camera through ``projected_semantics``);
+    CM2-GT the ground-truth map and no chi_hat at all. What evaluation (and, with the training targets,
+    collection) renders and ships from its workers."""
     lab, cameras = set(POLICY_SENSORS), {DEPTH}
-    if variant == "cm2_gt":
+    chi_uuid = chi_hat_observation(cm2_cfg)
+    if cm2_cfg.model.variant == "cm2_gt":
         lab.add(GT_SEMANTIC_MAP)
-    elif use_gt_semantics:
+    elif chi_uuid == PROJECTED_SEMANTICS:
         lab.add(PROJECTED_SEMANTICS)
         cameras.add(SEMANTIC)
     else:
+        lab.update({chi_uuid} - {None})
         cameras.add(RGB)
     return lab, cameras
+
+
+def keep_observations(cfg: Any, lab: set[str], cameras: set[str]) -> None:
+    """Keep only the lab sensors ``lab`` and the cameras ``cameras`` (uuids) of the environments' config ``cfg``
+    (modified in place): the workers neither render, compute nor ship the others."""
+    with read_write(cfg):
+        cfg.habitat.task.lab_sensors = {k: v for k, v in cfg.habitat.task.lab_sensors.items() if k in lab}
+        sim_sensors = cfg.habitat.simulator.agents.main_agent.sim_sensors
+        cfg.habitat.simulator.agents.main_agent.sim_sensors = {
+            k: v for k, v in sim_sensors.items() if CAMERA_UUIDS.get(v.type, "") in cameras
+        }
 
 
 def camera_of(config: Any) -> CameraIntrinsics:
@@ -73,23 +115,43 @@ def quantize(probs: torch.Tensor) -> torch.Tensor:
     return (probs.clamp(0, 1) * 255.0).round().to(torch.uint8)
 
 
-def load_segmenter(cm2_cfg: Any, device: torch.device) -> RGBSegmentationUNet:
-    """The pretrained RGB segmenter named by ``cm2.segmenter.checkpoint`` (clear error when missing/bad)."""
-    path = cm2_cfg.segmenter.checkpoint
+_MISSING_SEGMENTER_HINT = "run the segmenter stage (--config-name=rgb_segmentation) first, or set cm2.segmenter.use_gt_semantics=True"
+
+
+def load_segmenter(
+    path: str,
+    precision: str,
+    device: torch.device,
+    setting: str = "cm2.segmenter.checkpoint",
+    precision_setting: str = "cm2.eval.precision",
+    hint: str = _MISSING_SEGMENTER_HINT,
+) -> RGBSegmentationUNet:
+    """The pretrained RGB segmenter in ``path``, prepared for inference (clear error naming ``setting``, with
+    ``hint``, when the file is missing or bad)."""
     if not os.path.isfile(path):
-        raise FileNotFoundError(
-            f"segmenter checkpoint {path!r} (cm2.segmenter.checkpoint) does not exist: run the segmenter stage "
-            "(--config-name=rgb_segmentation) first, or set cm2.segmenter.use_gt_semantics=True"
-        )
+        raise FileNotFoundError(f"segmenter checkpoint {path!r} ({setting}) does not exist: {hint}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
         net = RGBSegmentationUNet(use_depth=bool(state["use_depth"]), widths=tuple(state["widths"]))
         net.load_state_dict(state["state_dict"])
     except Exception as err:
-        raise ValueError(
-            f"segmenter checkpoint {path!r} (cm2.segmenter.checkpoint) is unusable: {err}"
-        ) from err
-    return prepare_for_inference(net.to(device), cm2_cfg.eval.precision, "cm2.eval.precision")
+        raise ValueError(f"segmenter checkpoint {path!r} ({setting}) is unusable: {err}") from err
+    return prepare_for_inference(net.to(device), precision, precision_setting)
+
+
+def load_configured_segmenter(cm2_cfg: Any, device: torch.device) -> RGBSegmentationUNet:
+    """The segmenter named by ``cm2.segmenter.checkpoint`` at ``cm2.eval.precision``."""
+    return load_segmenter(cm2_cfg.segmenter.checkpoint, cm2_cfg.eval.precision, device)
+
+
+def main_process_segmenter(cm2_cfg: Any, device: torch.device) -> RGBSegmentationUNet | None:
+    """The segmenter this process runs for chi_hat; None for CM2-GT, ground-truth chi_hat, or when the env
+    workers run it (:func:`chi_hat_observation`). Its checkpoint is loaded here in every case that needs one,
+    so that a missing or bad file is one clear error before any worker starts."""
+    if cm2_cfg.model.variant != "cm2" or cm2_cfg.segmenter.use_gt_semantics:
+        return None
+    segmenter = load_configured_segmenter(cm2_cfg, device)
+    return None if chi_hat_observation(cm2_cfg) is not None else segmenter
 
 
 def segment(
@@ -120,7 +182,7 @@ class ObservationMapper:
         camera: CameraIntrinsics,
         geometry: MapGeometry,
         segmenter: RGBSegmentationUNet | None,
-        use_gt_semantics: bool,
+        chi_hat_uuid: str | None,
         device: torch.device,
         global_size: int | None = None,
         segmenter_downsample: int = 1,
@@ -138,7 +200,10 @@ class ObservationMapper:
             egocentric=geometry,
             device=device,
         )
-        self.segmenter, self.use_gt_semantics = segmenter, use_gt_semantics
+        # chi_hat: read from the observation ``chi_hat_uuid`` if given, else segmented here.
+        self.segmenter, self.chi_hat_uuid = segmenter, chi_hat_uuid
+        if semantic_projection and chi_hat_uuid is None and segmenter is None:
+            raise ValueError("chi_hat needs a segmenter or the observation that carries it (chi_hat_uuid)")
         self.segmenter_downsample = segmenter_downsample
 
     @property
@@ -154,7 +219,7 @@ class ObservationMapper:
     def step(self, observations: dict[str, torch.Tensor], reset: torch.Tensor) -> dict[str, torch.Tensor]:
         """reset (B,) bool: first step of a new episode. Returns uint8 "occupancy_input" (B, 3, S, S) quantized
         accumulated occupancy and (unless built without) "semantic_projection" (B, S, S) chi_hat class ids of
-        this frame."""
+        this frame: new tensors, never views of ``observations``."""
         if reset.any():
             self.global_map.reset(torch.nonzero(reset).flatten().tolist())
         depth = observations[DEPTH].to(self.device).float().permute(0, 3, 1, 2)  # (B, 1, H, W)
@@ -164,10 +229,15 @@ class ObservationMapper:
         occupancy = quantize(self.global_map.egocentric_crop(pose, self.geometry.size).probs)
         if not self.semantic_projection:
             return {"occupancy_input": occupancy}
-        if self.use_gt_semantics or self.segmenter is None:
-            if PROJECTED_SEMANTICS not in observations:
-                raise KeyError(f"no segmenter and no {PROJECTED_SEMANTICS!r} observation for chi_hat")
-            chi = observations[PROJECTED_SEMANTICS].to(self.device).to(torch.uint8)
+        if self.chi_hat_uuid is not None:
+            if self.chi_hat_uuid not in observations:
+                raise KeyError(
+                    f"chi_hat is read from the {self.chi_hat_uuid!r} observation, which is missing: build the "
+                    "environments' config with cm2_habitat.evaluation.eval_config (or data.collect."
+                    "collection_config), or set cm2.segmenter.runs_in=main"
+                )
+            # A copy: batch_obs refills the same buffers every step, and collection keeps these maps.
+            chi = observations[self.chi_hat_uuid].to(self.device, torch.uint8, copy=True)
         else:
             probs = segment(
                 self.segmenter,
@@ -222,13 +292,20 @@ __all__ = [
     "REFERENCE_WAYPOINTS",
     "RELATIVE_POSE",
     "RGB",
+    "SEGMENTED_SEMANTICS",
+    "SEGMENTER_PLACES",
     "SEMANTIC",
     "SEMANTIC_FRAME",
     "ObservationMapper",
     "camera_of",
+    "chi_hat_observation",
+    "keep_observations",
+    "load_configured_segmenter",
     "load_segmenter",
+    "main_process_segmenter",
     "model_inputs",
     "policy_observations",
     "quantize",
     "segment",
+    "segmenter_runs_in_env_workers",
 ]

@@ -1,7 +1,8 @@
 """The CM2 navigation policy: observations -> maps -> CM2 -> waypoints -> controller -> actions.
 
 Simulator observations go through :class:`~cm2_habitat.observations.ObservationMapper` (ground projection,
-per-environment global map, egocentric crop, segmenter chi_hat) and :func:`~cm2_habitat.observations.model_inputs`
+per-environment global map, egocentric crop, chi_hat from the segmenter or from the workers' ``segmented_semantics``
+/ ``projected_semantics``) and :func:`~cm2_habitat.observations.model_inputs`
 (the transform the training dataset uses too) into :class:`~cm2_habitat.models.CM2`; its decoded waypoints (mode +
 confidence) go to :class:`~cm2_habitat.controller.WaypointController`, which chooses the actions. Per-environment
 episode state (global map, encoded instruction, collision marks) is reset where habitat's not-done mask is False.
@@ -30,7 +31,8 @@ from cm2_habitat.observations import (
     RELATIVE_POSE,
     ObservationMapper,
     camera_of,
-    load_segmenter,
+    chi_hat_observation,
+    main_process_segmenter,
     model_inputs,
 )
 from cm2_habitat.planner import FMMPlanner, PlannerConfig
@@ -78,7 +80,7 @@ class CM2Policy(nn.Module, Policy):
             camera,
             self.geometry,
             segmenter,
-            bool(cm2_cfg.segmenter.use_gt_semantics),
+            chi_hat_observation(cm2_cfg),
             self.device,
             segmenter_downsample=int(cm2_cfg.segmenter.input_downsample),
             semantic_projection=self.variant == "cm2",
@@ -114,9 +116,7 @@ class CM2Policy(nn.Module, Policy):
         """Build from a full habitat config; weights come from :meth:`load_checkpoint`."""
         device = kwargs.get("device", "cpu")
         model = CM2(model_config(config.cm2)).to(device).eval()
-        segmenter = None
-        if config.cm2.model.variant == "cm2" and not config.cm2.segmenter.use_gt_semantics:
-            segmenter = load_segmenter(config.cm2, torch.device(device))
+        segmenter = main_process_segmenter(config.cm2, torch.device(device))
         return cls(
             config.cm2,
             model,

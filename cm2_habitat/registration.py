@@ -10,6 +10,7 @@ from habitat_extensions.registration import register_all as register_habitat_ext
 
 REGISTERING_MODULES: tuple[str, ...] = (
     "cm2_habitat.configs",
+    "cm2_habitat.sensors",
     "cm2_habitat.trainer",
     "cm2_habitat.policy",
 )

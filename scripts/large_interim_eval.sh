@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # An interim look at a large-budget CM2-GT checkpoint while its training goes on: N val_unseen episodes spread
 # over the split's houses (from the large evaluation subset), at the 500-step budget, with the shuffled-
-# instruction control on the same episodes; then results/large/interim_cm2_gt_50k.json-style numbers.
+# instruction control on the same episodes; then their numbers (scripts/large_interim_summary.py:
+# results/large/interim_cm2_gt_<samples>k.json).
 #   bash scripts/large_interim_eval.sh CHECKPOINT [N=60]
 # Pause the training meanwhile (kill -STOP) if both cores should go to the evaluation.
 set -euo pipefail
@@ -26,3 +27,4 @@ for kind in subset subset_shuffled; do
         "habitat_baselines.video_dir=$out/videos" habitat.environment.max_episode_steps=500 \
         >"$out.log" 2>&1
 done
+.venv/bin/python scripts/large_interim_summary.py "$ckpt"

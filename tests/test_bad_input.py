@@ -238,6 +238,56 @@ def test_a_failing_worker_is_one_error_naming_episode_and_scene(generated: Path,
     assert "EOFError" not in out and "BrokenPipeError" not in out and "Exception ignored" not in out
 
 
+def test_a_worker_that_cannot_build_its_env_is_one_error_naming_the_cause(
+    generated: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The segmenter's sensor in the workers refuses an RGB camera that does not pair with the depth camera
+    while the environment is built: the run ends with that error, not with a dead worker's EOFError, and the
+    vector env leaves no "Exception ignored" behind."""
+    import gc
+
+    import torch
+
+    from cm2_habitat.checkpoints import atomic_torch_save
+    from cm2_habitat.data.collect import collect_training_data
+    from cm2_habitat.episodes import EnvironmentWorkerError
+    from cm2_habitat.models import RGBSegmentationUNet
+
+    split_file, scenes_dir = _copy(generated, tmp_path)
+    segmenter = RGBSegmentationUNet(use_depth=False, widths=(4, 8, 8, 16))
+    atomic_torch_save(
+        {"state_dict": segmenter.state_dict(), "use_depth": False, "widths": [4, 8, 8, 16]},
+        tmp_path / "segmenter.pth",
+    )
+    gt_pattern = str(split_file.parent.parent / "{split}" / "{split}_gt.json.gz")
+    sensors = "habitat.simulator.agents.main_agent.sim_sensors"
+    config = compose_config(
+        "cm2",
+        [
+            *_overrides(split_file, scenes_dir),
+            f'habitat.task.measurements.ndtw.gt_path="{gt_pattern}"',
+            f"cm2.data.split={SPLIT}",
+            f"cm2.data.store_path={tmp_path / 'store'}",
+            f"cm2.segmenter.checkpoint={tmp_path / 'segmenter.pth'}",
+            "cm2.segmenter.runs_in=env_workers",
+            f"{sensors}.rgb_sensor.width=128",
+            f"{sensors}.rgb_sensor.height=128",
+        ],
+    )
+    torch.manual_seed(0)
+    unraisable: list = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    with pytest.raises(EnvironmentWorkerError) as err:
+        collect_training_data(config)
+    message = str(err.value)
+    del err  # its traceback holds the vector env
+    gc.collect()
+    assert not unraisable, [u.exc_value for u in unraisable]
+    assert "during the construction of the environment: ValueError: segmented_semantics pairs the pixels of the " \
+        "'rgb' and 'depth' cameras, which differ in width, height" in message, message  # fmt: skip
+    assert "rgb_sensor.width=256" in message and "EOFError" not in message
+
+
 def test_main_job_work_folder_is_made_or_refused_by_name(tmp_path: Path) -> None:
     """``--workdir`` that does not exist yet is made (it crashed with FileNotFoundError); a file there is a
     usage error naming it, before any work."""

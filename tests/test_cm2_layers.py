@@ -24,27 +24,28 @@ LAYERS: dict[str, int] = {
     "cm2_habitat.episode_metrics": 0,
     "cm2_habitat.configs": 1,
     "cm2_habitat.data.store": 1,
+    "cm2_habitat.observations": 1,
     "cm2_habitat.checkpoints": 2,
     "cm2_habitat.config_checks": 2,
-    "cm2_habitat.observations": 2,
     "cm2_habitat.pictures": 2,
     "cm2_habitat.planner": 2,
-    "cm2_habitat.envs": 2,
+    "cm2_habitat.sensors": 2,
     "cm2_habitat.data.synthetic": 2,
     "cm2_habitat.data.frames": 2,
     "cm2_habitat.data.store_settings": 2,
+    "cm2_habitat.envs": 3,  # its workers register the sensors
     "cm2_habitat.controller": 3,
     "cm2_habitat.data.dataset": 3,
-    "cm2_habitat.episodes": 3,
-    "cm2_habitat.policy": 4,
-    "cm2_habitat.data.ground_truth": 4,
-    "cm2_habitat.evaluation": 5,
-    "cm2_habitat.training": 5,
-    "cm2_habitat.data.collect": 5,
-    "cm2_habitat.inference": 6,
-    "cm2_habitat.trainer": 7,
-    "cm2_habitat.registration": 8,
-    "cm2_habitat.main_job": 8,
+    "cm2_habitat.episodes": 4,
+    "cm2_habitat.policy": 5,
+    "cm2_habitat.data.ground_truth": 5,
+    "cm2_habitat.evaluation": 6,
+    "cm2_habitat.training": 6,
+    "cm2_habitat.data.collect": 6,
+    "cm2_habitat.inference": 7,
+    "cm2_habitat.trainer": 8,
+    "cm2_habitat.registration": 9,
+    "cm2_habitat.main_job": 9,
 }
 PROJECT = ("cm2_habitat", "habitat_extensions")
 
@@ -112,7 +113,7 @@ def test_imports_run_one_way_and_none_sits_in_a_function() -> None:
 def test_the_layer_check_can_fail() -> None:
     upward = "from cm2_habitat.trainer import CM2Trainer\n"
     assert layer_violations(upward, "cm2_habitat.policy") == [
-        "cm2_habitat.policy (layer 4) imports cm2_habitat.trainer (layer 7)"
+        "cm2_habitat.policy (layer 5) imports cm2_habitat.trainer (layer 8)"
     ]
     with pytest.raises(KeyError, match=r"cm2_habitat\.newcomer has no layer"):
         layer_violations("", "cm2_habitat.newcomer")

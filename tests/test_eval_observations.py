@@ -1,19 +1,31 @@
-"""Evaluation's workers render, compute and ship only what the policy reads; CM2-GT builds no chi_hat; the
-one-hot of the model inputs is F.one_hot's, bit for bit."""
+"""Evaluation's workers render, compute and ship only what the policy reads, with the segmenter's chi_hat from
+the workers (``segmented_semantics``) or from the main process (``cm2.segmenter.runs_in``); CM2-GT builds no
+chi_hat; the mapper's maps never alias the reused observation buffers; the one-hot of the model inputs is
+F.one_hot's, bit for bit."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 import torch.nn.functional as F
+from habitat.config import read_write
 from tiny_config import TINY_MODEL
 
 from cm2_habitat.evaluation import eval_config
-from cm2_habitat.observations import CAMERA_UUIDS, model_inputs
+from cm2_habitat.observations import (
+    CAMERA_UUIDS,
+    PROJECTED_SEMANTICS,
+    SEGMENTED_SEMANTICS,
+    ObservationMapper,
+    chi_hat_observation,
+    main_process_segmenter,
+    model_inputs,
+)
 from cm2_habitat.policy import CM2Policy
 from cm2_habitat.registration import compose_config, register_all
-from habitat_extensions.conventions import DEFAULT_MAP
+from habitat_extensions.conventions import DEFAULT_MAP, MapGeometry
 from habitat_extensions.semantics import NUM_CM2_CLASSES
+from habitat_extensions.task.mapping import CameraIntrinsics
 
 register_all()
 
@@ -34,7 +46,14 @@ def _cameras(cfg) -> set[str]:
             {"relative_pose", "instruction_tokens", "gt_semantic_map"},
             {"depth"},
         ),
-        ("cm2", [], {"relative_pose", "instruction_tokens"}, {"depth", "rgb"}),
+        # The env workers segment (auto's choice without CUDA): segmented_semantics from RGB.
+        (
+            "cm2",
+            ["cm2.segmenter.runs_in=env_workers"],
+            {"relative_pose", "instruction_tokens", "segmented_semantics"},
+            {"depth", "rgb"},
+        ),
+        ("cm2", ["cm2.segmenter.runs_in=main"], {"relative_pose", "instruction_tokens"}, {"depth", "rgb"}),
         (
             "cm2",
             ["cm2.segmenter.use_gt_semantics=True"],
@@ -50,7 +69,61 @@ def test_eval_workers_produce_only_what_the_policy_reads(name, overrides, lab, c
     assert set(cfg.habitat.task.lab_sensors) == lab
     assert _cameras(cfg) == cameras
     # Frames (RGB pictures) need everything: nothing is dropped then.
-    assert _cameras(eval_config(config, "val_unseen", policy_only=False)) == {"rgb", "depth", "semantic"}
+    everything = eval_config(config, "val_unseen", policy_only=False)
+    assert _cameras(everything) == {"rgb", "depth", "semantic"}
+    assert lab <= set(everything.habitat.task.lab_sensors)
+
+
+def test_the_workers_segmenter_has_cm2s_settings(tmp_path) -> None:
+    segmenter = tmp_path / "seg.pth"
+    config = compose_config(
+        "cm2",
+        [
+            *TINY_MODEL,
+            f"cm2.segmenter.checkpoint={segmenter}",
+            "cm2.segmenter.input_downsample=2",
+            "cm2.eval.precision=float32",
+            "cm2.segmenter.runs_in=env_workers",
+        ],
+    )
+    sensor = eval_config(config, "val_unseen", policy_only=True).habitat.task.lab_sensors.segmented_semantics
+    assert sensor.type == "SegmentedSemanticsSensor" and sensor.checkpoint == str(segmenter)
+    assert (sensor.input_downsample, sensor.precision) == (2, "float32")
+    assert (sensor.map_size, sensor.cell_size) == (config.cm2.model.map_size, config.cm2.model.cell_size)
+    # The main process loads the checkpoint itself first: one clear error, not workers dying at start-up.
+    with pytest.raises(FileNotFoundError, match=r"seg\.pth.*cm2\.segmenter\.checkpoint"):
+        main_process_segmenter(config.cm2, torch.device("cpu"))
+
+
+def test_auto_segments_in_the_workers_only_without_cuda(monkeypatch) -> None:
+    config = compose_config("cm2", [])
+    assert config.cm2.segmenter.runs_in == "auto"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert chi_hat_observation(config.cm2) == SEGMENTED_SEMANTICS
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert chi_hat_observation(config.cm2) is None  # batched on the GPU in the main process
+    with read_write(config):
+        config.cm2.segmenter.runs_in = "env_worker"
+    with pytest.raises(ValueError, match=r"cm2\.segmenter\.runs_in must be one of .*'env_worker'"):
+        chi_hat_observation(config.cm2)
+
+
+def test_mapper_maps_are_not_views_of_the_observations() -> None:
+    """batch_obs refills the same buffers every step; a collector keeps the maps until its episode ends."""
+    geometry = MapGeometry(size=16, cell_size=0.1)
+    camera = CameraIntrinsics(width=8, height=8, hfov_deg=90.0, position=(0.0, 1.25, 0.0), max_depth=10.0)
+    mapper = ObservationMapper(1, camera, geometry, None, PROJECTED_SEMANTICS, torch.device("cpu"))
+    observations = {
+        "depth": torch.full((1, 8, 8, 1), 0.2),
+        "relative_pose": torch.zeros(1, 3),
+        PROJECTED_SEMANTICS: torch.full((1, 16, 16), 5, dtype=torch.uint8),
+    }
+    maps = mapper.step(observations, torch.tensor([True]))
+    kept = {k: v.clone() for k, v in maps.items()}
+    for value in observations.values():
+        value.fill_(3)  # the next step's observations, in the same buffers
+    assert all(torch.equal(maps[k], kept[k]) for k in maps)
+    assert (maps["semantic_projection"] == 5).all()
 
 
 def test_cm2_gt_policy_acts_without_any_chi_hat_source() -> None:

@@ -152,14 +152,16 @@ def test_ground_truth_training_resumes_to_the_same_losses(in_work: Path) -> None
     assert len(losses(full)) == 4 and losses(interrupted) == losses(full)  # bitwise, dropout included
 
 
-def test_pipelined_collection_stores_what_the_stepwise_loop_stores(
+def test_collection_stores_the_same_samples_wherever_the_segmenter_runs(
     in_work: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Replayed GT actions are known before a step's observations: the loop sends them first and the workers
-    render while the segmenter runs. The CM2 store (segmenter chi_hat, occupancy) is the same, bit for bit, as
-    with the act-then-step loop."""
+    """The CM2 store (segmenter chi_hat, occupancy) is the same, bit for bit, whether the segmenter runs in the
+    env workers (the ``segmented_semantics`` sensor, cm2.segmenter.runs_in=env_workers) or in the main process
+    (main), and whether the loop sends the replayed GT actions before taking a step's observations in
+    (pipelined: the workers render while the main process maps) or acts then steps."""
     from habitat import VectorEnv
 
+    import cm2_habitat.observations as observations
     from cm2_habitat.checkpoints import atomic_torch_save
     from cm2_habitat.data.collect import SampleCollector
     from cm2_habitat.models import RGBSegmentationUNet
@@ -170,11 +172,15 @@ def test_pipelined_collection_stores_what_the_stepwise_loop_stores(
         {"state_dict": segmenter.state_dict(), "use_depth": False, "widths": [4, 8, 8, 16]},
         in_work / "tiny_segmenter.pth",
     )
-    stepwise_steps = []
-    step = VectorEnv.step
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # the main process's segmenter on the CPU
+    stepwise_steps, main_segments = [], []
+    step, segment = VectorEnv.step, observations.segment
     monkeypatch.setattr(VectorEnv, "step", lambda self, data: stepwise_steps.append(1) or step(self, data))
+    monkeypatch.setattr(observations, "segment", lambda *a, **k: main_segments.append(1) or segment(*a, **k))
 
-    def collect(name: str) -> SampleStore:
+    def collect(name: str, runs_in: str) -> SampleStore:
+        stepwise_steps.clear()
+        main_segments.clear()
         config = compose_config(
             "cm2",
             [
@@ -186,24 +192,31 @@ def test_pipelined_collection_stores_what_the_stepwise_loop_stores(
                 f"cm2.segmenter.checkpoint={in_work / 'tiny_segmenter.pth'}",
                 "cm2.segmenter.widths=[4,8,8,16]",
                 "cm2.segmenter.input_downsample=2",
+                f"cm2.segmenter.runs_in={runs_in}",
                 "habitat_baselines.num_environments=2",
             ],
         )
         collect_training_data(config)
         return SampleStore(str(in_work / name), readonly=True)
 
-    pipelined = collect("store_pipelined")
-    assert not stepwise_steps  # every step was sent before the observations were taken in
+    in_workers = collect("store_workers", "env_workers")
+    assert not stepwise_steps and not main_segments  # pipelined; chi_hat came from the workers
+    in_main = collect("store_main", "main")
+    assert not stepwise_steps and main_segments
     monkeypatch.setattr(SampleCollector, "planned_actions", lambda self, episodes, steps: None)
-    stepwise = collect("store_stepwise")
-    assert stepwise_steps
+    stepwise = collect("store_stepwise", "env_workers")
+    assert stepwise_steps and not main_segments
+    stores = (in_workers, in_main, stepwise)
     try:
-        assert pipelined.index() == stepwise.index() and len(pipelined.index()) > 20
-        for key, t in pipelined.index():
-            a, b = pipelined.get_sample(key, t), stepwise.get_sample(key, t)
-            assert sorted(a) == sorted(b) and "semantic_projection" in a
-            assert all(np.array_equal(a[k], b[k]) for k in a), (key, t)
-        assert any(pipelined.get_sample(*k)["semantic_projection"].any() for k in pipelined.index())
+        assert len(in_workers.index()) > 20
+        assert all(store.index() == in_workers.index() for store in stores)
+        for key, t in in_workers.index():
+            a = in_workers.get_sample(key, t)
+            assert "semantic_projection" in a
+            for other in stores[1:]:
+                b = other.get_sample(key, t)
+                assert sorted(a) == sorted(b) and all(np.array_equal(a[k], b[k]) for k in a), (key, t)
+        assert any(in_workers.get_sample(*k)["semantic_projection"].any() for k in in_workers.index())
     finally:
-        pipelined.close()
-        stepwise.close()
+        for store in stores:
+            store.close()

@@ -1,6 +1,8 @@
 """The lab sensors in tasks they were not written for degrade as a user expects: all of
 ``+extensions=cm2_lab_sensors`` on a PointNav task (no instruction: empty tokens), and a semantic camera that
-cannot pair with the depth camera refused when the task is built, naming the sensor to resize."""
+cannot pair with the depth camera refused when the task is built, naming the sensor to resize. CM2's own
+``segmented_semantics`` added from the config store gives the main process's chi_hat, and refuses an unpaired
+RGB camera or a missing segmenter by name."""
 
 from __future__ import annotations
 
@@ -21,7 +23,12 @@ def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tiny_dataset_root(tmp_path_factory)
 
 
-def _pointnav_env(tiny_root: Path, semantic_size: tuple[int, int] | None = None):
+def _pointnav_env(
+    tiny_root: Path,
+    semantic_size: tuple[int, int] | None = None,
+    overrides: tuple[str, ...] = (),
+    rgb_size: tuple[int, int] | None = None,
+):
     import habitat
     from habitat.config import read_write
     from habitat.datasets.pointnav.pointnav_dataset import PointNavDatasetV1
@@ -33,7 +40,8 @@ def _pointnav_env(tiny_root: Path, semantic_size: tuple[int, int] | None = None)
     layout = gen.Layout(tiny_root)
     vln = read_json_gz(Path(layout.data_path_pattern().format(split="val_seen")))["episodes"][0]
     cfg = habitat.get_config(
-        "benchmark/nav/pointnav/pointnav_habitat_test.yaml", overrides=["+extensions=cm2_lab_sensors"]
+        "benchmark/nav/pointnav/pointnav_habitat_test.yaml",
+        overrides=["+extensions=cm2_lab_sensors", *overrides],
     )
     with read_write(cfg):
         cfg.habitat.simulator.type = "CM2Embedded-v0"
@@ -47,6 +55,8 @@ def _pointnav_env(tiny_root: Path, semantic_size: tuple[int, int] | None = None)
             sensor.width = sensor.height = SIZE
         if semantic_size is not None:
             sensors.semantic_sensor.width, sensors.semantic_sensor.height = semantic_size
+        if rgb_size is not None:
+            sensors.rgb_sensor.width, sensors.rgb_sensor.height = rgb_size
     dataset = PointNavDatasetV1()
     dataset.episodes = [
         NavigationEpisode(
@@ -80,3 +90,69 @@ def test_unpaired_semantic_camera_is_refused_when_the_task_is_built(tiny_root: P
     message = str(err.value)
     assert "differ in width, height" in message
     assert f"semantic_sensor.width={SIZE}" in message and f"height={SIZE}" in message
+
+
+def _segmenter_file(path: Path) -> Path:
+    import torch
+
+    from cm2_habitat.checkpoints import atomic_torch_save
+    from cm2_habitat.models import RGBSegmentationUNet
+
+    torch.manual_seed(0)
+    net = RGBSegmentationUNet(use_depth=False, widths=(4, 8, 8, 16))
+    atomic_torch_save({"state_dict": net.state_dict(), "use_depth": False, "widths": [4, 8, 8, 16]}, path)
+    return path
+
+
+def _segmented(checkpoint: Path) -> tuple[str, ...]:
+    import cm2_habitat.sensors  # noqa: F401  (registers segmented_semantics and its config)
+
+    key = "habitat.task.lab_sensors.segmented_semantics"
+    return (f"+habitat/task/lab_sensors@{key}=segmented_semantics", f"{key}.checkpoint={checkpoint}",
+            f"{key}.input_downsample=2")  # fmt: skip
+
+
+def test_segmented_semantics_is_the_main_process_chi_hat(tiny_root: Path, tmp_path: Path) -> None:
+    import torch
+
+    from cm2_habitat.observations import ObservationMapper, load_segmenter
+    from habitat_extensions.conventions import DEFAULT_MAP
+    from habitat_extensions.task.mapping import CameraIntrinsics
+
+    checkpoint = _segmenter_file(tmp_path / "seg.pth")
+    env = _pointnav_env(tiny_root, overrides=_segmented(checkpoint))
+    try:
+        depth_config = env.sim.habitat_config.agents.main_agent.sim_sensors.depth_sensor
+        mapper = ObservationMapper(
+            1,
+            CameraIntrinsics.from_sensor_config(depth_config),
+            DEFAULT_MAP,
+            load_segmenter(str(checkpoint), "auto", torch.device("cpu")),
+            None,
+            torch.device("cpu"),
+            segmenter_downsample=2,
+        )
+        for t in range(3):
+            obs = env.reset() if t == 0 else env.step(2)  # TURN_LEFT
+            batch = {k: torch.as_tensor(np.asarray(obs[k]))[None] for k in ("rgb", "depth")}
+            batch["relative_pose"] = torch.zeros(1, 3)
+            expected = mapper.step(batch, torch.tensor([t == 0]))["semantic_projection"][0].numpy()
+            chi = obs["segmented_semantics"]
+            assert chi.shape == (192, 192) and chi.dtype == np.uint8 and (chi > 0).sum() > 20
+            assert np.array_equal(chi, expected), t
+    finally:
+        env.close()
+
+
+def test_segmented_semantics_refuses_an_unpaired_rgb_camera_and_a_missing_segmenter(
+    tiny_root: Path, tmp_path: Path
+) -> None:
+    checkpoint = _segmenter_file(tmp_path / "seg.pth")
+    with pytest.raises(ValueError) as err:
+        _pointnav_env(tiny_root, overrides=_segmented(checkpoint), rgb_size=(32, 48)).close()
+    assert "segmented_semantics pairs the pixels of the 'rgb' and 'depth' cameras" in str(err.value)
+    assert f"rgb_sensor.width={SIZE}" in str(err.value)
+    with pytest.raises(
+        FileNotFoundError, match=r"missing\.pth.*lab_sensors\.segmented_semantics\.checkpoint"
+    ):
+        _pointnav_env(tiny_root, overrides=_segmented(tmp_path / "missing.pth")).close()

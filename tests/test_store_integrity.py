@@ -111,14 +111,16 @@ def _config(tmp_path: Path, *overrides: str):
 
 def test_collection_never_appends_with_other_settings(tmp_path: Path) -> None:
     recorded = store_settings(_config(tmp_path))
-    assert recorded["semantics"] == "ground truth" and recorded["geometry"]["size"] == 64
+    assert recorded["semantics"] == "ground truth, projected_semantics" and recorded["geometry"]["size"] == 64
     assert check_store_for_collection(recorded, _config(tmp_path), "store") == recorded
     with pytest.raises(
         StoreError, match=r"store was collected with other settings.*every_n_steps: store 1, config 4"
     ):
         check_store_for_collection(recorded, _config(tmp_path, "cm2.data.every_n_steps=4"), "store")
     segmenter = _config(tmp_path, "cm2.segmenter.use_gt_semantics=False")
-    with pytest.raises(StoreError, match=r"semantics: store 'ground truth', config \{'segmenter_sha256'"):
+    with pytest.raises(
+        StoreError, match=r"semantics: store 'ground truth, projected_semantics', config \{'segmenter_sha256'"
+    ):
         check_store_for_collection(recorded, segmenter, "store")
     # A store from before the episode pick was recorded took the first ids: it never grows by a spread pick.
     older = {k: v for k, v in recorded.items() if k != "spread_over_scenes"}
@@ -151,3 +153,23 @@ def test_training_refuses_a_store_of_other_semantics_or_variant(tmp_path: Path) 
     check_store_for_training(_config(tmp_path, "cm2.model.variant=cm2_gt"), str(gt_path))
     with pytest.raises(StoreError, match=r"variant: store 'cm2_gt', config 'cm2'"):
         check_store_for_training(_config(tmp_path), str(gt_path))
+
+
+def test_a_cm2_store_of_aliased_ground_truth_chi_hat_is_refused(tmp_path: Path) -> None:
+    """CM2 stores with chi_hat from projected_semantics, collected before the mapper copied it out of batch_obs's
+    reused buffers, recorded "ground truth": their chi_hat samples are wrong, so neither a collection nor a
+    training reuses them. CM2-GT stores (no chi_hat) keep "ground truth"."""
+    old = {**store_settings(_config(tmp_path)), "semantics": "ground truth"}
+    with pytest.raises(
+        StoreError, match=r"semantics: store 'ground truth', config 'ground truth, projected_se"
+    ):
+        check_store_for_collection(old, _config(tmp_path), "store")
+    path = tmp_path / "store"
+    write_synthetic_store(str(path), episodes=2, steps=2, map_size=64)
+    with SampleStore(path) as store:
+        store.write_meta({**store.meta(), "settings": old})
+    with pytest.raises(
+        StoreError, match=r"semantics: store 'ground truth', config 'ground truth, projected_se"
+    ):
+        check_store_for_training(_config(tmp_path), str(path))
+    assert store_settings(_config(tmp_path, "cm2.model.variant=cm2_gt"))["semantics"] == "ground truth"

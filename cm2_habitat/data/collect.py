@@ -3,7 +3,8 @@
 Each train episode is replayed with the actions of ``{split}_gt.json.gz`` (``cm2.data.path_source=gt_actions``)
 or driven by the greedy geodesic follower along its reference path (``follower``). Per env a
 :class:`~habitat_extensions.task.mapping.GlobalMap` accumulates the occupancy input; chi_hat comes from the pretrained
-RGB segmenter (or the GT projected semantics with ``cm2.segmenter.use_gt_semantics``). Whole episodes are written
+RGB segmenter, in the env workers or in this process (``cm2.segmenter.runs_in``), or the GT projected semantics
+with ``cm2.segmenter.use_gt_semantics``. Whole episodes are written
 with their completion records in one LMDB transaction (:class:`~cm2_habitat.data.store.SampleStore`), so a
 killed collection resumes where it stopped. Also: RGB + semantic frames for the segmenter pretraining.
 """
@@ -28,15 +29,22 @@ from cm2_habitat.observations import (
     SEMANTIC_FRAME,
     ObservationMapper,
     camera_of,
-    load_segmenter,
+    chi_hat_observation,
+    keep_observations,
+    main_process_segmenter,
+    policy_observations,
 )
+from cm2_habitat.sensors import add_segmenter_sensor
 from habitat_extensions.conventions import Action, MapGeometry
 from habitat_extensions.utils import folder_lock, lock_file_of
 
 from .dataset import gt_sample_arrays, instruction_arrays
 from .ground_truth import load_gt_actions, reference_action
 from .store import SampleStore, describe, store_geometry
-from .store_settings import GROUND_TRUTH_SEMANTICS, check_store_for_collection
+from .store_settings import check_store_for_collection
+
+# The lab sensors a sample's training targets come from (beside the policy's inputs).
+TRAINING_TARGETS = {GT_SEMANTIC_MAP, GT_OCCUPANCY_MAP, REFERENCE_WAYPOINTS}
 
 
 class ReferencePathDriver:
@@ -53,7 +61,9 @@ class ReferencePathDriver:
         """The replayed GT actions, known before the step's observations; None for the follower."""
         if self.gt is None:
             return None
-        return [reference_action(self.gt[str(e.episode_id)], t, self.max_steps) for e, t in zip(episodes, steps)]
+        return [
+            reference_action(self.gt[str(e.episode_id)], t, self.max_steps) for e, t in zip(episodes, steps)
+        ]
 
     def actions(self, envs: VectorEnv, episodes: list[Any], steps: list[int]) -> list[int]:
         known = self.known_actions(episodes, steps)
@@ -91,12 +101,11 @@ class SampleCollector(ReferencePathAgent):
         geometry: MapGeometry,
         store: SampleStore,
         segmenter: torch.nn.Module | None,
-        use_gt: bool,
         device: torch.device,
     ) -> None:
         dc = config.cm2.data
         self.config, self.geometry, self.store = config, geometry, store
-        self.segmenter, self.use_gt, self.device = segmenter, use_gt, device
+        self.segmenter, self.device = segmenter, device
         self.variant, self.every = config.cm2.model.variant, int(dc.every_n_steps)
         self.per_commit = int(dc.episodes_per_commit)
         self.driver = ReferencePathDriver(config, dc.split, dc.path_source, int(dc.max_steps_per_episode))
@@ -113,9 +122,10 @@ class SampleCollector(ReferencePathAgent):
             camera_of(self.config),
             self.geometry,
             self.segmenter,
-            self.use_gt,
+            chi_hat_observation(self.config.cm2),
             self.device,
             segmenter_downsample=int(self.config.cm2.segmenter.input_downsample),
+            semantic_projection=self.variant == "cm2",
         )
         self.per_env = [{"samples": [], "episode": None} for _ in range(envs.num_envs)]
 
@@ -197,15 +207,14 @@ def _collect_training_data(config: Any) -> dict[str, Any]:
         stats = describe(dc.store_path)
         logger.info(f"sample store {dc.store_path} is complete: {stats}")
         return stats
-    use_gt = settings["semantics"] == GROUND_TRUTH_SEMANTICS
     device = torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
-    segmenter = None if use_gt else load_segmenter(config.cm2, device)
+    segmenter = main_process_segmenter(config.cm2, device)
     store.write_meta({"settings": settings})  # geometry, semantics source, episodes, sampling
     logger.info(f"collecting {len(todo)} episodes ({len(done)} already stored) into {dc.store_path}")
-    collector = SampleCollector(config, geometry, store, segmenter, use_gt, device)
+    collector = SampleCollector(config, geometry, store, segmenter, device)
     t0 = time.time()
     try:
-        run_episodes(split_config(config, dc.split), todo, collector, desc="collect")
+        run_episodes(collection_config(config), todo, collector, desc="collect")
     finally:
         collector.flush()
         store.close()
@@ -218,6 +227,17 @@ def _collect_training_data(config: Any) -> dict[str, Any]:
         f"store: {stats}"
     )
     return stats
+
+
+def collection_config(config: Any) -> Any:
+    """The environments' config for collecting samples of ``cm2.data.split``: the lab sensors and cameras the
+    samples are made of (the policy's, :func:`~cm2_habitat.observations.policy_observations`, and the
+    training targets'), with ``segmented_semantics`` when the segmenter runs in the workers. The others are
+    neither rendered nor computed (with the segmenter: no semantic camera, no ``projected_semantics``)."""
+    cfg = add_segmenter_sensor(split_config(config, config.cm2.data.split))
+    lab, cameras = policy_observations(config.cm2)
+    keep_observations(cfg, lab | TRAINING_TARGETS, cameras)
+    return cfg
 
 
 class FrameCollector(ReferencePathAgent):
@@ -293,5 +313,6 @@ __all__ = [
     "SampleCollector",
     "collect_frames",
     "collect_training_data",
+    "collection_config",
     "load_gt_actions",
 ]

@@ -31,7 +31,6 @@ from habitat.core.registry import registry
 from habitat.sims import make_sim
 from torch.utils.data import Dataset
 
-from cm2_habitat.envs import dataset_episodes
 from cm2_habitat.episodes import data_episodes, split_config
 from habitat_extensions.conventions import Action, MapGeometry
 from habitat_extensions.registration import register_all
@@ -165,7 +164,9 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
     collisions = 0
     try:
         sensors = _lab_sensors(cfg, sim)
-        for i in tqdm.tqdm(order, desc=f"replaying {dc.split} reference paths", unit="episode", mininterval=10):
+        for i in tqdm.tqdm(
+            order, desc=f"replaying {dc.split} reference paths", unit="episode", mininterval=10
+        ):
             episode = episodes[i]
             key, actions = str(episode.episode_id), gt[str(episode.episode_id)]
             end = last_step(actions, max_steps, max_episode_steps)

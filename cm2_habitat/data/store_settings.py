@@ -18,13 +18,21 @@ TRAINING_KEYS = ("geometry", "semantics")
 
 
 GROUND_TRUTH_SEMANTICS = "ground truth"
+# A CM2 store's chi_hat from the ground-truth projected_semantics sensor. Stores collected before its maps were
+# copied out of batch_obs's reused buffers recorded GROUND_TRUTH_SEMANTICS, and their chi_hat samples all hold
+# whatever frame the buffer held when the episode was written: that value now refuses them, for collection and
+# training alike.
+PROJECTED_GROUND_TRUTH_SEMANTICS = "ground truth, projected_semantics"
 
 
 def semantics_source(config: Any) -> Any:
-    """Where chi_hat comes from: the ground truth, or the segmenter checkpoint (by its content)."""
+    """Where chi_hat comes from: none (CM2-GT, whose input is the ground-truth map), the ground truth's
+    projected_semantics, or the segmenter checkpoint (by its content)."""
     cm2 = config.cm2
-    if bool(cm2.segmenter.use_gt_semantics) or cm2.model.variant == "cm2_gt":
+    if cm2.model.variant == "cm2_gt":
         return GROUND_TRUTH_SEMANTICS
+    if bool(cm2.segmenter.use_gt_semantics):
+        return PROJECTED_GROUND_TRUTH_SEMANTICS
     path = cm2.segmenter.checkpoint
     return {"segmenter_sha256": file_sha256(path) if os.path.isfile(path) else None}
 
@@ -68,7 +76,7 @@ def check_store_for_training(config: Any, path: str) -> None:
         return
     expected = {k: v for k, v in store_settings(config).items() if k in TRAINING_KEYS}
     no_segmenter_file = (
-        expected["semantics"] != GROUND_TRUTH_SEMANTICS and expected["semantics"]["segmenter_sha256"] is None
+        isinstance(expected["semantics"], dict) and expected["semantics"]["segmenter_sha256"] is None
     )
     if no_segmenter_file and isinstance(recorded.get("semantics"), dict):
         expected.pop("semantics")  # segmenter chi_hat either way; no file to compare the store's with

@@ -96,8 +96,40 @@ def _height_bands(config: Any) -> HeightBands:
     )
 
 
-class _ProjectionMixin:
-    """Builds (once per sensor) the ground projector of the simulator's depth sensor."""
+def check_paired_cameras(sim: Any, config: Any, sensor: str, uuid_key: str, default_uuid: str) -> None:
+    """A sensor that pairs the pixels of camera ``config.<uuid_key>`` with the depth camera's needs the two
+    cameras to agree: say which simulator sensor settings to change if they do not (at configuration time)."""
+    uuid = config_get(config, uuid_key, default_uuid)
+    depth_uuid = config_get(config, "depth_sensor_uuid", "depth")
+    depth_cam = CameraIntrinsics.from_sensor_config(find_sim_sensor_config(sim, depth_uuid))
+    cam = CameraIntrinsics.from_sensor_config(find_sim_sensor_config(sim, uuid))
+    different = [k for k in ("width", "height", "hfov_deg", "position", "orientation")
+                 if getattr(depth_cam, k) != getattr(cam, k)]  # fmt: skip
+    if different:
+        wanted = ", ".join(f"{k}={getattr(depth_cam, k)}" for k in different)
+        key = f"habitat.simulator.agents.main_agent.sim_sensors.{_sim_sensor_key(sim, uuid)}"
+        raise ValueError(
+            f"{sensor} pairs the pixels of the {uuid!r} and {depth_uuid!r} cameras, which differ in "
+            f"{', '.join(different)}: set the {uuid!r} sensor's {wanted} (e.g. {key}.width={depth_cam.width} "
+            f"...height={depth_cam.height}) to match the depth sensor"
+        )
+
+
+def _sim_sensor_key(sim: Any, uuid: str) -> str:
+    """The key of the simulator sensor ``uuid`` under ``agents.main_agent.sim_sensors`` (for error messages):
+    the entry equal to that sensor's config (habitat's camera configs carry no uuid)."""
+    sensor_config = find_sim_sensor_config(sim, uuid)
+    sim_config = getattr(sim, "habitat_config", None)
+    for agent in sim_config.agents.values() if sim_config is not None else ():
+        for key, candidate in agent.sim_sensors.items():
+            if candidate == sensor_config:
+                return str(key)
+    return f"{uuid}_sensor"
+
+
+class GroundProjectionMixin:
+    """Builds (once per sensor) the ground projector of the simulator's depth sensor (``depth_sensor_uuid``, the
+    map geometry and height bands of the sensor's config), and reads that sensor's depth."""
 
     _sim: Any
     config: Any
@@ -128,7 +160,7 @@ class _ProjectionMixin:
 # Ground projections of the current frame
 # ----------------------------------------------------------------------------------------------------------
 @registry.register_sensor
-class ProjectedOccupancySensor(_ProjectionMixin, Sensor):
+class ProjectedOccupancySensor(GroundProjectionMixin, Sensor):
     """o_t of the current frame: (S, S) uint8 occupancy ids (0 void, 1 occupied, 2 free)."""
 
     cls_uuid: str = "projected_occupancy"
@@ -202,7 +234,7 @@ class InstanceToClass:
 
 
 @registry.register_sensor
-class ProjectedSemanticsSensor(_ProjectionMixin, Sensor):
+class ProjectedSemanticsSensor(GroundProjectionMixin, Sensor):
     """The current frame's semantic sensor ground-projected: (S, S) uint8 CM2 class ids (0 void).
 
     A cell shows its most frequent class among the points in the height bands, objects over free-space.
@@ -218,21 +250,9 @@ class ProjectedSemanticsSensor(_ProjectionMixin, Sensor):
         self._check_cameras()  # at configuration time, before the first reset
 
     def _check_cameras(self) -> None:
-        """The semantic and depth cameras must pair their pixels; say which sensor to change if they do not."""
-        uuid = config_get(self.config, "semantic_sensor_uuid", "semantic")
-        depth_uuid = config_get(self.config, "depth_sensor_uuid", "depth")
-        depth_cam = CameraIntrinsics.from_sensor_config(find_sim_sensor_config(self._sim, depth_uuid))
-        sem_cam = CameraIntrinsics.from_sensor_config(find_sim_sensor_config(self._sim, uuid))
-        different = [k for k in ("width", "height", "hfov_deg", "position", "orientation")
-                     if getattr(depth_cam, k) != getattr(sem_cam, k)]  # fmt: skip
-        if different:
-            wanted = ", ".join(f"{k}={getattr(depth_cam, k)}" for k in different)
-            raise ValueError(
-                f"projected_semantics pairs the pixels of the {uuid!r} and {depth_uuid!r} cameras, which differ in "
-                f"{', '.join(different)}: set the semantic sensor's {wanted} (e.g. "
-                f"habitat.simulator.agents.main_agent.sim_sensors.semantic_sensor.width={depth_cam.width} "
-                f"...height={depth_cam.height}) to match the depth sensor"
-            )
+        check_paired_cameras(
+            self._sim, self.config, "projected_semantics", "semantic_sensor_uuid", "semantic"
+        )
 
     def _get_uuid(self, *args: Any, **kwargs: Any) -> str:
         return self.cls_uuid
@@ -527,6 +547,7 @@ class ReferenceWaypointsSensor(Sensor):
 __all__ = [
     "GTOccupancyMapSensor",
     "GTSemanticMapSensor",
+    "GroundProjectionMixin",
     "InstanceToClass",
     "InstructionTokensSensor",
     "ProjectedOccupancySensor",
@@ -534,6 +555,7 @@ __all__ = [
     "ReferenceWaypointsSensor",
     "RelativePoseSensor",
     "agent_world_pose",
+    "check_paired_cameras",
     "egocentric_map_to_world",
     "episode_start_pose",
     "find_sim_sensor_config",
