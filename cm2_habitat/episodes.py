@@ -191,9 +191,6 @@ class EnvironmentWorkerError(RuntimeError):
     """An environment worker failed: the message names its episode, scene and error."""
 
 
-# What the main process sees of a worker that died (habitat's VectorEnv pipes).
-
-
 @contextlib.contextmanager
 def _worker_errors_reported(desc: str) -> Iterator[None]:
     """Workers started inside report their failures to a folder; a dead worker becomes one error naming its
@@ -274,9 +271,8 @@ def _run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: s
         failed = True
         raise
     finally:
-        if failed and isinstance(
-            envs, CM2VectorEnv
-        ):  # the others are alive: end them, not wait on the dead pipe
+        # After a worker died the others are alive: end them rather than wait on the dead one's pipe.
+        if failed and isinstance(envs, CM2VectorEnv):
             envs.abandon()
         else:
             envs.close()

@@ -87,7 +87,8 @@ def policy_observations(cm2_cfg: Any) -> tuple[set[str], set[str]]:
         lab.add(PROJECTED_SEMANTICS)
         cameras.add(SEMANTIC)
     else:
-        lab.update({chi_uuid} - {None})
+        if chi_uuid is not None:  # the workers segment: their chi_hat sensor
+            lab.add(chi_uuid)
         cameras.add(RGB)
     return lab, cameras
 
