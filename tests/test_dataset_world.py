@@ -125,7 +125,9 @@ def test_gt_files_are_consistent(tiny_root):
             end = np.asarray(g["locations"][-1])
             assert np.linalg.norm(end - e["goals"][0]["position"]) < 0.5 < SUCCESS_DISTANCE_M
             steps = np.linalg.norm(np.diff(np.asarray(g["locations"]), axis=0), axis=1)
-            assert steps.max() <= 0.25 + 1e-6
+            assert (
+                steps.max() <= 0.26
+            )  # a forward step (0.25 m; a slide round a corner ends up to ~1 cm farther)
             assert e["info"]["geodesic_distance"] >= 3.0
 
 

@@ -89,6 +89,13 @@ def test_navmesh_source_is_floor_and_obstacles_only(house) -> None:
     # The only upward faces are floors, one voxel (5 cm) below the floor; furniture tops face down.
     assert up.any() and np.allclose(tris[up][..., 1], house.floor_y - 0.05)
     assert tris[..., 1].max() <= max(o.bbox_max[1] for o in house.objects if o.category != "ceiling") + 1e-6
+    # Obstacles taller than the agent are capped below its height (1.5 m - 2 voxels): recast then finds no
+    # floor inside a wardrobe or a wall with the clearance to stand on (no navmesh island inside them).
+    cap = house.floor_y + 1.5 - 2 * 0.05
+    boxes, _, _ = house.box_array()
+    above = boxes[boxes[:, 1] >= cap]
+    assert (boxes[:, 4] > cap + 0.5).sum() > 10  # walls and tall furniture are there to be capped
+    assert tris[..., 1].max() <= max([cap, *above[:, 4]]) + 1e-6
 
 
 @pytest.mark.skipif(HAS_HABITAT_SIM, reason="habitat_sim is installed: the navmesh can be built")

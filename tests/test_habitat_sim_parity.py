@@ -131,49 +131,106 @@ def test_cameras_agree_pixel_by_pixel(pair) -> None:
     assert min(channel_corr) >= 0.7
 
 
-def _walk(hsim, emb, position, rotation, actions) -> tuple[float, int]:
-    """Worst position difference (m) over the actions from the same pose, and the embedded collisions."""
+def _walk(hsim, emb, position, rotation, actions) -> tuple[np.ndarray, int]:
+    """Position difference (m) after each of the actions from the same pose, and the embedded collisions."""
     for sim in (hsim, emb):
         _observations(sim, position, rotation)
-    worst, collisions = 0.0, 0
+    errors, collisions = [], 0
     for action in actions:
         hsim.step(int(action))
         emb.step(int(action))
         ph = np.asarray(hsim.get_agent_state().position, dtype=np.float64)
         pe = np.asarray(emb.get_agent_state().position, dtype=np.float64)
-        worst = max(worst, float(np.linalg.norm(ph - pe)))
+        errors.append(float(np.linalg.norm(ph - pe)))
         collisions += int(emb.previous_step_collided)
-    return worst, collisions
+    return np.asarray(errors), collisions
 
 
-def test_random_walk_moves_the_agent_the_same(pair) -> None:
-    """200 random actions (forward, left, right) from the same pose, sliding along walls often: positions within
-    1 cm at every step (the navmesh border lies within 1 cm of the embedded grid's)."""
+def test_random_walks_move_the_agent_the_same(pair) -> None:
+    """12 walks of 200 random actions (forward, left, right) from random poses, sliding along walls and around
+    furniture often. Steps agree within 1 cm except where recast's navmesh is not the exact geometry: a
+    corner's polygon cuts up to ~2 cm inside the round footprint, or Detour refuses a slide and leaves the
+    agent on a polygon vertex while the embedded agent slides on (the walks then part for good).
+    Measured: 91.8 % of the steps within 1 cm, the median walk's worst difference 2.3 cm, 4 walks within
+    1 cm throughout (square footprints with a face slide before, same navmesh: 65.5 %, 48 cm, 3 walks)."""
     _, hsim, emb = pair
     rng = np.random.default_rng(7)
-    ((position, rotation),) = _poses(emb, 1, seed=3)
-    actions = rng.choice([Action.MOVE_FORWARD] * 3 + [Action.TURN_LEFT, Action.TURN_RIGHT], size=200)
-    worst, collisions = _walk(hsim, emb, position, rotation, actions)
-    print(f"parity: random walk worst position difference {worst * 100:.2f} cm ({collisions} collisions)")
-    assert collisions >= 20  # it slid along walls many times
-    assert worst <= 0.01
+    worst, steps_within, collisions = [], [], 0
+    for position, rotation in _poses(emb, 12, seed=3):
+        actions = rng.choice([Action.MOVE_FORWARD] * 3 + [Action.TURN_LEFT, Action.TURN_RIGHT], size=200)
+        errors, hits = _walk(hsim, emb, position, rotation, actions)
+        worst.append(float(errors.max()))
+        steps_within.append(float((errors <= 0.01).mean()))
+        collisions += hits
+    print(f"parity: random walks, steps within 1 cm {np.mean(steps_within):.3f}, median worst "
+          f"{np.median(worst) * 100:.1f} cm, within 1 cm throughout {sum(w <= 0.01 for w in worst)}/12 "
+          f"({collisions} collisions)")  # fmt: skip
+    assert collisions >= 12 * 40  # they slid along walls many times
+    assert np.mean(steps_within) >= 0.88
+    assert np.median(worst) <= 0.03
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known mismatch at obstacle corners: habitat-sim's try_step (Detour moveAlongSurface) returns the "
-    "reachable navmesh point nearest the target and rounds convex corners; the embedded try_step slides a "
-    "straight segment along square-grown footprints. This walk into a furnished corner diverges by ~0.9 m",
-)
+def test_blocked_moves_end_where_detour_ends_them(pair) -> None:
+    """try_step of one forward step (0.25 m, any heading) from points near obstacles, where either simulator
+    is blocked: the embedded slide ends at the reachable free point nearest the target, as Detour's
+    moveAlongSurface does. Measured: 94.0 % within 1 cm, 99.3 % within 5 cm (the square footprints and face
+    slide before, same navmesh: 83.0 % and 90.2 %)."""
+    _, hsim, emb = pair
+    rng = np.random.default_rng(0)
+    emb.pathfinder.seed(1)
+    errors = []
+    while len(errors) < 400:
+        p = np.asarray(emb.pathfinder.get_random_navigable_point(), dtype=np.float64)
+        if emb.pathfinder.distance_to_closest_obstacle(p, 0.5) > 0.3:
+            continue
+        heading = rng.uniform(-math.pi, math.pi)
+        target = p + 0.25 * np.array([math.cos(heading), 0.0, math.sin(heading)])
+        qe = np.asarray(emb.pathfinder.try_step(p, target), dtype=np.float64)
+        qh = np.asarray(
+            hsim.pathfinder.try_step(p.astype(np.float32), target.astype(np.float32)), dtype=np.float64
+        )
+        if max(np.linalg.norm(qe - target), np.linalg.norm(qh - target)) < 1e-3:
+            continue  # a free move
+        errors.append(float(np.linalg.norm((qe - qh)[[0, 2]])))
+    errors = np.asarray(errors)
+    print(
+        f"parity: blocked moves within 1 cm {np.mean(errors <= 0.01):.3f}, within 5 cm {np.mean(errors <= 0.05):.3f}"
+    )
+    assert np.mean(errors <= 0.01) >= 0.92
+    assert np.mean(errors <= 0.05) >= 0.98
+
+
 def test_forward_into_a_furnished_corner_is_the_same(pair) -> None:
+    """30 steps from the largest room's centre into a furnished corner: the agent meets a box's corner nearly
+    head-on, goes round it (recast's eroded footprint is round there, not square) and slides on."""
     house, hsim, emb = pair
     room = max(house.rooms, key=lambda r: r.area)
     cx, cz = (room.min_xz[0] + room.max_xz[0]) / 2, (room.min_xz[1] + room.max_xz[1]) / 2
     start = np.asarray(emb.pathfinder.snap_point([cx, house.floor_y, cz]), dtype=np.float64)
     yaw = quaternion_coeffs_from_yaw(math.radians(35))
-    worst, collisions = _walk(hsim, emb, start, yaw, [Action.MOVE_FORWARD] * 30)
-    print(f"parity: into a corner, worst position difference {worst * 100:.2f} cm ({collisions} collisions)")
-    assert worst <= 0.01
+    errors, collisions = _walk(hsim, emb, start, yaw, [Action.MOVE_FORWARD] * 30)
+    print(
+        f"parity: into a corner, worst position difference {errors.max() * 100:.2f} cm ({collisions} collisions)"
+    )
+    assert collisions >= 10
+    assert errors.max() <= 0.01
+
+
+def test_navmesh_has_no_floor_inside_obstacles(pair) -> None:
+    """No navmesh inside a box taller than the agent (capped in the navmesh source), and no island beyond the
+    main one worth a step (the embedded grid keeps one component). Uncapped, every wardrobe and thick wall held
+    an island, and habitat-sim's try_step refuses any target whose nearest polygon is on another island."""
+    house, hsim, emb = pair
+    pf = hsim.pathfinder
+    # Footprints wide enough to hold a floor island.
+    inside = [b for b in emb.pathfinder.grid.boxes if b[2] - b[0] > 0.3 and b[3] - b[1] > 0.3]
+    assert inside
+    for x0, z0, x1, z1 in inside:
+        centre = np.array([(x0 + x1) / 2, house.floor_y, (z0 + z1) / 2], dtype=np.float32)
+        assert not pf.is_navigable(centre), (x0, z0, x1, z1)
+    areas = sorted(pf.island_area(i) for i in range(pf.num_islands))
+    print(f"parity: navmesh islands {pf.num_islands}, areas {[round(a, 3) for a in areas]} m^2")
+    assert sum(areas[:-1]) < 0.1 and abs(areas[-1] - emb.pathfinder.navigable_area) / areas[-1] < 0.03
 
 
 def test_navmesh_geodesics_match_the_embedded_fmm(pair) -> None:

@@ -132,14 +132,18 @@ def test_segmented_semantics_is_the_main_process_chi_hat(tiny_root: Path, tmp_pa
             torch.device("cpu"),
             segmenter_downsample=2,
         )
-        for t in range(3):
+        seen = []
+        for t in range(4):
             obs = env.reset() if t == 0 else env.step(2)  # TURN_LEFT
             batch = {k: torch.as_tensor(np.asarray(obs[k]))[None] for k in ("rgb", "depth")}
             batch["relative_pose"] = torch.zeros(1, 3)
             expected = mapper.step(batch, torch.tensor([t == 0]))["semantic_projection"][0].numpy()
             chi = obs["segmented_semantics"]
-            assert chi.shape == (192, 192) and chi.dtype == np.uint8 and (chi > 0).sum() > 20
+            assert chi.shape == (192, 192) and chi.dtype == np.uint8
             assert np.array_equal(chi, expected), t
+            seen.append(int((chi > 0).sum()))
+        print("segmented_semantics: projected cells per frame", seen)
+        assert min(seen) > 0 and sum(seen) > 100  # real frames, not empty ones that match trivially
     finally:
         env.close()
 

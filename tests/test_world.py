@@ -216,3 +216,56 @@ def test_furniture_recipes_are_named_data_and_relative_ones_sit_on_their_parent(
     assert towels and pictures
     assert all(0.8 <= o.bbox_min[1] <= 1.0 for o in towels)
     assert all(1.2 <= o.bbox_min[1] <= 1.5 for o in pictures)
+
+
+def _box_world(*boxes: tuple[float, float, float, float]) -> GridPathfinder:
+    """A 4 m x 4 m floor around the origin with the given obstacle footprints (agent radius 0.1 m)."""
+    return GridPathfinder(NavGrid(np.array([[-2.0, -2.0, 2.0, 2.0]]), np.array(boxes), floor_y=0.0))
+
+
+def _step(pf: GridPathfinder, start: tuple[float, float], end: tuple[float, float]) -> np.ndarray:
+    out = pf.try_step(np.array([start[0], 0.0, start[1]]), np.array([end[0], 0.0, end[1]]))
+    assert out[1] == 0.0
+    return out[[0, 2]].astype(np.float64)
+
+
+def test_obstacles_grow_round_corners_like_recasts_erosion() -> None:
+    grid = _box_world((0.0, 0.0, 1.0, 1.0)).grid
+    # Cell centres at -0.075 and -0.025: (-0.075, -0.075) is 0.106 m from the corner (free; a square
+    # footprint grown by the radius covered it), (-0.075, -0.025) is 0.079 m from the box.
+    assert grid.free[grid.cell_of(-0.075, -0.075)]
+    assert not grid.free[grid.cell_of(-0.075, -0.025)]
+    assert not grid.free[grid.cell_of(0.5, -0.075)]
+    assert grid.line_of_sight(np.array([-0.09, -0.3]), np.array([-0.09, -0.05]))  # past the round corner
+    assert not grid.line_of_sight(np.array([-0.05, -0.3]), np.array([-0.05, -0.05]))
+
+
+def test_try_step_ends_at_the_reachable_free_point_nearest_the_target() -> None:
+    r2 = 0.1 + 2e-4  # where a stopped agent stays: the radius and a margin
+    pf = _box_world((0.0, 0.0, 1.0, 1.0))
+    # A face at 45 degrees: slide along it, to the target's projection on the grown face.
+    assert np.allclose(_step(pf, (0.5, -0.2), (0.677, -0.023)), (0.677, -r2), atol=1e-9)
+    # Into the round corner: out along the corner's normal through the target (a square corner stops at z=-0.1).
+    assert np.allclose(_step(pf, (-0.05, -0.3), (-0.05, -0.05)), np.full(2, -r2 / math.sqrt(2)), atol=1e-6)
+    # Past the corner within the radius of a square footprint: a free move, no collision.
+    assert np.allclose(_step(pf, (-0.09, -0.3), (-0.09, -0.05)), (-0.09, -0.05), atol=1e-6)
+    # A concave corner (the box against a wall): stop in the corner, clear of both.
+    pf = _box_world((0.0, 0.0, 1.0, 1.0), (-1.0, 1.0, 1.0, 1.2))
+    end = _step(pf, (-0.25, 0.75), (-0.073, 0.927))
+    assert np.allclose(end, (-r2, 1.0 - r2), atol=1e-6)
+    assert np.array_equal(
+        _step(pf, tuple(end), tuple(end + np.array([0.177, 0.177]))), end
+    )  # pinned: it stays put
+    # A thin wall with the target beyond it: the way round is far, so stop on this side (never through).
+    pf = _box_world((-1.0, 0.0, 1.0, 0.02))
+    assert np.allclose(_step(pf, (0.0, -0.11), (0.0, 0.14)), (0.0, -r2), atol=1e-6)
+    # Without sliding: stop where the move first meets the grown face (z = -0.1), 0.8 of the way there.
+    stopped = pf.try_step_no_sliding(np.array([0.3, 0.0, -0.3]), np.array([0.5, 0.0, -0.05]))
+    assert np.allclose(stopped[[0, 2]], (0.3 + 0.2 * 0.8, -0.1), atol=1e-3)
+    # Round a corner from every heading: clear of the box, and at most a few mm beyond the step's length.
+    pf = _box_world((0.0, 0.0, 1.0, 1.0))
+    for heading in np.linspace(0.0, 2 * math.pi, 73):
+        start = np.array([-0.15, -0.15])
+        end = _step(pf, tuple(start), tuple(start + 0.25 * np.array([math.cos(heading), math.sin(heading)])))
+        assert np.hypot(*(end - start)) <= 0.26
+        assert float(pf.grid.clearance(end[None])[0]) > 0.1

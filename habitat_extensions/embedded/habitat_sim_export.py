@@ -17,7 +17,9 @@ semantic .ply twice (see :func:`world_to_semantic_ply`); it is written so that i
 The navmesh is recast's on a mesh built from the house's boxes by the embedded navigation grid's rule
 (``navigation.NavGrid.from_house``): the floors' tops, and every obstacle box (reaching into the band between
 floor + max_climb and floor + agent height) as a closed box whose top faces down, so recast never walks on
-furniture, and nothing else (ceilings, rugs and door sills are left out). Without habitat_sim the navmesh is
+furniture, and nothing else (ceilings, rugs and door sills are left out). Boxes are capped two voxels below the
+agent's height, so no floor inside one has the clearance to stand on: the navmesh has one island, as the
+embedded grid keeps one component. Without habitat_sim the navmesh is
 not written (:func:`export_house` says so in its result); ``python -m habitat_extensions.embedded.habitat_sim_export``
 adds it later.
 
@@ -53,10 +55,12 @@ from habitat_extensions.utils import atomic_write_bytes, atomic_write_text
 HABITAT_SIM_SCENES_ROOT = "scene_datasets_habitat_sim"
 HOUSE_HEADER = "ASCII 1.1"
 
-# Recast voxels of 1 cm with contours simplified to half a voxel: the navmesh border then lies within ~1 cm of
-# the embedded grid's (the agent radius is 10 voxels; 5 cm voxels gave 5 % less navigable area and 3 cm
-# differences when sliding along walls). 5 cm voxel height: the floor is flat.
-NAVMESH_CELL_SIZE = 0.01
+# Recast voxels of 0.5 cm with contours simplified to half a voxel: the navmesh border then lies within a few mm
+# of the embedded geometry's, round corners included (the agent radius is 20 voxels). 1 cm voxels put corners
+# up to 1.5 cm off (blocked moves within 1 cm of the embedded ones: 0.5 cm 94.7 %, 1 cm 92.6 %); 5 cm voxels
+# gave 5 % less navigable area and 3 cm differences when sliding along walls. 5 cm voxel height: the floor is
+# flat. A house's navmesh builds in ~1.4 s (0.5 s at 1 cm) and takes ~240 KB.
+NAVMESH_CELL_SIZE = 0.005
 NAVMESH_CELL_HEIGHT = 0.05
 NAVMESH_EDGE_MAX_ERROR = 0.5
 
@@ -177,6 +181,7 @@ def navmesh_source_triangles(
     """(T*3, 3) world triangles recast builds the navmesh from (see the module docstring)."""
     boxes, _, cats = house.box_array()
     fy = house.floor_y
+    island_free_top = fy + agent_height - 2 * cell_height
     out = []
     for (x0, y0, z0, x1, y1, z1), cat in zip(boxes, cats):
         if cat == MPCAT40_ID["floor"]:
@@ -186,7 +191,11 @@ def navmesh_source_triangles(
             q = np.array([[x0, y, z0], [x0, y, z1], [x1, y, z1], [x1, y, z0]])
             out.append(q[[0, 1, 2, 0, 2, 3]])
         elif cat not in _NON_OBSTACLE and y1 > fy + max_climb and y0 < fy + agent_height:
-            out.append(_box_triangles((x0, y0, z0), (x1, y1, z1), top="down"))
+            # A box taller than the agent would leave the floor inside it with the agent's clearance: recast
+            # would make an island there, and habitat-sim's try_step refuses any target nearest to an island
+            # (the agent freezes beside wardrobes and thick walls). Capped, its inside is too low to stand in.
+            top_y = y1 if y0 >= island_free_top else min(y1, island_free_top)
+            out.append(_box_triangles((x0, y0, z0), (x1, top_y, z1), top="down"))
     return np.concatenate(out).astype(np.float32)
 
 
@@ -261,7 +270,7 @@ def navmesh_settings(
     agent_height: float = DEFAULT_AGENT_HEIGHT,
     max_climb: float = MAX_CLIMB_M,
 ) -> Any:
-    """habitat-sim ``NavMeshSettings``: habitat-lab's agent (radius, height, max climb) on 1 cm voxels."""
+    """habitat-sim ``NavMeshSettings``: habitat-lab's agent (radius, height, max climb) on 0.5 cm voxels."""
     import habitat_sim
 
     settings = habitat_sim.NavMeshSettings()

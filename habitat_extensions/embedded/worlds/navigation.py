@@ -1,11 +1,12 @@
 """Navigability grid, geodesic distances, shortest paths and collision for the embedded world.
 
 The grid is computed from the exact box geometry: a 5 cm cell is navigable when its centre lies on a floor
-and outside every obstacle footprint grown by the agent radius (an obstacle is any box reaching into the band
+and farther than the agent radius from every obstacle footprint (an obstacle is any box reaching into the band
 between floor + ``max_climb`` and floor + agent height: lintels, ceilings and wall-mounted objects above the
-agent do not block). Only the largest 4-connected component is kept, as a navmesh without islands.
-Collision uses the same grown footprints in continuous coordinates (slab tests), so a pose that motion can
-reach is navigable up to one cell. :class:`GridPathfinder` mirrors the method names of habitat-sim's
+agent do not block), so grown footprints have round corners as recast's eroded navmesh does. Only the largest
+4-connected component is kept, as a navmesh without islands. Collision uses the same rounded footprints in
+continuous coordinates, and a blocked move ends where Detour's ``moveAlongSurface`` ends it (the reachable free
+point nearest the target), so a pose that motion can reach is navigable up to one cell. :class:`GridPathfinder` mirrors the method names of habitat-sim's
 ``PathFinder`` that habitat-lab uses.
 """
 
@@ -46,8 +47,82 @@ def _centre_range(lo: float, hi: float, origin: float, cs: float, n: int) -> tup
     return i0, i1
 
 
+# try_step's local solve (see NavGrid.slide): raster cell, search disc margin beyond Detour's half-move radius
+# (two raster cells; wider ones, 0.03-0.1 m, let the agent round corners that Detour does not, and cost 1-2 %
+# of blocked moves within 1 cm of habitat-sim's), and the clearance beyond the agent radius a free point needs
+# (a stopped agent keeps twice that: 0.2 mm).
+SLIDE_RASTER = 0.005
+SLIDE_SEARCH_MARGIN = 0.01
+_FREE_EPS = 1e-4
+
+
+def _box_distances(boxes: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N, M) Euclidean distance from each of N xz points to each (x0, z0, x1, z1) box (0 inside)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    dx = np.maximum(np.maximum(b[None, :, 0] - pts[:, :1], pts[:, :1] - b[None, :, 2]), 0.0)
+    dz = np.maximum(np.maximum(b[None, :, 1] - pts[:, 1:], pts[:, 1:] - b[None, :, 3]), 0.0)
+    return np.sqrt(dx**2 + dz**2)
+
+
+def _nearest_on_boundary(box: np.ndarray, e: np.ndarray, near: np.ndarray, dist: float) -> np.ndarray:
+    """The point nearest ``e`` on the part of the box's ``dist``-grown boundary (round corners) that the
+    point ``near`` (outside the box) faces: a side's line, or a corner's circle."""
+    x0, z0, x1, z1 = box
+    out_x = near[0] < x0 or near[0] > x1
+    out_z = near[1] < z0 or near[1] > z1
+    if out_x and out_z:  # a corner's circle
+        c = np.array([x0 if near[0] < x0 else x1, z0 if near[1] < z0 else z1])
+        gap = e - c
+        n = float(np.hypot(*gap))
+        return c + gap * (dist / n) if n > 1e-12 else near.copy()
+    if out_x:  # a side x = const
+        return np.array([x0 - dist if near[0] < x0 else x1 + dist, min(max(e[1], z0), z1)])
+    return np.array([min(max(e[0], x0), x1), z0 - dist if near[1] < z0 else z1 + dist])
+
+
+def _boundaries_meet(a: np.ndarray, b: np.ndarray, dist: float) -> list[np.ndarray]:
+    """The points at exactly ``dist`` from both boxes: where their grown boundaries (sides and round corners)
+    cross."""
+    lines_a = [(0, a[0] - dist), (0, a[2] + dist), (1, a[1] - dist), (1, a[3] + dist)]
+    lines_b = [(0, b[0] - dist), (0, b[2] + dist), (1, b[1] - dist), (1, b[3] + dist)]
+    corners_a = [np.array([x, z]) for x in (a[0], a[2]) for z in (a[1], a[3])]
+    corners_b = [np.array([x, z]) for x in (b[0], b[2]) for z in (b[1], b[3])]
+    out: list[np.ndarray] = []
+    for axis_a, va in lines_a:
+        for axis_b, vb in lines_b:
+            if axis_a != axis_b:
+                out.append(np.array([va, vb]) if axis_a == 0 else np.array([vb, va]))
+    for lines, corners in ((lines_a, corners_b), (lines_b, corners_a)):
+        for axis, v in lines:
+            for c in corners:
+                h2 = dist * dist - (v - c[axis]) ** 2
+                if h2 >= 0.0:
+                    for sign in (-1.0, 1.0):
+                        q = c.copy()
+                        q[axis] = v
+                        q[1 - axis] += sign * math.sqrt(h2)
+                        out.append(q)
+    for ca in corners_a:
+        for cb in corners_b:
+            gap = cb - ca
+            n = float(np.hypot(*gap))
+            if 1e-12 < n <= 2 * dist:
+                mid = ca + gap / 2
+                h = math.sqrt(max(dist * dist - (n / 2) ** 2, 0.0))
+                normal = np.array([-gap[1], gap[0]]) / n
+                out.extend([mid + h * normal, mid - h * normal])
+    both = [q for q in out if abs(_box_distances(np.stack([a, b]), q)[0] - dist).max() < 1e-9]
+    return both
+
+
 class NavGrid:
-    """Navigable cells of a house (rows along +z, columns along +x, from ``origin`` = (min x, min z))."""
+    """Navigable cells of a house (rows along +z, columns along +x, from ``origin`` = (min x, min z)).
+
+    An obstacle is its box's footprint grown by the agent radius with round corners (the set of points within
+    the radius of the box), as recast erodes a navmesh: the agent is a disc, so it passes a box's corner
+    closer than the radius along both axes at once.
+    """
 
     def __init__(
         self,
@@ -61,9 +136,11 @@ class NavGrid:
         self.floor_y = float(floor_y)
         self.agent_radius = float(agent_radius)
         r = self.agent_radius
-        # Obstacles grown by the radius (a square agent footprint: the same test as the collision code).
-        self.rects = np.asarray(obstacle_rects, dtype=np.float64).reshape(-1, 4) + np.array([-r, -r, r, r])
-        fr = np.asarray(floor_rects, dtype=np.float64).reshape(-1, 4)
+        # (x0, z0, x1, z1) footprints; an obstacle is every point within ``r`` of one.
+        self.boxes = np.asarray(obstacle_rects, dtype=np.float64).reshape(-1, 4)
+        self.floor_rects = np.asarray(floor_rects, dtype=np.float64).reshape(-1, 4)
+        b = self.boxes
+        fr = self.floor_rects
         pad = 0.3
         self.origin = np.array([fr[:, 0].min() - pad, fr[:, 1].min() - pad])
         ncols = math.ceil((fr[:, 2].max() + pad - self.origin[0]) / cell_size)
@@ -75,10 +152,14 @@ class NavGrid:
             r0, r1 = _centre_range(z0, z1, self.origin[1], cell_size, nrows)
             floor[r0:r1, c0:c1] = True
         blocked = np.zeros(self.shape, dtype=bool)
-        for x0, z0, x1, z1 in self.rects:
-            c0, c1 = _centre_range(x0, x1, self.origin[0], cell_size, ncols)
-            r0, r1 = _centre_range(z0, z1, self.origin[1], cell_size, nrows)
-            blocked[r0:r1, c0:c1] = True
+        for x0, z0, x1, z1 in b:
+            c0, c1 = _centre_range(x0 - r, x1 + r, self.origin[0], cell_size, ncols)
+            r0, r1 = _centre_range(z0 - r, z1 + r, self.origin[1], cell_size, nrows)
+            xs = self.origin[0] + (np.arange(c0, c1) + 0.5) * cell_size
+            zs = self.origin[1] + (np.arange(r0, r1) + 0.5) * cell_size
+            dx = np.maximum(np.maximum(x0 - xs, xs - x1), 0.0)
+            dz = np.maximum(np.maximum(z0 - zs, zs - z1), 0.0)
+            blocked[r0:r1, c0:c1] |= dz[:, None] ** 2 + dx[None, :] ** 2 <= r * r
         self.free = floor & ~blocked
         labels, n = ndimage.label(self.free)
         if n == 0:
@@ -133,51 +214,24 @@ class NavGrid:
         return int(self.free[r0:r1, c0:c1].sum()), int(self.nav[r0:r1, c0:c1].sum())
 
     # ------------------------------------------------------------------ continuous geometry
-    def segment_hits(self, p: np.ndarray, d: np.ndarray) -> tuple[float, int]:
-        """First entry time t in [0, 1) of the segment p + t d into a grown obstacle (1.0 if none) and the
-        axis of the face hit (0: an x = const face, 1: a z = const face). Rects containing p are ignored."""
-        rects = self.rects
-        if len(rects) == 0:
-            return 1.0, -1
-        px, pz = float(p[0]), float(p[1])
-        dx, dz = float(d[0]), float(d[1])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            if abs(dx) > 1e-12:
-                tx1, tx2 = (rects[:, 0] - px) / dx, (rects[:, 2] - px) / dx
-                txn, txf = np.minimum(tx1, tx2), np.maximum(tx1, tx2)
-            else:
-                inside = (rects[:, 0] < px) & (px < rects[:, 2])
-                txn = np.where(inside, -np.inf, np.inf)
-                txf = np.where(inside, np.inf, -np.inf)
-            if abs(dz) > 1e-12:
-                tz1, tz2 = (rects[:, 1] - pz) / dz, (rects[:, 3] - pz) / dz
-                tzn, tzf = np.minimum(tz1, tz2), np.maximum(tz1, tz2)
-            else:
-                inside = (rects[:, 1] < pz) & (pz < rects[:, 3])
-                tzn = np.where(inside, -np.inf, np.inf)
-                tzf = np.where(inside, np.inf, -np.inf)
-        t_in = np.maximum(txn, tzn)
-        t_out = np.minimum(txf, tzf)
-        hit = (t_in < t_out) & (t_in >= 0.0) & (t_in < 1.0)
-        if not hit.any():
-            return 1.0, -1
-        k = int(np.argmin(np.where(hit, t_in, np.inf)))
-        return float(t_in[k]), 0 if txn[k] >= tzn[k] else 1
-
-    def line_of_sight(self, a: np.ndarray, b: np.ndarray) -> bool:
-        return self.segment_hits(a, np.asarray(b) - np.asarray(a))[0] >= 1.0
-
-    def line_of_sight_many(self, a: np.ndarray, bs: np.ndarray) -> np.ndarray:
-        """Vectorised :meth:`line_of_sight` from one point to K points: (K,) bool."""
-        bs = np.asarray(bs, dtype=np.float64).reshape(-1, 2)
-        rects = self.rects
-        if len(rects) == 0:
-            return np.ones(len(bs), dtype=bool)
+    def entry_times(self, a: np.ndarray, ds: np.ndarray) -> np.ndarray:
+        """(K,) first time t in [0, 1) at which each segment a + t ds[k] enters an obstacle (inf if none).
+        Obstacle parts that already contain ``a`` are ignored, so a point on a boundary can leave it."""
+        ds = np.asarray(ds, dtype=np.float64).reshape(-1, 2)
+        r = self.agent_radius
         px, pz = float(a[0]), float(a[1])
-        d = bs - np.array([px, pz])
+        ends = np.array([px, pz]) + ds
+        lo = np.minimum(ends.min(axis=0, initial=np.inf), (px, pz)) - r
+        hi = np.maximum(ends.max(axis=0, initial=-np.inf), (px, pz)) + r
+        b = self.boxes
+        b = b[(b[:, 0] <= hi[0]) & (b[:, 2] >= lo[0]) & (b[:, 1] <= hi[1]) & (b[:, 3] >= lo[1])]
+        if len(b) == 0:
+            return np.full(len(ds), np.inf)
+        # The rounded footprint as parts: the box grown along x, grown along z, and a disc at each corner.
+        rects = np.concatenate([b + np.array([-r, 0.0, r, 0.0]), b + np.array([0.0, -r, 0.0, r])])
+        discs = np.concatenate([b[:, [0, 1]], b[:, [2, 1]], b[:, [0, 3]], b[:, [2, 3]]])
+        dx, dz = ds[:, :1], ds[:, 1:]
         with np.errstate(divide="ignore", invalid="ignore"):
-            dx = d[:, :1]
-            dz = d[:, 1:]
             tx1, tx2 = (rects[None, :, 0] - px) / dx, (rects[None, :, 2] - px) / dx
             tz1, tz2 = (rects[None, :, 1] - pz) / dz, (rects[None, :, 3] - pz) / dz
             txn, txf = np.minimum(tx1, tx2), np.maximum(tx1, tx2)
@@ -191,9 +245,89 @@ class NavGrid:
             tzn = np.where(zz, np.where(iz, -np.inf, np.inf), tzn)
             tzf = np.where(zz, np.where(iz, np.inf, -np.inf), tzf)
         t_in = np.maximum(txn, tzn)
-        t_out = np.minimum(txf, tzf)
-        hit = (t_in < t_out) & (t_in >= 0.0) & (t_in < 1.0)
-        return ~hit.any(axis=1)
+        slab_hit = (t_in < np.minimum(txf, tzf)) & (t_in >= 0.0) & (t_in < 1.0)
+        t_slab = np.where(slab_hit, t_in, np.inf).min(axis=1)
+        # Discs: |a + t d - c| = r, entering at the smaller root; discs containing a are ignored.
+        rel = np.array([px, pz]) - discs  # (4M, 2)
+        qa = (ds**2).sum(axis=1)[:, None]
+        qb = ds @ rel.T  # half the linear coefficient
+        qc = (rel**2).sum(axis=1)[None, :] - r * r
+        disc = qb**2 - qa * qc
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_disc = (-qb - np.sqrt(np.maximum(disc, 0.0))) / qa
+        disc_hit = (disc > 0.0) & (qc > 0.0) & (t_disc >= 0.0) & (t_disc < 1.0)
+        t_disc = np.where(disc_hit, t_disc, np.inf).min(axis=1)
+        return np.minimum(t_slab, t_disc)
+
+    def line_of_sight(self, a: np.ndarray, b: np.ndarray) -> bool:
+        return bool(self.line_of_sight_many(a, np.asarray(b, dtype=np.float64)[None])[0])
+
+    def line_of_sight_many(self, a: np.ndarray, bs: np.ndarray) -> np.ndarray:
+        """(K,) whether the straight segment from ``a`` to each of the K points stays out of every obstacle."""
+        bs = np.asarray(bs, dtype=np.float64).reshape(-1, 2)
+        return ~np.isfinite(self.entry_times(a, bs - np.asarray(a, dtype=np.float64)[:2]))
+
+    def clearance(self, points: np.ndarray, boxes: Optional[np.ndarray] = None) -> np.ndarray:
+        """(N,) distance from each point to the nearest obstacle footprint (0 inside one; inf if none)."""
+        d = _box_distances(self.boxes if boxes is None else boxes, points)
+        return d.min(axis=1) if d.shape[1] else np.full(len(d), np.inf)
+
+    def slide(self, p: np.ndarray, e: np.ndarray) -> np.ndarray:
+        """Where a move from ``p`` towards the blocked target ``e`` ends: the free point nearest ``e`` among
+        those reachable from ``p`` near the move, as Detour's ``moveAlongSurface`` (habitat-sim's try_step)
+        answers. That is ``e`` itself when a way around a corner reaches it, else a point on the nearest wall
+        or where two walls meet. As in habitat-sim, a slide round a corner may end a little farther from ``p``
+        than ``e`` is (capping it at the step's length put 1.3 % more blocked moves off habitat-sim's).
+
+        Solved on a local raster of :data:`SLIDE_RASTER` cells inside the search disc (Detour's: centred
+        between ``p`` and ``e``, grown by :data:`SLIDE_SEARCH_MARGIN`), then refined onto the exact boundary.
+        """
+        r = self.agent_radius
+        p = np.asarray(p, dtype=np.float64)[:2]
+        e = np.asarray(e, dtype=np.float64)[:2]
+        step = float(np.hypot(*(e - p)))
+        centre = (p + e) / 2
+        rho = step / 2 + SLIDE_SEARCH_MARGIN
+        near = self.boxes[_box_distances(self.boxes, centre)[0] <= rho + r]
+        floors = self.floor_rects[_box_distances(self.floor_rects, centre)[0] <= rho]
+        k = math.ceil(rho / SLIDE_RASTER)
+        offsets = np.arange(-k, k + 1) * SLIDE_RASTER
+        gx, gz = np.meshgrid(centre[0] + offsets, centre[1] + offsets)  # rows along z
+        pts = np.stack([gx.ravel(), gz.ravel()], axis=1)
+        from_p = np.hypot(pts[:, 0] - p[0], pts[:, 1] - p[1])
+        in_disc = (offsets[None, :] ** 2 + offsets[:, None] ** 2 <= rho * rho).ravel()
+
+        def allowed(q: np.ndarray) -> np.ndarray:
+            """Free: on a floor and clear of every obstacle."""
+            on_floor = (_box_distances(floors, q) == 0.0).any(axis=1)
+            return on_floor & (self.clearance(q, near) > r + _FREE_EPS)
+
+        labels, _ = ndimage.label((in_disc & allowed(pts)).reshape(gx.shape))
+        flat = labels.ravel()
+        # p's raster cell: the free node nearest p (p lies within a cell of the raster's nodes).
+        starts = np.flatnonzero((flat > 0) & (from_p <= 1.5 * SLIDE_RASTER))
+        if len(starts) == 0:
+            return p.copy()
+        reach = np.flatnonzero(flat == flat[starts[np.argmin(from_p[starts])]])
+        to_e = np.hypot(pts[reach, 0] - e[0], pts[reach, 1] - e[1])
+        if float(to_e.min()) <= 1.5 * SLIDE_RASTER and allowed(e[None])[0]:
+            return e.copy()
+        q0 = pts[reach[int(np.argmin(to_e))]]
+        # Refine onto the exact boundary next to q0: the point nearest e on one obstacle's boundary, or a
+        # point where two boundaries meet (a concave corner); exact, so an agent pinned in a corner stays put.
+        dist = r + 2 * _FREE_EPS
+        touching = near[_box_distances(near, q0)[0] <= r + 2 * SLIDE_RASTER]
+        candidates = [_nearest_on_boundary(box, e, q0, dist) for box in touching]
+        for a in range(len(touching)):
+            for b in range(a + 1, len(touching)):
+                candidates.extend(_boundaries_meet(touching[a], touching[b], dist))
+        if not candidates:
+            return q0
+        cand = np.asarray(candidates).reshape(-1, 2)
+        cand = cand[(np.hypot(cand[:, 0] - q0[0], cand[:, 1] - q0[1]) <= 2 * SLIDE_RASTER) & allowed(cand)]
+        if len(cand) == 0:
+            return q0
+        return cand[int(np.argmin(np.hypot(cand[:, 0] - e[0], cand[:, 1] - e[1])))]
 
 
 class SemanticTopdown(NamedTuple):
@@ -476,22 +610,16 @@ class GridPathfinder:
 
     def _step(self, start: PointLike, end: PointLike, slide: bool) -> np.ndarray:
         s = np.asarray(start, dtype=np.float64)
-        e = np.asarray(end, dtype=np.float64)
-        p = s[[0, 2]].copy()
-        d = e[[0, 2]] - p
-        eps = 1e-4
-        for _ in range(3 if slide else 1):
-            n = float(np.hypot(*d))
-            if n < 1e-9:
-                break
-            t, axis = self.grid.segment_hits(p, d)
-            if t >= 1.0:
-                p = p + d
-                break
-            t_stop = max(t - eps / n, 0.0)
-            p = p + d * t_stop
-            if not slide:
-                break
-            d = d * (1.0 - t_stop)
-            d[axis] = 0.0  # keep the motion along the face that was hit
-        return np.array([p[0], s[1], p[1]], dtype=np.float32)
+        p, e = s[[0, 2]], np.asarray(end, dtype=np.float64)[[0, 2]]
+        d = e - p
+        n = float(np.hypot(*d))
+        if n < 1e-9:
+            return np.array([p[0], s[1], p[1]], dtype=np.float32)
+        t = float(self.grid.entry_times(p, d[None])[0])
+        if not math.isfinite(t):
+            q = e
+        elif slide:
+            q = self.grid.slide(p, e)
+        else:
+            q = p + d * max(t - _FREE_EPS / n, 0.0)
+        return np.array([q[0], s[1], q[1]], dtype=np.float32)
