@@ -269,3 +269,36 @@ def test_try_step_ends_at_the_reachable_free_point_nearest_the_target() -> None:
         end = _step(pf, tuple(start), tuple(start + 0.25 * np.array([math.cos(heading), math.sin(heading)])))
         assert np.hypot(*(end - start)) <= 0.26
         assert float(pf.grid.clearance(end[None])[0]) > 0.1
+
+
+def test_format_1_scenes_keep_the_square_footprint_motion(tmp_path) -> None:
+    """A scene written before round corners (format 1: no "obstacle_corners") loads with square footprints and
+    the face slide, so its dataset's recorded reference actions still replay to the recorded locations."""
+    house = generate_house(3, max_rooms=5)
+    glb = write_scene(house, tmp_path)
+    assert load_house(glb).obstacle_corners == "round"
+    description = json.loads(glb.with_suffix(".json").read_text())
+    assert description["format"] == "cm2_embedded_house/2"
+    del description["obstacle_corners"]
+    description["format"] = "cm2_embedded_house/1"
+    glb.with_suffix(".json").write_text(json.dumps(description))
+    old = load_house(glb)
+    assert old.obstacle_corners == "square"
+    pf = GridPathfinder(
+        NavGrid(np.array([[-2.0, -2.0, 2.0, 2.0]]), np.array([[0.0, 0.0, 1.0, 1.0]]), 0.0, corners="square")
+    )
+    assert not pf.grid.free[pf.grid.cell_of(-0.075, -0.075)]  # the square covers the corner
+    stop = pf.try_step(np.array([-0.05, 0.0, -0.3]), np.array([-0.05, 0.0, -0.05]))
+    assert np.allclose(
+        stop[[0, 2]], (-0.05, -0.1 - 1e-4), atol=1e-6
+    )  # head-on into the face: no slide round it
+    # Face slide: the motion along the face that was hit goes on past the corner in a straight line; round
+    # corners reach the target itself, round the corner.
+    start, target = np.array([0.9, 0.0, -0.2]), np.array([1.15, 0.0, -0.05])
+    assert np.allclose(pf.try_step(start, target)[[0, 2]], (1.15, -0.1), atol=1e-4)
+    assert np.allclose(_box_world((0.0, 0.0, 1.0, 1.0)).try_step(start, target), target, atol=1e-6)
+    assert round(float(GridPathfinder.from_house(old).navigable_area), 4) < round(
+        float(GridPathfinder.from_house(house).navigable_area), 4
+    )
+    with pytest.raises(ValueError, match="obstacle corners must be one of"):
+        NavGrid(np.array([[-2.0, -2.0, 2.0, 2.0]]), np.zeros((0, 4)), 0.0, corners="rounded")

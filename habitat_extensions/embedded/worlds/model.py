@@ -90,6 +90,9 @@ class House:
     doorways: list[Doorway]
     wall_height: float
     floor_y: float = 0.0
+    # How obstacles bound the agent (navigation.OBSTACLE_CORNERS): "round" since format 2; format-1 files
+    # load as "square", the motion their datasets' reference actions were recorded with.
+    obstacle_corners: str = "round"
 
     def room_at(self, x: float, z: float) -> Optional[Room]:
         """The room whose rectangle contains (x, z) (the first one on a shared wall line), else None."""
@@ -139,8 +142,9 @@ class House:
 
     def to_json(self) -> dict:
         return {
-            "format": "cm2_embedded_house/1",
+            "format": "cm2_embedded_house/2",
             "scene_id": self.scene_id,
+            "obstacle_corners": self.obstacle_corners,
             "seed": self.seed,
             "wall_height": self.wall_height,
             "floor_y": self.floor_y,
@@ -195,6 +199,7 @@ class House:
             ],
             wall_height=float(d["wall_height"]),
             floor_y=float(d.get("floor_y", 0.0)),
+            obstacle_corners=str(d.get("obstacle_corners", "square")),
         )
 
 

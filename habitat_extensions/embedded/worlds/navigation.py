@@ -51,6 +51,11 @@ def _centre_range(lo: float, hi: float, origin: float, cs: float, n: int) -> tup
 # (two raster cells; wider ones, 0.03-0.1 m, let the agent round corners that Detour does not, and cost 1-2 %
 # of blocked moves within 1 cm of habitat-sim's), and the clearance beyond the agent radius a free point needs
 # (a stopped agent keeps twice that: 0.2 mm).
+# "round": obstacles are the points within the agent radius of a box, and a blocked step ends where Detour's
+# moveAlongSurface ends it (habitat-sim's motion). "square": boxes grown by the radius along x and z, and a
+# blocked step slides along the face it hit: format-1 scenes, whose datasets' reference actions replay exactly
+# only with it.
+OBSTACLE_CORNERS = ("round", "square")
 SLIDE_RASTER = 0.005
 SLIDE_SEARCH_MARGIN = 0.01
 _FREE_EPS = 1e-4
@@ -131,7 +136,11 @@ class NavGrid:
         floor_y: float,
         agent_radius: float = DEFAULT_AGENT_RADIUS,
         cell_size: float = CELL_SIZE,
+        corners: str = "round",
     ) -> None:
+        if corners not in OBSTACLE_CORNERS:
+            raise ValueError(f"obstacle corners must be one of {OBSTACLE_CORNERS}, got {corners!r}")
+        self.corners = corners
         self.cell_size = float(cell_size)
         self.floor_y = float(floor_y)
         self.agent_radius = float(agent_radius)
@@ -157,6 +166,9 @@ class NavGrid:
             r0, r1 = _centre_range(z0 - r, z1 + r, self.origin[1], cell_size, nrows)
             xs = self.origin[0] + (np.arange(c0, c1) + 0.5) * cell_size
             zs = self.origin[1] + (np.arange(r0, r1) + 0.5) * cell_size
+            if corners == "square":
+                blocked[r0:r1, c0:c1] = True
+                continue
             dx = np.maximum(np.maximum(x0 - xs, xs - x1), 0.0)
             dz = np.maximum(np.maximum(z0 - zs, zs - z1), 0.0)
             blocked[r0:r1, c0:c1] |= dz[:, None] ** 2 + dx[None, :] ** 2 <= r * r
@@ -187,7 +199,12 @@ class NavGrid:
             & (boxes[:, 1] < fy + agent_height)
         )
         return cls(
-            boxes[is_floor][:, [0, 2, 3, 5]], boxes[obstacle][:, [0, 2, 3, 5]], fy, agent_radius, cell_size
+            boxes[is_floor][:, [0, 2, 3, 5]],
+            boxes[obstacle][:, [0, 2, 3, 5]],
+            fy,
+            agent_radius,
+            cell_size,
+            house.obstacle_corners,
         )
 
     # ------------------------------------------------------------------ coordinates
@@ -227,9 +244,30 @@ class NavGrid:
         b = b[(b[:, 0] <= hi[0]) & (b[:, 2] >= lo[0]) & (b[:, 1] <= hi[1]) & (b[:, 3] >= lo[1])]
         if len(b) == 0:
             return np.full(len(ds), np.inf)
+        if self.corners == "square":
+            return self._slab_entries(px, pz, ds, b + np.array([-r, -r, r, r]))[0]
         # The rounded footprint as parts: the box grown along x, grown along z, and a disc at each corner.
         rects = np.concatenate([b + np.array([-r, 0.0, r, 0.0]), b + np.array([0.0, -r, 0.0, r])])
         discs = np.concatenate([b[:, [0, 1]], b[:, [2, 1]], b[:, [0, 3]], b[:, [2, 3]]])
+        t_slab = self._slab_entries(px, pz, ds, rects)[0]
+        # Discs: |a + t d - c| = r, entering at the smaller root; discs containing a are ignored.
+        rel = np.array([px, pz]) - discs  # (4M, 2)
+        qa = (ds**2).sum(axis=1)[:, None]
+        qb = ds @ rel.T  # half the linear coefficient
+        qc = (rel**2).sum(axis=1)[None, :] - r * r
+        disc = qb**2 - qa * qc
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_disc = (-qb - np.sqrt(np.maximum(disc, 0.0))) / qa
+        disc_hit = (disc > 0.0) & (qc > 0.0) & (t_disc >= 0.0) & (t_disc < 1.0)
+        t_disc = np.where(disc_hit, t_disc, np.inf).min(axis=1)
+        return np.minimum(t_slab, t_disc)
+
+    @staticmethod
+    def _slab_entries(
+        px: float, pz: float, ds: np.ndarray, rects: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(K,) first entry times in [0, 1) into the (x0, z0, x1, z1) rects (inf if none; rects containing the
+        start ignored) and the axis of the face entered (0: x = const, 1: z = const)."""
         dx, dz = ds[:, :1], ds[:, 1:]
         with np.errstate(divide="ignore", invalid="ignore"):
             tx1, tx2 = (rects[None, :, 0] - px) / dx, (rects[None, :, 2] - px) / dx
@@ -245,19 +283,34 @@ class NavGrid:
             tzn = np.where(zz, np.where(iz, -np.inf, np.inf), tzn)
             tzf = np.where(zz, np.where(iz, np.inf, -np.inf), tzf)
         t_in = np.maximum(txn, tzn)
-        slab_hit = (t_in < np.minimum(txf, tzf)) & (t_in >= 0.0) & (t_in < 1.0)
-        t_slab = np.where(slab_hit, t_in, np.inf).min(axis=1)
-        # Discs: |a + t d - c| = r, entering at the smaller root; discs containing a are ignored.
-        rel = np.array([px, pz]) - discs  # (4M, 2)
-        qa = (ds**2).sum(axis=1)[:, None]
-        qb = ds @ rel.T  # half the linear coefficient
-        qc = (rel**2).sum(axis=1)[None, :] - r * r
-        disc = qb**2 - qa * qc
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_disc = (-qb - np.sqrt(np.maximum(disc, 0.0))) / qa
-        disc_hit = (disc > 0.0) & (qc > 0.0) & (t_disc >= 0.0) & (t_disc < 1.0)
-        t_disc = np.where(disc_hit, t_disc, np.inf).min(axis=1)
-        return np.minimum(t_slab, t_disc)
+        hit = (t_in < np.minimum(txf, tzf)) & (t_in >= 0.0) & (t_in < 1.0)
+        t_hit = np.where(hit, t_in, np.inf)
+        first = np.argmin(t_hit, axis=1) if t_hit.shape[1] else np.zeros(len(ds), dtype=np.int64)
+        rows = np.arange(len(ds))
+        axis = np.where(txn[rows, first] >= tzn[rows, first], 0, 1) if t_hit.shape[1] else first
+        return t_hit.min(axis=1, initial=np.inf), axis
+
+    def square_slide(self, p: np.ndarray, e: np.ndarray, slide: bool) -> np.ndarray:
+        """The "square" motion: move until a grown box's face, then on along that face (up to 3 faces)."""
+        r = self.agent_radius
+        q = np.asarray(p, dtype=np.float64)[:2].copy()
+        d = np.asarray(e, dtype=np.float64)[:2] - q
+        grown = self.boxes + np.array([-r, -r, r, r])
+        for _ in range(3 if slide else 1):
+            n = float(np.hypot(*d))
+            if n < 1e-9:
+                break
+            t, axis = self._slab_entries(float(q[0]), float(q[1]), d[None], grown)
+            if not math.isfinite(float(t[0])):
+                q = q + d
+                break
+            t_stop = max(float(t[0]) - _FREE_EPS / n, 0.0)
+            q = q + d * t_stop
+            if not slide:
+                break
+            d = d * (1.0 - t_stop)
+            d[int(axis[0])] = 0.0  # keep the motion along the face that was hit
+        return q
 
     def line_of_sight(self, a: np.ndarray, b: np.ndarray) -> bool:
         return bool(self.line_of_sight_many(a, np.asarray(b, dtype=np.float64)[None])[0])
@@ -615,6 +668,9 @@ class GridPathfinder:
         n = float(np.hypot(*d))
         if n < 1e-9:
             return np.array([p[0], s[1], p[1]], dtype=np.float32)
+        if self.grid.corners == "square":
+            q = self.grid.square_slide(p, e, slide)
+            return np.array([q[0], s[1], q[1]], dtype=np.float32)
         t = float(self.grid.entry_times(p, d[None])[0])
         if not math.isfinite(t):
             q = e
