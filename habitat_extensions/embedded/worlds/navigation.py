@@ -117,8 +117,7 @@ def _boundaries_meet(a: np.ndarray, b: np.ndarray, dist: float) -> list[np.ndarr
                 h = math.sqrt(max(dist * dist - (n / 2) ** 2, 0.0))
                 normal = np.array([-gap[1], gap[0]]) / n
                 out.extend([mid + h * normal, mid - h * normal])
-    both = [q for q in out if abs(_box_distances(np.stack([a, b]), q)[0] - dist).max() < 1e-9]
-    return both
+    return [q for q in out if abs(_box_distances(np.stack([a, b]), q)[0] - dist).max() < 1e-9]
 
 
 class NavGrid:
@@ -126,7 +125,8 @@ class NavGrid:
 
     An obstacle is its box's footprint grown by the agent radius with round corners (the set of points within
     the radius of the box), as recast erodes a navmesh: the agent is a disc, so it passes a box's corner
-    closer than the radius along both axes at once.
+    closer than the radius along both axes at once. ``corners="square"`` (format-1 scenes) grows the box by
+    the radius along x and z instead (see :data:`OBSTACLE_CORNERS`).
     """
 
     def __init__(
