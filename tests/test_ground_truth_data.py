@@ -138,6 +138,39 @@ def test_ground_truth_source_refuses_what_it_cannot_make(in_work: Path) -> None:
         replay_reference_poses(gt_config(in_work, "cm2.data.path_source=follower"))
 
 
+def test_a_replay_that_leaves_the_recorded_path_is_refused(in_work: Path, tmp_path: Path) -> None:
+    """The replay checks each pose against the recorded location: a dataset recorded with another motion (here:
+    one recorded location moved by 0.2 m) is refused by name, not turned into off-path samples."""
+    import gzip
+    import shutil
+
+    from cm2_habitat.data.ground_truth import gt_file_path
+
+    config = gt_config(in_work)
+    source = gt_file_path(config, "train")
+    data = tmp_path / "data"
+    shutil.copytree(source.parents[2], data / source.parents[2].name)
+    for name in ("scene_datasets",):
+        (data / name).symlink_to((in_work / "data" / name).resolve())
+    copy = data / source.relative_to(source.parents[3])
+    records = json.loads(gzip.open(copy, "rt").read())
+    key = sorted(records)[0]
+    t = next(i for i, a in enumerate(records[key]["actions"]) if a == Action.MOVE_FORWARD) + 1
+    records[key]["locations"][t][0] += 0.2
+    with gzip.open(copy, "wt") as f:
+        json.dump(records, f)
+    pattern = str(data / Path(config.habitat.dataset.data_path).relative_to(source.parents[3]))
+    bad = gt_config(
+        in_work,
+        f"habitat.dataset.data_path='{pattern}'",
+        f"habitat.dataset.scenes_dir={data / 'scene_datasets'}",
+    )
+    with pytest.raises(
+        ValueError, match=rf"episode {key}'s reference actions do not replay .*\(step {t}: 0\.200 m off"
+    ):
+        replay_reference_poses(bad)
+
+
 @pytest.mark.slow
 def test_ground_truth_training_resumes_to_the_same_losses(in_work: Path) -> None:
     common = ["cm2.stage=train", "cm2.data.source=ground_truth", "habitat_baselines.checkpoint_interval=2"]

@@ -53,7 +53,8 @@ def gt_file_path(config: Any, split: str) -> Path:
     return Path(data_path.replace(".json.gz", "_gt.json.gz"))
 
 
-def load_gt_actions(config: Any, split: str) -> dict[str, list[int]]:
+def load_gt_records(config: Any, split: str) -> dict[str, dict[str, Any]]:
+    """The split's ``{split}_gt.json.gz``: per episode id its reference ``actions`` and recorded ``locations``."""
     path = gt_file_path(config, split)
     if not path.is_file():
         raise FileNotFoundError(
@@ -61,8 +62,31 @@ def load_gt_actions(config: Any, split: str) -> dict[str, list[int]]:
             "cm2.data.path_source=follower to follow the reference paths with the greedy follower instead"
         )
     with gzip.open(path, "rt") as f:
-        gt = json.load(f)
-    return {str(k): [int(a) for a in v["actions"]] for k, v in gt.items()}
+        return {str(k): v for k, v in json.load(f).items()}
+
+
+def load_gt_actions(config: Any, split: str) -> dict[str, list[int]]:
+    return {k: [int(a) for a in v["actions"]] for k, v in load_gt_records(config, split).items()}
+
+
+# How far a replayed reference action may land from its recorded location (float32 positions; a dataset
+# recorded with another motion model parts by decimetres).
+REPLAY_TOLERANCE_M = 0.01
+
+
+def check_replayed_location(path: Path, key: str, t: int, position: Any, locations: list) -> None:
+    """Refuse a replay that leaves the recorded reference path: its actions were recorded with another motion."""
+    if t >= len(locations):
+        return
+    off = float(
+        np.linalg.norm(np.asarray(position, dtype=np.float64) - np.asarray(locations[t], dtype=np.float64))
+    )
+    if off > REPLAY_TOLERANCE_M:
+        raise ValueError(
+            f"{path}: episode {key}'s reference actions do not replay to its recorded locations in this "
+            f"simulator (step {t}: {off:.3f} m off, tolerance {REPLAY_TOLERANCE_M} m). The dataset was recorded "
+            "with another motion model (e.g. its scenes were rewritten in another house format); regenerate it"
+        )
 
 
 def reference_action(actions: list[int], t: int, max_steps: int) -> int:
@@ -146,7 +170,9 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
     register_all()
     cfg = split_config(config, dc.split)
     episodes = data_episodes(config)
-    gt = load_gt_actions(config, dc.split)
+    records_gt = load_gt_records(config, dc.split)
+    gt = {k: [int(a) for a in v["actions"]] for k, v in records_gt.items()}
+    gt_path = gt_file_path(config, dc.split)
     every, max_steps = int(dc.every_n_steps), int(dc.max_steps_per_episode)
     max_episode_steps = int(cfg.habitat.environment.max_episode_steps)
     sim_cfg = _cameraless_sim_config(cfg)
@@ -178,6 +204,11 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
                     action = reference_action(actions, t - 1, max_steps)
                     sim.step(action)
                     collisions += bool(getattr(sim, "previous_step_collided", False))
+                    if action != Action.STOP:
+                        position = sim.get_agent_state().position
+                        check_replayed_location(
+                            gt_path, key, t, position, records_gt[key].get("locations", [])
+                        )
                     waypoints = sensors["waypoints"].get_observation({}, episode, action={"action": action})
                 else:
                     waypoints = sensors["waypoints"].get_observation({}, episode)
@@ -249,9 +280,11 @@ class GroundTruthSampleDataset(Dataset):
 __all__ = [
     "GroundTruthSampleDataset",
     "ReplayedPoses",
+    "check_replayed_location",
     "gt_file_path",
     "last_step",
     "load_gt_actions",
+    "load_gt_records",
     "reference_action",
     "replay_reference_poses",
 ]
