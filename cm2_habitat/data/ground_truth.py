@@ -170,8 +170,7 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
     register_all()
     cfg = split_config(config, dc.split)
     episodes = data_episodes(config)
-    records_gt = load_gt_records(config, dc.split)
-    gt = {k: [int(a) for a in v["actions"]] for k, v in records_gt.items()}
+    gt = load_gt_records(config, dc.split)
     gt_path = gt_file_path(config, dc.split)
     every, max_steps = int(dc.every_n_steps), int(dc.max_steps_per_episode)
     max_episode_steps = int(cfg.habitat.environment.max_episode_steps)
@@ -194,7 +193,8 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
             order, desc=f"replaying {dc.split} reference paths", unit="episode", mininterval=10
         ):
             episode = episodes[i]
-            key, actions = str(episode.episode_id), gt[str(episode.episode_id)]
+            key = str(episode.episode_id)
+            actions = [int(a) for a in gt[key]["actions"]]
             end = last_step(actions, max_steps, max_episode_steps)
             _start(sim, sim_cfg, episode)
             instructions[key] = instruction_arrays(sensors["instruction"].get_observation({}, episode))
@@ -206,9 +206,7 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
                     collisions += bool(getattr(sim, "previous_step_collided", False))
                     if action != Action.STOP:
                         position = sim.get_agent_state().position
-                        check_replayed_location(
-                            gt_path, key, t, position, records_gt[key].get("locations", [])
-                        )
+                        check_replayed_location(gt_path, key, t, position, gt[key].get("locations", []))
                     waypoints = sensors["waypoints"].get_observation({}, episode, action={"action": action})
                 else:
                     waypoints = sensors["waypoints"].get_observation({}, episode)

@@ -290,6 +290,19 @@ class NavGrid:
         axis = np.where(txn[rows, first] >= tzn[rows, first], 0, 1) if t_hit.shape[1] else first
         return t_hit.min(axis=1, initial=np.inf), axis
 
+    def move(self, p: np.ndarray, e: np.ndarray, slide: bool) -> np.ndarray:
+        """Where a move from xz ``p`` towards xz ``e`` ends, in this grid's motion (:data:`OBSTACLE_CORNERS`);
+        without ``slide``, where it first meets an obstacle."""
+        if self.corners == "square":
+            return self.square_slide(p, e, slide)
+        d = e - p
+        t = float(self.entry_times(p, d[None])[0])
+        if not math.isfinite(t):
+            return e.copy()
+        if slide:
+            return self.slide(p, e)
+        return p + d * max(t - _FREE_EPS / float(np.hypot(*d)), 0.0)
+
     def square_slide(self, p: np.ndarray, e: np.ndarray, slide: bool) -> np.ndarray:
         """The "square" motion: move until a grown box's face, then on along that face (up to 3 faces)."""
         r = self.agent_radius
@@ -666,16 +679,5 @@ class GridPathfinder:
         p, e = s[[0, 2]], np.asarray(end, dtype=np.float64)[[0, 2]]
         d = e - p
         n = float(np.hypot(*d))
-        if n < 1e-9:
-            return np.array([p[0], s[1], p[1]], dtype=np.float32)
-        if self.grid.corners == "square":
-            q = self.grid.square_slide(p, e, slide)
-            return np.array([q[0], s[1], q[1]], dtype=np.float32)
-        t = float(self.grid.entry_times(p, d[None])[0])
-        if not math.isfinite(t):
-            q = e
-        elif slide:
-            q = self.grid.slide(p, e)
-        else:
-            q = p + d * max(t - _FREE_EPS / n, 0.0)
+        q = p if n < 1e-9 else self.grid.move(p, e, slide)
         return np.array([q[0], s[1], q[1]], dtype=np.float32)
