@@ -13,7 +13,7 @@ starts at the first reset. The profile is one more run of today's tree per runs_
 parts timed (segmenter network, chi_hat projection, occupancy projection + map update, sample arrays, store
 writes) and how long it waits for the workers (render, lab sensors and measures, and there the segmenter when
 they run it); and one env worker's step split into its parts (render, each lab sensor, measures), run in one
-process on one thread. Prints a table and writes
+process on one thread, for the baseline's tree and today's, interleaved (median of the repeats). Prints a table and writes
 benchmarks/results/collect.json (atomically); the JSON records the load average before and after.
 """
 
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import tempfile
 import time
@@ -78,8 +79,8 @@ def collect_run(work: Path, tag: str, downsample: int, profile: bool, runs_in: s
     collect.SampleCollector.begin = timed_begin
     if profile:
         parts = {
-            (observations, "segment"): "segmenter network",
-            (GroundProjector, "project_labels"): "chi_hat projection",
+            (observations, "segment_logits"): "segmenter network + upsampling",
+            (GroundProjector, "project_labels"): "chi_hat projection (softmax + histogram)",
             (GroundProjector, "points"): "occupancy projection + map update",
             (GroundProjector, "occupancy_from_points"): "occupancy projection + map update",
             (GlobalMap, "update"): "occupancy projection + map update",
@@ -216,9 +217,25 @@ def main(argv: list[str] | None = None) -> int:
             for k, name in enumerate(trees)
             if trees[name][0] is None
         }
-        result["worker_profile"] = {
-            f"downsample {d}": measure("", d, f"worker-{d}", "--worker-profile") for d in args.downsample
-        }
+        # One worker's step per tree whose workers segment (the baseline's and today's), interleaved.
+        worker_trees = [name for name in trees if trees[name][1] in ("", "env_workers")]
+        result["worker_profile"] = {}
+        for d in args.downsample:
+            profiles: dict[str, list[dict]] = {name: [] for name in worker_trees}
+            for r in range(args.repeats):
+                for k, name in enumerate(worker_trees):
+                    profiles[name].append(measure(name, d, f"worker{k}-{d}-{r}", "--worker-profile"))
+            result["worker_profile"][f"downsample {d}"] = {
+                name: {
+                    "steps": runs[0]["steps"],
+                    "ms_per_step": {
+                        part: statistics.median(run["ms_per_step"][part] for run in runs)
+                        for part in runs[0]["ms_per_step"]
+                    },
+                    "runs": runs,
+                }
+                for name, runs in profiles.items()
+            }
     result["load_after"] = load_average()
     args.json.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.json, result, sort_keys=True)
@@ -235,12 +252,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\none loop iteration (2 envs), {key}: main-process ms ({prof['iterations']} iterations)")
         for name, ms in prof["ms_per_iteration"].items():
             print(f"  {name:<36} {ms:8.2f}")
-    for key, prof in result["worker_profile"].items():
-        print(
-            f"\none env worker's step, segmenter in the worker, {key}: ms ({prof['steps']} steps, 1 thread)"
-        )
-        for name, ms in sorted(prof["ms_per_step"].items(), key=lambda item: -item[1]):
-            print(f"  {name:<36} {ms:8.2f}")
+    for key, by_tree in result["worker_profile"].items():
+        names = list(by_tree)
+        steps = by_tree[names[-1]]["steps"]
+        print(f"\none env worker's step, segmenter in the worker, {key}: median ms ({steps} steps, 1 thread)")
+        print(f"  {'':<36}" + "".join(f" {name:>22}" for name in names))
+        today = by_tree[names[-1]]["ms_per_step"]
+        for part in sorted(today, key=lambda p: -today[p]):
+            cells = "".join(f" {by_tree[n]['ms_per_step'].get(part, float('nan')):>22.2f}" for n in names)
+            print(f"  {part:<36}{cells}")
     print(f"load average after: {result['load_after']}")
     return 0
 

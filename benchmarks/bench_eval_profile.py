@@ -165,10 +165,10 @@ def profile_step(variant: str, work: Path, steps: int) -> dict:
         "projection + map update", mapper.global_map.egocentric_crop
     )
     mapper.projector.project_labels = timers.wrap(
-        "segmenter (chi_hat projection)", mapper.projector.project_labels
+        "segmenter (softmax + chi_hat projection)", mapper.projector.project_labels
     )
     patched = {
-        (observations_module, "segment"): "segmenter (network)",
+        (observations_module, "segment_logits"): "segmenter (network + upsampling)",
         (policy_module, "model_inputs"): "model inputs (one-hot, start heatmap)",
         (policy_module, "decode_waypoints"): "decoding",
     }

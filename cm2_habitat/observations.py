@@ -24,7 +24,7 @@ from cm2_habitat.models.inference import prepare_for_inference
 from cm2_habitat.models.targets import start_heatmap
 from habitat_extensions.conventions import MapGeometry, world_to_local
 from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES
-from habitat_extensions.task.mapping import CameraIntrinsics, GlobalMap, GroundProjector
+from habitat_extensions.task.mapping import CameraIntrinsics, GlobalMap, GroundProjector, ProjectedPoints
 
 # Observation uuids (habitat's stock sensors and habitat_extensions.task.sensors).
 RGB, DEPTH = "rgb", "depth"
@@ -155,23 +155,39 @@ def main_process_segmenter(cm2_cfg: Any, device: torch.device) -> RGBSegmentatio
     return None if chi_hat_observation(cm2_cfg) is not None else segmenter
 
 
-def segment(
+def segment_logits(
     segmenter: RGBSegmentationUNet, rgb: torch.Tensor, depth_m: torch.Tensor, downsample: int = 1
 ) -> torch.Tensor:
-    """Per-pixel class probabilities (B, 27, H, W) from RGB (B, H, W, 3) uint8 (and depth (B, 1, H, W) m)."""
+    """Per-pixel class logits (B, 27, H, W) from RGB (B, H, W, 3) uint8 (and depth (B, 1, H, W) m), at the
+    frame's size. Their softmax is taken by the projection, for the pixels it uses
+    (:meth:`~habitat_extensions.task.mapping.GroundProjector.project_labels` with ``softmax``)."""
     image = rgb.permute(0, 3, 1, 2).float() / 255.0
     if segmenter.use_depth:
         image = torch.cat([image, depth_m], dim=1)
     size = image.shape[-2:]
     if downsample > 1:
         image = F.interpolate(image, scale_factor=1.0 / downsample, mode="bilinear", align_corners=False)
-    logits = segmenter(image)
+    # The net's logits are channels-last; upsampled in that layout they cost ~2.5x more on the CPU. Same bits
+    # with bf16 weights; float32 logits differ by rounding (<= 3e-8 in a probability: the two kernels).
+    logits = segmenter(image).contiguous()
     if downsample > 1:
-        # The net's logits are channels-last; upsampled and softmaxed in that layout they cost ~2.5x more on
-        # the CPU (softmax over the class dim converts the full-size tensor). Same bits with bf16 weights;
-        # float32 logits differ by rounding (<= 3e-8 in a probability: the two upsampling kernels).
-        logits = F.interpolate(logits.contiguous(), size=size, mode="bilinear", align_corners=False)
-    return logits.softmax(dim=1)
+        logits = F.interpolate(logits, size=size, mode="bilinear", align_corners=False)
+    return logits
+
+
+def segmented_chi_hat(
+    segmenter: RGBSegmentationUNet,
+    projector: GroundProjector,
+    rgb: torch.Tensor,
+    depth: torch.Tensor,
+    points: ProjectedPoints,
+    downsample: int = 1,
+) -> torch.Tensor:
+    """chi_hat (B, S, S) uint8 class ids: the segmenter's per-pixel class probabilities of RGB (B, H, W, 3)
+    uint8 ground-projected through the depth observation (B, 1, H, W) whose points are ``points`` (a cell's
+    most probable class over its points, objects over free-space)."""
+    logits = segment_logits(segmenter, rgb, projector.camera.metric_depth(depth), downsample)
+    return projector.project_labels(logits, NUM_CM2_CLASSES, points, free_class=FREE_SPACE, softmax=True).ids
 
 
 class ObservationMapper:
@@ -240,13 +256,14 @@ class ObservationMapper:
             # A copy: batch_obs refills the same buffers every step, and collection keeps these maps.
             chi = observations[self.chi_hat_uuid].to(self.device, torch.uint8, copy=True)
         else:
-            probs = segment(
+            chi = segmented_chi_hat(
                 self.segmenter,
+                self.projector,
                 observations[RGB].to(self.device),
-                self.projector.camera.metric_depth(depth),
+                depth,
+                points,
                 self.segmenter_downsample,
             )
-            chi = self.projector.project_labels(probs, NUM_CM2_CLASSES, points, free_class=FREE_SPACE).ids
         return {"occupancy_input": occupancy, "semantic_projection": chi}
 
 
@@ -307,6 +324,7 @@ __all__ = [
     "model_inputs",
     "policy_observations",
     "quantize",
-    "segment",
+    "segment_logits",
+    "segmented_chi_hat",
     "segmenter_runs_in_env_workers",
 ]

@@ -22,12 +22,11 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from cm2_habitat.observations import (
-    FREE_SPACE,
     RGB,
     SEGMENTED_SEMANTICS,
     chi_hat_observation,
     load_segmenter,
-    segment,
+    segmented_chi_hat,
 )
 from habitat_extensions.conventions import DEFAULT_MAP
 from habitat_extensions.semantics import NUM_CM2_CLASSES
@@ -98,9 +97,8 @@ class SegmentedSemanticsSensor(GroundProjectionMixin, Sensor):
             raise KeyError(f"no {uuid!r} observation: {SEGMENTED_SEMANTICS} needs that RGB camera")
         rgb = torch.as_tensor(np.asarray(observations[uuid])[None, ..., :3])  # (1, H, W, 3) uint8
         projector, depth = self._get_projector(), self._depth(observations)
-        probs = segment(self._segmenter, rgb, projector.camera.metric_depth(depth), self._downsample)
         points = projector.points(depth)
-        return projector.project_labels(probs, NUM_CM2_CLASSES, points, free_class=FREE_SPACE).ids[0].numpy()
+        return segmented_chi_hat(self._segmenter, projector, rgb, depth, points, self._downsample)[0].numpy()
 
 
 def add_segmenter_sensor(config: Any) -> Any:

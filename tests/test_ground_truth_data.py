@@ -207,9 +207,11 @@ def test_collection_stores_the_same_samples_wherever_the_segmenter_runs(
     )
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # the main process's segmenter on the CPU
     stepwise_steps, main_segments = [], []
-    step, segment = VectorEnv.step, observations.segment
+    step, segment_logits = VectorEnv.step, observations.segment_logits
     monkeypatch.setattr(VectorEnv, "step", lambda self, data: stepwise_steps.append(1) or step(self, data))
-    monkeypatch.setattr(observations, "segment", lambda *a, **k: main_segments.append(1) or segment(*a, **k))
+    monkeypatch.setattr(
+        observations, "segment_logits", lambda *a, **k: main_segments.append(1) or segment_logits(*a, **k)
+    )
 
     def collect(name: str, runs_in: str) -> SampleStore:
         stepwise_steps.clear()

@@ -178,10 +178,18 @@ class SemanticProjection:
     mass) per cell; probs (B, C, S, S) per-cell mean class probabilities (class 0 = void where no point fell),
     computed on first access (chi_hat needs only the ids)."""
 
-    def __init__(self, hist: torch.Tensor, free_class: Optional[int]) -> None:
+    def __init__(
+        self,
+        hist: torch.Tensor,
+        free_class: Optional[int],
+        counts: Optional[torch.Tensor] = None,
+        ids: Optional[torch.Tensor] = None,
+    ) -> None:
+        """``counts`` and ``ids`` when the caller has them already (a frame's projection, which computes its ids
+        on the cells it saw)."""
         self._hist = hist
-        self.counts = hist.sum(1)
-        self.ids = _histogram_to_ids(hist, self.counts, free_class)
+        self.counts = hist.sum(1) if counts is None else counts
+        self.ids = _histogram_to_ids(hist, self.counts, free_class) if ids is None else ids
         self._probs: Optional[torch.Tensor] = None
 
     @property
@@ -404,26 +412,29 @@ class GroundProjector:
         num_classes: int,
         points: ProjectedPoints,
         free_class: Optional[int] = None,
+        softmax: bool = False,
     ) -> SemanticProjection:
         """Carry per-pixel labels of the frame whose depth gave ``points`` to the egocentric grid.
 
         labels: (B, H, W) integer class ids (0 = void, ignored) or (B, C, H, W) float class probabilities (a
-        segmentation net's softmax). Only points inside the height bands are used (no ceilings).
+        segmentation net's softmax); with ``softmax``, (B, C, H, W) class logits, whose softmax over C is taken
+        here for the pixels that have a point only (the same values; the others would never be read). Only
+        points inside the height bands are used (no ceilings).
         probs: per-cell histogram / mean probability, normalised; ids: the most frequent class, where any
         class other than ``free_class`` (the floor class, e.g. CM2's free-space) beats ``free_class`` --
         the top-down view shows objects over the floor, as the ground-truth maps do.
         """
         s, batch = self.geometry.size, points.cell.shape[0]
         cells = (s + 2) ** 2
-        # Unused pixels go to the padded grid's corner cell, which is cropped away: adding nothing is exact
-        # and skips a (B, C, N) multiply by the mask.
-        index = torch.where(points.code > 0, points.cell, torch.zeros_like(points.cell))
         if not labels.is_floating_point():
+            if softmax:
+                raise ValueError(f"softmax needs float class logits, got {labels.dtype} labels")
             ids = labels.reshape(batch, -1).to(device=self.device, dtype=torch.long)
             if ids.numel() and (ids.min() < 0 or ids.max() >= num_classes):
                 raise ValueError(f"label ids must be in [0, {num_classes}), got [{ids.min()}, {ids.max()}]")
             hist = torch.zeros(batch, num_classes * cells, device=self.device)
-            index = torch.where(ids > 0, index, torch.zeros_like(index))  # void pixels add nothing either
+            # Unused and void pixels go to the padded grid's corner cell, which is cropped away.
+            index = torch.where((points.code > 0) & (ids > 0), points.cell, torch.zeros_like(points.cell))
             hist.scatter_add_(1, ids * cells + index, torch.ones_like(index, dtype=hist.dtype))
         else:
             if labels.dim() != 4 or labels.shape[1] != num_classes:
@@ -432,9 +443,22 @@ class GroundProjector:
                 )
             probs_px = labels.reshape(batch, num_classes, -1).to(device=self.device, dtype=torch.float32)
             hist = torch.zeros(batch, num_classes, cells, device=self.device)
-            hist.scatter_add_(2, index.unsqueeze(1).expand(-1, num_classes, -1), probs_px)
-        hist = hist.view(batch, num_classes, s + 2, s + 2)[:, :, 1:-1, 1:-1]
-        return SemanticProjection(hist, free_class)
+            # Only the pixels with a point (often under half a frame): gathered, they cost less than the
+            # whole frame's (C, N) scatter, and the sums per cell run in the same pixel order (same bits).
+            for env in range(batch):
+                kept = torch.nonzero(points.code[env]).squeeze(1)
+                values = probs_px[env].index_select(1, kept)
+                if softmax:
+                    values = values.softmax(dim=0)
+                hist[env].index_add_(1, points.cell[env].index_select(0, kept), values)
+        hist = hist.view(batch, num_classes, cells)
+        counts = hist.sum(1)
+
+        def crop(grid: torch.Tensor) -> torch.Tensor:
+            return grid.view(*grid.shape[:-1], s + 2, s + 2)[..., 1:-1, 1:-1]
+
+        ids = _seen_cell_ids(hist, counts, free_class)
+        return SemanticProjection(crop(hist), free_class, counts=crop(counts), ids=crop(ids))
 
 
 def _first_argmax(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -465,6 +489,17 @@ def _histogram_to_ids(hist: torch.Tensor, counts: torch.Tensor, free_class: Opti
         free_wins = (best_mass <= 1e-6) & ((free > best_mass) | ((free == best_mass) & (best > free_class)))
         best = torch.where(free_wins, torch.full_like(best, free_class), best)
     return torch.where(counts > 1e-6, best, torch.zeros_like(best)).to(torch.uint8)
+
+
+def _seen_cell_ids(hist: torch.Tensor, counts: torch.Tensor, free_class: Optional[int]) -> torch.Tensor:
+    """:func:`_histogram_to_ids` of flat grids, mass (B, C, N) and counts (B, N) -> (B, N) uint8, run on the
+    cells with mass only: a frame sees a fraction of the grid (~1/5), and the rule costs ~3x less there."""
+    ids = torch.zeros(counts.shape, dtype=torch.uint8, device=counts.device)
+    for env in range(counts.shape[0]):
+        seen = torch.nonzero(counts[env] > 1e-6).squeeze(1)
+        mass = hist[env].index_select(1, seen).unsqueeze(0)
+        ids[env, seen] = _histogram_to_ids(mass, counts[env, seen].unsqueeze(0), free_class)[0]
+    return ids
 
 
 def occupancy_one_hot(ids: torch.Tensor) -> torch.Tensor:
