@@ -149,8 +149,15 @@ class CM2Env(habitat.RLEnv):
         }
 
 
-def make_cm2_env(config: DictConfig, episode_ids: Collection[str] | None = None) -> CM2Env:
-    """Worker-side constructor: registrations, the dataset (optionally filtered to ``episode_ids``), the env."""
+def make_cm2_env(
+    config: DictConfig, episode_ids: Collection[str] | None = None, errors_folder: str | None = None
+) -> CM2Env:
+    """Worker-side constructor: registrations, the dataset (optionally filtered to ``episode_ids``), the env.
+    ``errors_folder``: where this worker reports a failure (:func:`report_worker_error`)."""
+    if errors_folder is not None:
+        # Handed over, not inherited: habitat's workers come from a forkserver, which keeps the environment
+        # of the first VectorEnv of the process (a later run's folder would never reach its workers).
+        os.environ[WORKER_ERRORS_ENV] = errors_folder
     # One thread per worker: the sensors' torch ops on small tensors run ~10x slower when every worker
     # spawns a thread per core (measured on 2 cores: 0.61 s -> 0.065 s per step at 192 x 192).
     torch.set_num_threads(1)
@@ -274,7 +281,7 @@ class CM2VectorEnvFactory(VectorEnvFactory):
             logger.warn("HABITAT_ENV_DEBUG: threaded vector env")
         return vector_env_cls(
             make_env_fn=make_cm2_env,
-            env_fn_args=tuple((c, ids) for c in configs),
+            env_fn_args=tuple((c, ids, os.environ.get(WORKER_ERRORS_ENV)) for c in configs),
             workers_ignore_signals=workers_ignore_signals,
         )
 

@@ -197,7 +197,7 @@ def _worker_errors_reported(desc: str) -> Iterator[None]:
     episode, scene and error instead of the pipes' EOFError."""
     with tempfile.TemporaryDirectory(prefix="cm2_worker_errors_") as folder:
         previous = os.environ.get(WORKER_ERRORS_ENV)
-        os.environ[WORKER_ERRORS_ENV] = folder  # inherited by the workers started from here
+        os.environ[WORKER_ERRORS_ENV] = folder  # handed to the workers built inside (construct_envs)
         try:
             yield
         except WORKER_GONE as err:

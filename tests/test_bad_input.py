@@ -245,6 +245,7 @@ def test_a_worker_that_cannot_build_its_env_is_one_error_naming_the_cause(
     while the environment is built: the run ends with that error, not with a dead worker's EOFError, and the
     vector env leaves no "Exception ignored" behind."""
     import gc
+    import multiprocessing.forkserver
 
     import torch
 
@@ -275,6 +276,9 @@ def test_a_worker_that_cannot_build_its_env_is_one_error_naming_the_cause(
         ],
     )
     torch.manual_seed(0)
+    # habitat's workers come from a forkserver, and one already running (as after any earlier run in this
+    # process) keeps the environment it started with: the report folder must reach the workers another way.
+    multiprocessing.forkserver.ensure_running()
     unraisable: list = []
     monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
     with pytest.raises(EnvironmentWorkerError) as err:
