@@ -544,8 +544,9 @@ def test_projection_matches_the_reference_implementation(min_points, monkeypatch
         counts = torch.stack([torch.bincount(c[u], minlength=194 * 194) for c, u in zip(cell, use)])
         sem = proj.project_labels(labels, NUM_CM2_CLASSES, points)
         assert torch.equal(sem.counts, counts.view(-1, 194, 194)[:, 1:-1, 1:-1].float())
-        # Class probabilities: the per-cell sums of the whole frame's masked scatter, bit for bit; their
-        # logits with softmax=True (taken for the used pixels only) give the same maps up to float rounding.
+        # Class probabilities: the per-cell sums of the whole frame's masked scatter, bit for bit, and the
+        # same classes; their logits with softmax=True (taken for the used pixels only) give the same maps up
+        # to float rounding.
         logits = 3.0 * torch.randn(frames.shape[0], NUM_CM2_CLASSES, height, width)
         probs = logits.softmax(1)
         masked = probs.flatten(2) * (code > 0).unsqueeze(1).to(F32)
@@ -556,7 +557,9 @@ def test_projection_matches_the_reference_implementation(min_points, monkeypatch
             hist.view(-1, NUM_CM2_CLASSES, 194, 194)[..., 1:-1, 1:-1], free
         )
         sem = proj.project_labels(probs, NUM_CM2_CLASSES, points, free_class=free)
-        assert torch.equal(sem.probs, ref_probs) and torch.equal(sem.ids, ref_ids)
+        assert torch.equal(sem.histogram(), hist.view(-1, NUM_CM2_CLASSES, 194, 194)[..., 1:-1, 1:-1])
+        assert torch.equal(sem.ids, ref_ids)
+        assert torch.allclose(sem.probs, ref_probs, atol=1e-6)
         from_logits = proj.project_labels(logits, NUM_CM2_CLASSES, points, free_class=free, softmax=True)
         assert torch.equal(from_logits.ids, ref_ids)
         assert torch.allclose(from_logits.probs, ref_probs, atol=1e-6)

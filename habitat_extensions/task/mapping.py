@@ -178,28 +178,60 @@ class SemanticProjection:
     mass) per cell; probs (B, C, S, S) per-cell mean class probabilities (class 0 = void where no point fell),
     computed on first access (chi_hat needs only the ids)."""
 
-    def __init__(
-        self,
-        hist: torch.Tensor,
-        free_class: Optional[int],
-        counts: Optional[torch.Tensor] = None,
-        ids: Optional[torch.Tensor] = None,
-    ) -> None:
-        """``counts`` and ``ids`` when the caller has them already (a frame's projection, which computes its ids
-        on the cells it saw)."""
+    def __init__(self, hist: torch.Tensor, free_class: Optional[int]) -> None:
         self._hist = hist
-        self.counts = hist.sum(1) if counts is None else counts
-        self.ids = _histogram_to_ids(hist, self.counts, free_class) if ids is None else ids
+        self.counts = hist.sum(1)
+        self.ids = _histogram_to_ids(hist, self.counts, free_class)
         self._probs: Optional[torch.Tensor] = None
+
+    def histogram(self) -> torch.Tensor:
+        """The per-cell class mass (B, C, S, S)."""
+        return self._hist
 
     @property
     def probs(self) -> torch.Tensor:
         if self._probs is None:
             counts = self.counts
-            probs = self._hist / counts.clamp(min=1e-12).unsqueeze(1)
+            probs = self.histogram() / counts.clamp(min=1e-12).unsqueeze(1)
             probs[:, 0] = torch.where(counts > 1e-6, probs[:, 0], torch.ones_like(counts))
             self._probs = probs
         return self._probs
+
+
+class _FrameSemantics(SemanticProjection):
+    """A frame's projection, kept as the class mass of the cells its points fell in (a few per cent of the
+    grid): ids and counts from those cells alone, the dense histogram only when ``probs`` asks for it."""
+
+    def __init__(
+        self, seen_mass: list[tuple[torch.Tensor, torch.Tensor]], size: int, free_class: Optional[int]
+    ) -> None:
+        """seen_mass: per env, the flat indices (U,) of its cells in the padded (size+2)^2 grid and their
+        class mass (C, U)."""
+        self._seen_mass, self._size = seen_mass, size
+        batch, cells = len(seen_mass), (size + 2) ** 2
+        device = seen_mass[0][1].device
+        counts = torch.zeros(batch, cells, device=device)
+        ids = torch.zeros(batch, cells, dtype=torch.uint8, device=device)
+        for env, (seen, mass) in enumerate(seen_mass):
+            counts[env, seen] = per_cell = mass.sum(0)
+            ids[env, seen] = _histogram_to_ids(mass.unsqueeze(0), per_cell.unsqueeze(0), free_class)[0]
+        self.counts, self.ids = self._crop(counts), self._crop(ids)
+        self._hist: Optional[torch.Tensor] = None
+        self._probs = None
+
+    def _crop(self, grid: torch.Tensor) -> torch.Tensor:
+        """(..., (S+2)^2) padded flat grids -> (..., S, S) without the border (where points outside fell)."""
+        s = self._size
+        return grid.view(*grid.shape[:-1], s + 2, s + 2)[..., 1:-1, 1:-1]
+
+    def histogram(self) -> torch.Tensor:
+        if self._hist is None:
+            mass = self._seen_mass[0][1]
+            hist = torch.zeros(len(self._seen_mass), mass.shape[0], (self._size + 2) ** 2, device=mass.device)
+            for env, (seen, mass) in enumerate(self._seen_mass):
+                hist[env][:, seen] = mass
+            self._hist = self._crop(hist)
+        return self._hist
 
 
 class _Workspace:
@@ -426,39 +458,57 @@ class GroundProjector:
         """
         s, batch = self.geometry.size, points.cell.shape[0]
         cells = (s + 2) ** 2
-        if not labels.is_floating_point():
+        counted = not labels.is_floating_point()
+        if counted:
             if softmax:
                 raise ValueError(f"softmax needs float class logits, got {labels.dtype} labels")
-            ids = labels.reshape(batch, -1).to(device=self.device, dtype=torch.long)
-            if ids.numel() and (ids.min() < 0 or ids.max() >= num_classes):
-                raise ValueError(f"label ids must be in [0, {num_classes}), got [{ids.min()}, {ids.max()}]")
-            hist = torch.zeros(batch, num_classes * cells, device=self.device)
-            # Unused and void pixels go to the padded grid's corner cell, which is cropped away.
-            index = torch.where((points.code > 0) & (ids > 0), points.cell, torch.zeros_like(points.cell))
-            hist.scatter_add_(1, ids * cells + index, torch.ones_like(index, dtype=hist.dtype))
+            pixels = labels.reshape(batch, -1).to(device=self.device, dtype=torch.long)
+            if pixels.numel() and (pixels.min() < 0 or pixels.max() >= num_classes):
+                raise ValueError(
+                    f"label ids must be in [0, {num_classes}), got [{pixels.min()}, {pixels.max()}]"
+                )
         else:
             if labels.dim() != 4 or labels.shape[1] != num_classes:
                 raise ValueError(
                     f"label probabilities must be (B, {num_classes}, H, W), got {tuple(labels.shape)}"
                 )
-            probs_px = labels.reshape(batch, num_classes, -1).to(device=self.device, dtype=torch.float32)
-            hist = torch.zeros(batch, num_classes, cells, device=self.device)
-            # Only the pixels with a point (often under half a frame): gathered, they cost less than the
-            # whole frame's (C, N) scatter, and the sums per cell run in the same pixel order (same bits).
-            for env in range(batch):
-                kept = torch.nonzero(points.code[env]).squeeze(1)
-                values = probs_px[env].index_select(1, kept)
+            pixels = labels.reshape(batch, num_classes, -1).to(device=self.device, dtype=torch.float32)
+        # Per env only the pixels with a point (often half a frame) and the cells they fall in (a few per
+        # cent of the grid): the class mass of those cells sums the points in pixel order (the same bits as a
+        # whole-grid histogram), in buffers small enough for the cache.
+        seen_mass = []
+        for env in range(batch):
+            kept = torch.nonzero(points.code[env]).squeeze(1)
+            seen, slot = self._cells_of(points.cell[env].index_select(0, kept), cells)
+            mass = torch.zeros(num_classes, seen.numel(), device=self.device)
+            if counted:
+                ones = torch.ones(kept.numel(), device=self.device)
+                mass.index_put_((pixels[env].index_select(0, kept), slot), ones, accumulate=True)
+                mass[0] = 0.0  # void pixels add nothing
+            else:
+                values = self._scratch("labels", num_classes, kept.numel())
+                torch.index_select(pixels[env], 1, kept, out=values)
                 if softmax:
-                    values = values.softmax(dim=0)
-                hist[env].index_add_(1, points.cell[env].index_select(0, kept), values)
-        hist = hist.view(batch, num_classes, cells)
-        counts = hist.sum(1)
+                    values = torch.softmax(values, 0, out=self._scratch("probs", num_classes, kept.numel()))
+                mass.index_add_(1, slot, values)
+            seen_mass.append((seen, mass))
+        return _FrameSemantics(seen_mass, s, free_class)
 
-        def crop(grid: torch.Tensor) -> torch.Tensor:
-            return grid.view(*grid.shape[:-1], s + 2, s + 2)[..., 1:-1, 1:-1]
+    def _scratch(self, name: str, rows: int, cols: int) -> torch.Tensor:
+        """A (rows, cols) float32 workspace view for a size that changes from frame to frame (one buffer of
+        rows x the frame's pixels per name)."""
+        flat = self._work.get(name, (rows * self.camera.width * self.camera.height,))
+        return flat[: rows * cols].view(rows, cols)
 
-        ids = _seen_cell_ids(hist, counts, free_class)
-        return SemanticProjection(crop(hist), free_class, counts=crop(counts), ids=crop(ids))
+    def _cells_of(self, cell: torch.Tensor, cells: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The distinct padded-grid cells (U,) (ascending) of points in cells ``cell`` (n,), and each point's
+        index among them (n,)."""
+        hit = self._work.get("hit", (cells,), torch.bool).zero_()
+        hit[cell] = True
+        seen = torch.nonzero(hit).squeeze(1)
+        slot_of = self._work.get("slot", (cells,), torch.long)
+        slot_of[seen] = torch.arange(seen.numel(), device=self.device)
+        return seen, slot_of[cell]
 
 
 def _first_argmax(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -489,17 +539,6 @@ def _histogram_to_ids(hist: torch.Tensor, counts: torch.Tensor, free_class: Opti
         free_wins = (best_mass <= 1e-6) & ((free > best_mass) | ((free == best_mass) & (best > free_class)))
         best = torch.where(free_wins, torch.full_like(best, free_class), best)
     return torch.where(counts > 1e-6, best, torch.zeros_like(best)).to(torch.uint8)
-
-
-def _seen_cell_ids(hist: torch.Tensor, counts: torch.Tensor, free_class: Optional[int]) -> torch.Tensor:
-    """:func:`_histogram_to_ids` of flat grids, mass (B, C, N) and counts (B, N) -> (B, N) uint8, run on the
-    cells with mass only: a frame sees a fraction of the grid (~1/5), and the rule costs ~3x less there."""
-    ids = torch.zeros(counts.shape, dtype=torch.uint8, device=counts.device)
-    for env in range(counts.shape[0]):
-        seen = torch.nonzero(counts[env] > 1e-6).squeeze(1)
-        mass = hist[env].index_select(1, seen).unsqueeze(0)
-        ids[env, seen] = _histogram_to_ids(mass, counts[env, seen].unsqueeze(0), free_class)[0]
-    return ids
 
 
 def occupancy_one_hot(ids: torch.Tensor) -> torch.Tensor:
