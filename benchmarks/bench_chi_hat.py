@@ -1,15 +1,17 @@
 """chi_hat per frame: the ``segmented_semantics`` lab sensor (segmenter network, upsampling, softmax, ground
-projection, per-cell classes) on the same recorded frames, today's tree beside a baseline commit's.
+projection, per-cell classes) inside an env worker's loop, today's tree beside a baseline commit's.
 
-    python benchmarks/bench_chi_hat.py [--baseline 0c8b257] [--downsample 2] [--rounds 6] [--frames 60]
+    python benchmarks/bench_chi_hat.py [--baseline 0c8b257] [--downsample 2] [--rounds 6] [--steps 300]
 
 This is what a collection or evaluation env worker spends most of its step on (benchmarks/bench_collect.py,
-"one env worker's step"), measured without the rest of the step: the first ``--frames`` 256 x 256 RGB-D
-observations along the reference paths of a small generated world are recorded once, then each round runs the
-sensor on all of them in a fresh process of each tree, the trees alternating (``--rounds`` rounds, one thread).
-The table reports the median ms per frame over all rounds and the chi_hat maps' agreement with the baseline's.
-An untrained segmenter of the default widths stands in for the pretrained one (the same network cost). Writes
-benchmarks/results/chi_hat.json (atomically).
+"one env worker's step"), timed alone: each round steps one env (in a fresh process of each tree, one thread,
+the trees alternating) along the train reference paths of a small generated world for ``--steps`` steps and
+times the sensor in every step. Measured live, not on recorded frames replayed back to back: between two
+frames the renderer and the other sensors run, so the sensor's buffers are cold and fresh allocations fault
+their pages in, which back-to-back replay hides. The table reports the median ms per frame over all rounds and
+the chi_hat maps' agreement with the baseline's (the same frames in both trees). An untrained segmenter of the
+default widths stands in for the pretrained one (the same network cost). Writes benchmarks/results/chi_hat.json
+(atomically).
 """
 
 from __future__ import annotations
@@ -44,62 +46,41 @@ def sensor_config(work: Path, downsample: int) -> Any:
     return collection_config(cfg)
 
 
-def record_frames(work: Path, downsample: int, frames: int) -> None:
-    """The RGB-D observations the sensor reads, along the train reference paths (child of today's tree)."""
+def time_sensor(work: Path, downsample: int, steps: int, out: Path) -> dict[str, Any]:
+    """ms of the sensor in each of the first ``steps`` steps of an env worker's loop along the train
+    reference paths (child of either tree, one thread); its maps go to ``out``."""
     import numpy as np
+    import torch
 
     from cm2_habitat.data.ground_truth import load_gt_actions, reference_action
     from cm2_habitat.envs import make_cm2_env
 
     cfg = sensor_config(work, downsample)
-    env = make_cm2_env(cfg)
-    habitat_env, recorded = env.habitat_env, []
+    env = make_cm2_env(cfg)  # one thread, as in a worker
+    habitat_env = env.habitat_env
     sensor = habitat_env.task.sensor_suite.sensors["segmented_semantics"]
-    get_observation = sensor.get_observation
+    get_observation, maps, ms = sensor.get_observation, [], []
 
-    def keep(observations: dict, *args: Any, **kwargs: Any) -> Any:
-        recorded.append({k: np.array(observations[k]) for k in ("rgb", "depth")})
-        return get_observation(observations, *args, **kwargs)
+    def timed(observations: dict, *args: Any, **kwargs: Any) -> Any:
+        start = time.perf_counter()
+        result = get_observation(observations, *args, **kwargs)
+        ms.append((time.perf_counter() - start) * 1000)
+        maps.append(np.array(result))
+        return result
 
-    sensor.get_observation = keep
+    sensor.get_observation = timed
     gt = load_gt_actions(cfg, "train")
     try:
-        while len(recorded) < frames:
+        while len(ms) < steps:
             env.reset()
             episode, t = habitat_env.current_episode, 0
-            while not habitat_env.episode_over and len(recorded) < frames:
+            while not habitat_env.episode_over and len(ms) < steps:
                 env.step(reference_action(gt[str(episode.episode_id)], t, 500))
                 t += 1
     finally:
         env.close()
-    np.savez(
-        work / "frames.npz", **{f"{k}_{i}": v for i, frame in enumerate(recorded) for k, v in frame.items()}
-    )
-
-
-def time_sensor(work: Path, downsample: int, out: Path) -> dict[str, Any]:
-    """ms per frame of the sensor on the recorded frames (child of either tree); its maps go to ``out``."""
-    import numpy as np
-    import torch
-
-    from cm2_habitat.envs import make_cm2_env
-
-    torch.set_num_threads(1)
-    env = make_cm2_env(sensor_config(work, downsample))
-    sensor = env.habitat_env.task.sensor_suite.sensors["segmented_semantics"]
-    data = np.load(work / "frames.npz")
-    frames = [{k: data[f"{k}_{i}"] for k in ("rgb", "depth")} for i in range(len(data.files) // 2)]
-    maps, ms = [], []
-    try:
-        sensor.get_observation(frames[0])  # warm-up
-        for frame in frames:
-            start = time.perf_counter()
-            maps.append(sensor.get_observation(frame))
-            ms.append((time.perf_counter() - start) * 1000)
-    finally:
-        env.close()
-    np.save(out, np.stack(maps))
-    return {"ms": ms, "torch_threads": torch.get_num_threads()}
+    np.save(out, np.stack(maps[:steps]))
+    return {"ms": ms[:steps], "torch_threads": torch.get_num_threads()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,17 +90,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--baseline", default="0c8b257", help="commit to compare with")
     parser.add_argument("--downsample", type=int, default=2, help="cm2.segmenter.input_downsample")
     parser.add_argument("--rounds", type=int, default=6)
-    parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument("--steps", type=int, default=300, help="env steps (frames) per round")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "chi_hat.json")
-    parser.add_argument("--child", choices=("record", "time"), help=argparse.SUPPRESS)
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--work", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.child == "record":
-        record_frames(args.work, args.downsample, args.frames)
-        return 0
-    if args.child == "time":
-        print(json.dumps(time_sensor(args.work, args.downsample, args.out)))
+    if args.child:
+        print(json.dumps(time_sensor(args.work, args.downsample, args.steps, args.out)))
         return 0
 
     import numpy as np
@@ -129,17 +107,14 @@ def main(argv: list[str] | None = None) -> int:
         work = Path(tmp)
         cwd = prepare_world(work, None, 2, 4)
         write_segmenter(work / "segmenter.pth")
-        common = ["--work", str(work), "--downsample", str(args.downsample)]
-        run_child(
-            __file__, None, cwd, [*common, "--child", "record", "--frames", str(args.frames)], threads=1
-        )
+        common = ["--work", str(work), "--downsample", str(args.downsample), "--steps", str(args.steps)]
         trees = {f"baseline {args.baseline}": baseline_tree(args.baseline, work / "baseline"), "today": None}
         ms: dict[str, list[float]] = {name: [] for name in trees}
         for r in range(args.rounds):
             names = list(trees) if r % 2 == 0 else list(reversed(trees))
             for name in names:
                 out = work / f"maps-{name.split()[0]}.npy"
-                flags = [*common, "--child", "time", "--out", str(out)]
+                flags = [*common, "--child", "--out", str(out)]
                 proc = run_child(__file__, trees[name], cwd, flags, threads=1)
                 ms[name] += json.loads(proc.stdout.strip().splitlines()[-1])["ms"]
         baseline_maps = np.load(work / "maps-baseline.npy")
