@@ -203,17 +203,22 @@ class _FrameSemantics(SemanticProjection):
     grid): ids and counts from those cells alone, the dense histogram only when ``probs`` asks for it."""
 
     def __init__(
-        self, seen_mass: list[tuple[torch.Tensor, torch.Tensor]], size: int, free_class: Optional[int]
+        self,
+        seen_mass: list[tuple[torch.Tensor, torch.Tensor]],
+        num_classes: int,
+        size: int,
+        free_class: Optional[int],
+        device: torch.device,
     ) -> None:
         """seen_mass: per env, the flat indices (U,) of its cells in the padded (size+2)^2 grid and their
         class mass (C, U)."""
-        self._seen_mass, self._size = seen_mass, size
+        self._seen_mass, self._num_classes, self._size = seen_mass, num_classes, size
         batch, cells = len(seen_mass), (size + 2) ** 2
-        device = seen_mass[0][1].device
         counts = torch.zeros(batch, cells, device=device)
         ids = torch.zeros(batch, cells, dtype=torch.uint8, device=device)
         for env, (seen, mass) in enumerate(seen_mass):
-            counts[env, seen] = per_cell = mass.sum(0)
+            per_cell = mass.sum(0)
+            counts[env, seen] = per_cell
             ids[env, seen] = _histogram_to_ids(mass.unsqueeze(0), per_cell.unsqueeze(0), free_class)[0]
         self.counts, self.ids = self._crop(counts), self._crop(ids)
         self._hist: Optional[torch.Tensor] = None
@@ -226,8 +231,8 @@ class _FrameSemantics(SemanticProjection):
 
     def histogram(self) -> torch.Tensor:
         if self._hist is None:
-            mass = self._seen_mass[0][1]
-            hist = torch.zeros(len(self._seen_mass), mass.shape[0], (self._size + 2) ** 2, device=mass.device)
+            cells = (self._size + 2) ** 2
+            hist = torch.zeros(len(self._seen_mass), self._num_classes, cells, device=self.counts.device)
             for env, (seen, mass) in enumerate(self._seen_mass):
                 hist[env][:, seen] = mass
             self._hist = self._crop(hist)
@@ -492,7 +497,7 @@ class GroundProjector:
                     values = torch.softmax(values, 0, out=self._scratch("probs", num_classes, kept.numel()))
                 mass.index_add_(1, slot, values)
             seen_mass.append((seen, mass))
-        return _FrameSemantics(seen_mass, s, free_class)
+        return _FrameSemantics(seen_mass, num_classes, s, free_class, self.device)
 
     def _scratch(self, name: str, rows: int, cols: int) -> torch.Tensor:
         """A (rows, cols) float32 workspace view for a size that changes from frame to frame (one buffer of
