@@ -114,6 +114,10 @@ class DataConfig:
     path_source: str = "gt_actions"
     every_n_steps: int = 1  # keep one sample every n steps
     max_steps_per_episode: int = 500
+    # source=ground_truth: a folder that keeps the replayed reference poses, so that a restarted or resumed
+    # training loads them instead of replaying every episode again ("": replay each time). Keyed by everything
+    # they depend on (data files, scenes, simulator and sensor settings, the code): anything else replays anew.
+    ground_truth_cache: str = ""
     episodes_per_commit: int = 4
     lmdb_map_size_gb: float = 1.0  # grows on demand in steps of this size
     compression_level: int = 3

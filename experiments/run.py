@@ -280,7 +280,11 @@ class Runner:
         spec = MODEL_SPECS[model]
         wd = self.workdir(v.name)
         if v.config.get("data_source") == "ground_truth":
-            data = {"cm2.data.source": "ground_truth"}
+            # The replayed poses are kept beside the runs: a resumed training reads them back.
+            data = {
+                "cm2.data.source": "ground_truth",
+                "cm2.data.ground_truth_cache": str(self.work / "ground_truth_replays"),
+            }
         else:
             data = {
                 "cm2.data.source": "store",

@@ -5,6 +5,7 @@ training on either source gives the same losses, with or without DataLoader work
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,10 +16,19 @@ import torch
 from tiny_config import TINY_MODEL
 
 from cm2_habitat.configs import check_sensor_geometry
+from cm2_habitat.data import ground_truth
 from cm2_habitat.data.collect import collect_training_data
 from cm2_habitat.data.dataset import CM2SampleDataset
-from cm2_habitat.data.ground_truth import GroundTruthSampleDataset, last_step, replay_reference_poses
+from cm2_habitat.data.ground_truth import (
+    GroundTruthSampleDataset,
+    ReplayedPoses,
+    cached_reference_poses,
+    last_step,
+    replay_cache_key,
+    replay_reference_poses,
+)
 from cm2_habitat.data.store import SampleStore
+from cm2_habitat.episodes import data_episodes
 from cm2_habitat.registration import compose_config, register_all
 from cm2_habitat.trainer import CM2Trainer
 from habitat_extensions.conventions import Action
@@ -169,6 +179,74 @@ def test_a_replay_that_leaves_the_recorded_path_is_refused(in_work: Path, tmp_pa
         ValueError, match=rf"episode {key}'s reference actions do not replay .*\(step {t}: 0\.200 m off"
     ):
         replay_reference_poses(bad)
+
+
+def assert_same_poses(a: ReplayedPoses, b: ReplayedPoses) -> None:
+    assert a.keys == b.keys and a.collisions == b.collisions and len(a.keys) > 50
+    for name in ("steps", "map_index", "world_pose", "waypoints", "relative_pose"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and np.array_equal(x, y), name
+    assert sorted(a.episodes) == sorted(b.episodes)
+    for key, arrays in a.episodes.items():
+        assert all(np.array_equal(v, b.episodes[key][n]) and v.dtype == b.episodes[key][n].dtype
+                   for n, v in arrays.items()), key  # fmt: skip
+    assert len(a.scene_maps) == len(b.scene_maps) > 0
+    for m, n in zip(a.scene_maps, b.scene_maps):
+        assert np.array_equal(m.mpcat40, n.mpcat40) and np.array_equal(m.semantic, n.semantic)
+        assert np.array_equal(m.origin_xz, n.origin_xz) and m.cell_size == n.cell_size
+
+
+def test_replayed_poses_are_kept_and_read_back_unchanged(
+    in_work: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """cm2.data.ground_truth_cache: the first dataset replays and writes one file, the next reads it back
+    (without replaying) to the same poses, maps and samples; another setting gets another file; a damaged file
+    is replayed over."""
+    cache = tmp_path / "replays"
+    config = gt_config(in_work, f"cm2.data.ground_truth_cache={cache}")
+    geometry = check_sensor_geometry(config)
+    replayed = replay_reference_poses(gt_config(in_work))
+    assert_same_poses(cached_reference_poses(config), replayed)
+    (written,) = cache.glob("replay-*.npz")
+
+    def no_replay(_config: object) -> None:
+        raise AssertionError("replayed although the cache holds these poses")
+
+    with monkeypatch.context() as mp:
+        mp.setattr(ground_truth, "replay_reference_poses", no_replay)
+        from_cache = GroundTruthSampleDataset(config, geometry)
+    assert_same_poses(from_cache.poses, replayed)
+    fresh = GroundTruthSampleDataset(gt_config(in_work), geometry)
+    for i in (0, len(fresh) // 2, len(fresh) - 1):
+        a, b = fresh[i], from_cache[i]
+        assert all(torch.equal(a[k], b[k]) for k in a)
+
+    # What the poses depend on is in the key: a sampling setting, a scene file (its mtime), the code.
+    key = replay_cache_key(config)
+    assert replay_cache_key(gt_config(in_work, f"cm2.data.ground_truth_cache={cache}")) == key
+    sparser = gt_config(in_work, f"cm2.data.ground_truth_cache={cache}", "cm2.data.every_n_steps=3")
+    assert replay_cache_key(sparser) != key
+    assert (
+        len(cached_reference_poses(sparser).keys) < len(replayed.keys) and len(list(cache.glob("*.npz"))) == 2
+    )
+    scene_file = Path(data_episodes(config)[0].scene_id)
+    assert scene_file.is_file()
+    stat = scene_file.stat()
+    os.utime(scene_file, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1))
+    try:
+        assert replay_cache_key(config) != key
+    finally:
+        os.utime(scene_file, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    code = tmp_path / "code"
+    code.mkdir()
+    (code / "motion.py").write_text("SPEED = 1\n")
+    with monkeypatch.context() as mp:
+        mp.setattr(ground_truth, "_REPLAY_CODE", (*ground_truth._REPLAY_CODE, code))
+        assert replay_cache_key(config) != key
+
+    written.write_bytes(b"a file cut short")
+    assert_same_poses(cached_reference_poses(config), replayed)
+    assert_same_poses(ground_truth.read_replay_cache(written), replayed)
 
 
 @pytest.mark.slow

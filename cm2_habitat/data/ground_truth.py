@@ -11,13 +11,17 @@ collector keeps (every ``cm2.data.every_n_steps``, up to the reference STOP or a
 samples in the store's order, whose DataLoader workers crop the scene maps (built once per scene and floor by
 the GT map sensors, kept in memory) at the recorded poses with the sensors' own crop; with
 :class:`~cm2_habitat.data.dataset.ResumableBatchSampler` its batches are seeded and resumable like the store's,
-and equal to them (tests/test_ground_truth_data.py).
+and equal to them (tests/test_ground_truth_data.py). With ``cm2.data.ground_truth_cache`` the replayed poses are
+kept on disk (:func:`cached_reference_poses`): a restarted training reads them back in seconds instead of
+replaying every episode (~6 min for the large budget's 13,680 episodes).
 """
 
 from __future__ import annotations
 
 import gzip
+import hashlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,12 +33,15 @@ from habitat import logger
 from habitat.config import read_write
 from habitat.core.registry import registry
 from habitat.sims import make_sim
+from omegaconf import OmegaConf
 from torch.utils.data import Dataset
 
+import habitat_extensions
 from cm2_habitat.episodes import data_episodes, split_config
 from habitat_extensions.conventions import Action, MapGeometry
 from habitat_extensions.registration import register_all
 from habitat_extensions.task.gt_maps import SceneMap
+from habitat_extensions.utils import atomic_path, file_sha256
 
 from .dataset import gt_sample_arrays, instruction_arrays, sample_to_tensors
 
@@ -244,6 +251,166 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
     )
 
 
+# ---- the replayed poses, kept on disk ------------------------------------------------------------------------
+# Bump when what a cache file holds changes.
+REPLAY_CACHE_FORMAT = 1
+# The code the replayed poses come from: the simulator, the lab sensors (habitat_extensions), this module and the
+# stored sample arrays (cm2_habitat.data). A change to any of them replays anew.
+_REPLAY_CODE = (Path(habitat_extensions.__file__).parent, Path(__file__).parent)
+
+
+def _code_sha256() -> str:
+    digest = hashlib.sha256()
+    for folder in _REPLAY_CODE:
+        for path in sorted(folder.rglob("*.py")):
+            digest.update(str(path.relative_to(folder)).encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()
+
+
+def _scene_fingerprint(scene_id: str) -> list[Any]:
+    """Name, size and mtime of every file beside a scene (mesh, description, semantics, navmesh): hashing the
+    bytes of Matterport3D's meshes would take minutes."""
+    folder = Path(scene_id).parent
+    if not folder.is_dir():
+        return [str(scene_id)]
+    return [
+        [str(folder), p.name, p.stat().st_size, p.stat().st_mtime_ns]
+        for p in sorted(folder.iterdir())
+        if p.is_file()
+    ]
+
+
+def replay_cache_key(config: Any) -> str:
+    """sha256 of everything :func:`replay_reference_poses` depends on."""
+    dc = config.cm2.data
+    cfg = split_config(config, dc.split)
+    episodes = data_episodes(config)
+    split_file = Path(cfg.habitat.dataset.data_path.format(split=dc.split))
+    gt_file = gt_file_path(config, dc.split)
+    data = OmegaConf.to_container(dc, resolve=True)
+    sampling = (
+        "split",
+        "num_episodes",
+        "spread_over_scenes",
+        "path_source",
+        "every_n_steps",
+        "max_steps_per_episode",
+    )
+    settings = {
+        "format": REPLAY_CACHE_FORMAT,
+        "data": {k: data[k] for k in sampling},
+        "max_episode_steps": int(cfg.habitat.environment.max_episode_steps),
+        "simulator": OmegaConf.to_container(_cameraless_sim_config(cfg), resolve=True),
+        "lab_sensors": OmegaConf.to_container(cfg.habitat.task.lab_sensors, resolve=True),
+        "files": {str(p): file_sha256(p) if p.is_file() else None for p in (split_file, gt_file)},
+        "episodes": sorted(str(e.episode_id) for e in episodes),
+        "scenes": [_scene_fingerprint(s) for s in sorted({str(e.scene_id) for e in episodes})],
+        "code": _code_sha256(),
+    }
+    return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _packed(per_key: dict[str, dict[str, np.ndarray]], prefix: str) -> dict[str, np.ndarray]:
+    """Variable-length arrays per key as one concatenated array and its offsets per name (npz holds no dicts):
+    ``{prefix}__keys``, ``{prefix}__{name}``, ``{prefix}__{name}__offsets``."""
+    keys = sorted(per_key)
+    out: dict[str, np.ndarray] = {f"{prefix}__keys": np.asarray(keys, dtype=str)}
+    for name in sorted(per_key[keys[0]]) if keys else []:
+        parts = [np.asarray(per_key[k][name]) for k in keys]
+        out[f"{prefix}__{name}"] = np.concatenate(parts)
+        out[f"{prefix}__{name}__offsets"] = np.cumsum([0] + [len(p) for p in parts])
+    return out
+
+
+def _unpacked(data: Any, prefix: str) -> dict[str, dict[str, np.ndarray]]:
+    keys = [str(k) for k in data[f"{prefix}__keys"]]
+    out: dict[str, dict[str, np.ndarray]] = {k: {} for k in keys}
+    for field in data.files:
+        name = field.removeprefix(f"{prefix}__")
+        if name == field or name == "keys" or name.endswith("__offsets"):
+            continue
+        values, offsets = data[field], data[f"{field}__offsets"]
+        for i, k in enumerate(keys):
+            out[k][name] = values[offsets[i] : offsets[i + 1]]
+    return out
+
+
+def write_replay_cache(path: Path, poses: ReplayedPoses) -> Path:
+    """``poses`` as one uncompressed ``.npz`` (written atomically)."""
+    arrays = {
+        "keys": np.asarray(poses.keys, dtype=str),
+        "steps": poses.steps,
+        "map_index": poses.map_index,
+        "world_pose": poses.world_pose,
+        "waypoints": poses.waypoints,
+        "relative_pose": poses.relative_pose,
+        "collisions": np.asarray(poses.collisions),
+        **_packed(poses.episodes, "episode"),
+        # Each scene map's mpcat40 grid, flattened (the grids differ in shape).
+        **_packed({str(i): {"mpcat40": m.mpcat40.ravel()} for i, m in enumerate(poses.scene_maps)}, "map"),
+        "map_origin_xz": np.asarray([m.origin_xz for m in poses.scene_maps]).reshape(-1, 2),
+        "map_cell_size": np.asarray([m.cell_size for m in poses.scene_maps], dtype=np.float64),
+        "map_shape": np.asarray([m.mpcat40.shape for m in poses.scene_maps], dtype=np.int64).reshape(-1, 2),
+    }
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+    return path
+
+
+def read_replay_cache(path: Path) -> ReplayedPoses:
+    """A :func:`write_replay_cache` file; a damaged one raises (ValueError, KeyError, OSError, ...)."""
+    with np.load(path, allow_pickle=False) as data:
+        maps = _unpacked(data, "map")
+        scene_maps = [
+            SceneMap(maps[str(i)]["mpcat40"].reshape(shape), origin, float(cell))
+            for i, (shape, origin, cell) in enumerate(
+                zip(data["map_shape"], data["map_origin_xz"], data["map_cell_size"])
+            )
+        ]
+        poses = ReplayedPoses(
+            keys=[str(k) for k in data["keys"]],
+            steps=data["steps"],
+            map_index=data["map_index"],
+            world_pose=data["world_pose"],
+            waypoints=data["waypoints"],
+            relative_pose=data["relative_pose"],
+            episodes=_unpacked(data, "episode"),
+            scene_maps=scene_maps,
+            collisions=int(data["collisions"]),
+        )
+    n = len(poses.keys)
+    if not all(len(a) == n for a in (poses.steps, poses.map_index, poses.world_pose, poses.waypoints)):
+        raise ValueError(f"{path}: arrays of different lengths")
+    if n and (int(poses.map_index.max()) >= len(scene_maps) or set(poses.keys) - set(poses.episodes)):
+        raise ValueError(f"{path}: samples refer to scene maps or episodes it does not hold")
+    return poses
+
+
+def cached_reference_poses(config: Any) -> ReplayedPoses:
+    """:func:`replay_reference_poses`, read from ``cm2.data.ground_truth_cache`` when a file there has the same
+    :func:`replay_cache_key`, else replayed and written there. A damaged file is replayed over, with a warning."""
+    folder = str(config.cm2.data.ground_truth_cache)
+    if not folder:
+        return replay_reference_poses(config)
+    path = Path(folder) / f"replay-{replay_cache_key(config)[:24]}.npz"
+    if path.is_file():
+        try:
+            poses = read_replay_cache(path)
+        except Exception as err:  # a damaged cache costs one replay, not the run
+            logger.warning(
+                f"replaying anew: the cached replay {path} does not load ({type(err).__name__}: {err})"
+            )
+        else:
+            logger.info(f"read {len(poses.keys)} replayed ground-truth samples from {path}")
+            return poses
+    poses = replay_reference_poses(config)
+    os.makedirs(folder, exist_ok=True)
+    write_replay_cache(path, poses)
+    logger.info(f"kept the replayed poses in {path}")
+    return poses
+
+
 class GroundTruthSampleDataset(Dataset):
     """Map-style dataset of the cm2_gt samples of :func:`replay_reference_poses` (the store's order and
     tensors, :func:`~cm2_habitat.data.dataset.sample_to_tensors`); item i crops the scene maps at its pose."""
@@ -255,7 +422,7 @@ class GroundTruthSampleDataset(Dataset):
                 "inputs: use cm2.data.source=store)"
             )
         self.geometry, self.variant = geometry, variant
-        self.poses = replay_reference_poses(config)
+        self.poses = cached_reference_poses(config)
         if not self.poses.keys:
             raise RuntimeError(f"split {config.cm2.data.split!r} gave no ground-truth samples")
         self.index = list(zip(self.poses.keys, self.poses.steps.tolist()))
@@ -278,11 +445,15 @@ class GroundTruthSampleDataset(Dataset):
 __all__ = [
     "GroundTruthSampleDataset",
     "ReplayedPoses",
+    "cached_reference_poses",
     "check_replayed_location",
     "gt_file_path",
     "last_step",
     "load_gt_actions",
     "load_gt_records",
+    "read_replay_cache",
     "reference_action",
+    "replay_cache_key",
     "replay_reference_poses",
+    "write_replay_cache",
 ]
