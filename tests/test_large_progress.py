@@ -1,0 +1,56 @@
+"""scripts/large_progress.py: the record of a training run that outlives sessions."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("large_progress", ROOT / "scripts" / "large_progress.py")
+large_progress = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(large_progress)
+
+
+def write_run(work: Path, updates: list[tuple[int, float]], checkpoints: tuple[str, ...]) -> Path:
+    folder = work / "model_cm2_gt-0123456789abcdef"
+    (folder / "tb").mkdir(parents=True, exist_ok=True)
+    (folder / "checkpoints").mkdir(exist_ok=True)
+    lines = [json.dumps({"update": u, "loss": loss, "loss_waypoint": loss / 2}) for u, loss in updates]
+    (folder / "tb" / "losses.jsonl").write_text("\n".join(lines) + "\n")
+    for name in checkpoints:
+        (folder / "checkpoints" / name).write_bytes(b"")
+    return folder
+
+
+def test_progress_keeps_the_last_record_of_each_update_and_the_sessions(tmp_path: Path) -> None:
+    work, out = tmp_path / "work", tmp_path / "out"
+    out.mkdir()
+    # Updates 0-249, then a resumed run that rewrote 200-249 and went on to 349.
+    first = [(u, 100.0 - u / 10) for u in range(250)]
+    write_run(work, first + [(u, 1.0 + u / 1000) for u in range(200, 350)], ("ckpt.0.pth", "resume.pth"))
+    args = ["--work", str(work), "--out", str(out), "--machine", "m1"]
+    assert large_progress.main([*args, "--session", "first: from 0"]) == 0
+    path = out / "progress_model_cm2_gt.json"
+    record = json.loads(path.read_text())
+    assert record["updates_done"] == 350 and record["samples_done"] == 2800
+    assert [r["update"] for r in record["losses_every_100_updates"]] == [0, 100, 200, 300]
+    assert [r["loss"] for r in record["losses_every_100_updates"]] == [100.0, 90.0, 1.2, 1.3]
+    assert record["checkpoint_files"] == ["ckpt.0.pth", "resume.pth"] and record["machine"] == "m1"
+
+    # The same session again replaces its line; the next one adds a line.
+    large_progress.main([*args, "--session", "first: from 0 to 350"])
+    large_progress.main([*args, "--session", "second: resumed"])
+    assert json.loads(path.read_text())["sessions"] == ["first: from 0 to 350", "second: resumed"]
+
+    # A restart keeps the old run under previous_runs, with the reason, and begins a new session list.
+    write_run(work, [(u, 50.0) for u in range(120)], ("resume.pth",))
+    large_progress.main(
+        ["--work", str(work), "--out", str(out), "--restarted", "new machine", "--session", "third"]
+    )
+    record = json.loads(path.read_text())
+    (previous,) = record["previous_runs"]
+    assert previous["why_it_ended"] == "new machine" and previous["updates_done"] == 350
+    assert previous["sessions"] == ["first: from 0 to 350", "second: resumed"] and previous["machine"] == "m1"
+    assert record["sessions"] == ["third"] and record["updates_done"] == 120
+    assert [r["update"] for r in record["losses_every_100_updates"]] == [0, 100]
