@@ -31,7 +31,7 @@ from cm2_habitat.data.dataset import CM2SampleDataset, collate
 from cm2_habitat.data.synthetic import write_synthetic_store
 from cm2_habitat.models import CM2, CM2Loss, CM2ModelConfig
 from cm2_habitat.models.cm2 import PARTS  # profiled on their own, on captured inputs (absent ones skipped)
-from cm2_habitat.models.precision import autocast, resolve_precision
+from cm2_habitat.models.precision import autocast, bfloat16_is_fast, resolve_precision
 from habitat_extensions.conventions import MapGeometry
 from habitat_extensions.text import EMBEDDED_TEXT_MODEL
 from habitat_extensions.utils import atomic_write_json
@@ -63,14 +63,16 @@ def conv_peak_tflops(dtype: torch.dtype, repeats: int = 3) -> float:
     return 2 * 8 * 48 * 48 * 256 * 256 * 9 / (ms / 1000) / 1e12
 
 
-def machine_peaks() -> dict[str, dict[str, float]]:
+def machine_peaks(dtypes: tuple[torch.dtype, ...]) -> dict[str, dict[str, float]]:
     """Per dtype: a large GEMM, a large convolution, and the peak (the larger). Both, because the GEMM goes
     through MKL, which on AMD CPUs takes slower paths than oneDNN's convolutions (measured: fp32 GEMM 0.08 vs
-    3x3 convolution 0.11 TFLOP/s on a 2-core EPYC), and the networks here are mostly convolutions."""
+    3x3 convolution 0.11 TFLOP/s on a 2-core EPYC), and the networks here are mostly convolutions. Only the
+    ``dtypes`` asked for: bf16 without AMX or AVX512-BF16 is emulated, and its 4096^3 GEMM alone takes minutes."""
     out = {}
     for name, dtype in (("bf16", torch.bfloat16), ("fp32", torch.float32)):
-        gemm, conv = gemm_peak_tflops(dtype), conv_peak_tflops(dtype)
-        out[name] = {"gemm": gemm, "conv3x3": conv, "peak": max(gemm, conv)}
+        if dtype in dtypes:
+            gemm, conv = gemm_peak_tflops(dtype), conv_peak_tflops(dtype)
+            out[name] = {"gemm": gemm, "conv3x3": conv, "peak": max(gemm, conv)}
     return out
 
 
@@ -258,7 +260,11 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     dtype = resolve_precision(args.precision, torch.device("cpu"))
     cpu = cpu_description()
-    peaks = machine_peaks()
+    # fp32 always (the reference); bf16 where it is native or asked for.
+    native_bf16 = bfloat16_is_fast(torch.device("cpu"))
+    peaks = machine_peaks(
+        (torch.float32, torch.bfloat16) if native_bf16 or dtype == torch.bfloat16 else (torch.float32,)
+    )
     peak = peaks["bf16" if dtype == torch.bfloat16 else "fp32"]["peak"]
     with tempfile.TemporaryDirectory() as tmp:
         store = Path(tmp) / "store"

@@ -281,7 +281,8 @@ def model_inputs(
     maps: "occupancy_input" (..., 3, S, S) quantized probabilities and "semantic_projection" (..., S, S) chi_hat
     class ids for ``cm2``; "gt_semantic" (..., S, S) ground-truth class ids for ``cm2_gt``. pose: (..., 3) the
     agent's pose in the episode-start frame. Returns "occupancy_input" (..., 3, S, S) and "semantic_projection"
-    (..., 27, S, S) (cm2) or "semantic_map_gt" (..., 27, S, S) (cm2_gt), and "start_heatmap" (..., 1, u, v).
+    (..., 27, S, S) (cm2) or "semantic_map_gt" (..., S, S) int64 class ids (cm2_gt), and "start_heatmap"
+    (..., 1, u, v).
     """
     out: dict[str, torch.Tensor] = {}
     if variant == "cm2":
@@ -292,7 +293,8 @@ def model_inputs(
             raise KeyError(
                 f"cm2_gt needs the ground-truth semantic map (the {GT_SEMANTIC_MAP!r} observation)"
             )
-        out["semantic_map_gt"] = _one_hot(maps["gt_semantic"])
+        # Class ids: the model's map encoder convolves their one-hot maps without building them.
+        out["semantic_map_gt"] = maps["gt_semantic"].long()
     poses = pose.detach().cpu().double().numpy().reshape(-1, 3)
     heatmaps = [start_heatmap(world_to_local(np.zeros(2), p[:2], float(p[2])), geometry) for p in poses]
     out["start_heatmap"] = torch.stack(heatmaps).reshape(*pose.shape[:-1], *heatmaps[0].shape).to(pose.device)

@@ -154,9 +154,14 @@ def test_cm2_gt_policy_acts_without_any_chi_hat_source() -> None:
 
 @pytest.mark.parametrize("shape", [(5, 7), (3, 5, 7), (2, 3, 5, 7)])
 def test_model_inputs_one_hot_is_f_one_hot(shape) -> None:
+    """cm2's chi_hat becomes its one-hot maps; cm2_gt's ground truth stays class ids (int64), which the map
+    encoder convolves as their one-hot maps (tests/test_models.py)."""
     ids = torch.randint(0, NUM_CM2_CLASSES, shape, dtype=torch.uint8)
     pose = torch.zeros(*shape[:-2], 3)
-    out = model_inputs({"gt_semantic": ids}, pose, DEFAULT_MAP, "cm2_gt")
+    occupancy = torch.zeros(*shape[:-2], 3, *shape[-2:], dtype=torch.uint8)
+    cm2 = model_inputs({"semantic_projection": ids, "occupancy_input": occupancy}, pose, DEFAULT_MAP, "cm2")
     expected = F.one_hot(ids.long(), NUM_CM2_CLASSES).movedim(-1, -3).float()
-    assert out["semantic_map_gt"].dtype == torch.float32
-    assert torch.equal(out["semantic_map_gt"], expected)
+    assert cm2["semantic_projection"].dtype == torch.float32
+    assert torch.equal(cm2["semantic_projection"], expected)
+    gt = model_inputs({"gt_semantic": ids}, pose, DEFAULT_MAP, "cm2_gt")
+    assert gt["semantic_map_gt"].dtype == torch.int64 and torch.equal(gt["semantic_map_gt"], ids.long())

@@ -17,6 +17,7 @@ from cm2_habitat.models import (
     MapPredictor,
     RGBSegmentationUNet,
 )
+from cm2_habitat.models.map_encoder import one_hot_conv2d
 from cm2_habitat.models.precision import autocast, resolve_precision
 from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES, NUM_WAYPOINTS
 from habitat_extensions.semantics import NUM_CM2_CLASSES
@@ -50,9 +51,9 @@ def make_batch(
         "instruction_mask": mask,
         "start_heatmap": torch.rand(batch_size, 1, heatmap, heatmap, generator=generator),
     }
-    classes = torch.randint(0, NUM_CM2_CLASSES, (batch_size, size, size), generator=generator)
-    batch["semantic_map_gt"] = (
-        torch.nn.functional.one_hot(classes, NUM_CM2_CLASSES).permute(0, 3, 1, 2).float()
+    # cm2_gt's input: class ids, as the one transform (observations.model_inputs) gives them.
+    batch["semantic_map_gt"] = torch.randint(
+        0, NUM_CM2_CLASSES, (batch_size, size, size), generator=generator
     )
     return batch
 
@@ -203,6 +204,48 @@ def test_cm2_gt_predicts_the_path_from_the_ground_truth_map() -> None:
     assert outputs["path_attention"].shape == (2, 16, 7)
     with pytest.raises(ValueError, match="variant"):
         CM2ModelConfig(variant="cm3")
+
+
+@pytest.mark.parametrize(
+    "conv",
+    [
+        torch.nn.Conv2d(5, 8, 7, stride=2, padding=3, bias=False),  # the ResNet's conv1
+        torch.nn.Conv2d(5, 4, 3, stride=1, padding=1),  # with a bias
+        torch.nn.Conv2d(5, 4, (3, 5), stride=(2, 1), padding=(0, 2)),
+    ],
+)
+def test_one_hot_conv2d_is_the_convolution_of_the_one_hot_maps(conv: torch.nn.Conv2d) -> None:
+    """The same function and weight gradient as the convolution of the one-hot maps (float64: to 1e-12)."""
+    torch.manual_seed(0)
+    conv = conv.double()
+    ids = torch.randint(0, 5, (2, 13, 11))
+    ids[0, :4] = 4  # a patch of one class, and every class somewhere
+    one_hot = torch.nn.functional.one_hot(ids, 5).permute(0, 3, 1, 2).double()
+    expected = conv(one_hot)
+    weights = torch.randn_like(expected)
+    expected_grads = torch.autograd.grad((expected * weights).sum(), list(conv.parameters()))
+    got = one_hot_conv2d(ids, conv)
+    assert got.shape == expected.shape and torch.allclose(got, expected, rtol=0, atol=1e-12)
+    grads = torch.autograd.grad((got * weights).sum(), list(conv.parameters()))
+    assert all(torch.allclose(g, e, rtol=0, atol=1e-10) for g, e in zip(grads, expected_grads))
+    with pytest.raises(ValueError, match=r"class ids must lie in \[0, 5\) for this encoder, got \[0, 5\]"):
+        one_hot_conv2d(torch.tensor([[[0, 5]]]), conv)
+
+
+def test_cm2_gt_reads_class_ids_as_their_one_hot_maps() -> None:
+    """The map encoder's fast path for class ids gives the outputs of their one-hot maps (eval and train)."""
+    torch.manual_seed(0)
+    model = CM2(dataclasses.replace(SMALL, variant="cm2_gt")).double()
+    batch = {k: v.double() if v.is_floating_point() else v for k, v in make_batch(SMALL, 2).items()}
+    one_hot = torch.nn.functional.one_hot(batch["semantic_map_gt"], NUM_CM2_CLASSES).permute(0, 3, 1, 2)
+    for mode in (model.eval, model.train):
+        mode()
+        torch.manual_seed(1)  # the same dropout masks (the text encoder's) in train mode
+        from_ids = model(batch)
+        torch.manual_seed(1)
+        from_one_hot = model({**batch, "semantic_map_gt": one_hot.double()})
+        for key in ("waypoint_heatmaps", "traversed_logits"):
+            assert torch.allclose(from_ids[key], from_one_hot[key], rtol=0, atol=1e-9), key
 
 
 def _learnable_targets(batch: dict[str, torch.Tensor], config: CM2ModelConfig) -> dict[str, torch.Tensor]:

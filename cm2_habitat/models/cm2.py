@@ -171,7 +171,7 @@ class CM2(nn.Module):
 
     batch:
         "occupancy_input" (B, 3, H, W) float, "semantic_projection" (B, 27, H, W) float (cm2 only);
-        "semantic_map_gt" (B, 27, H, W) float one-hot (cm2_gt only);
+        "semantic_map_gt" (B, H, W) int64 class ids, or their (B, 27, H, W) float one-hot (cm2_gt only);
         "instruction_ids" (B, M) int64 and "instruction_mask" (B, M) (1 = real token), or instead of the ids
         "instruction_features" (B, M, d) from :meth:`encode_instruction` (encode once per episode);
         "start_heatmap" (B, 1, u, v) float (unless use_start_heatmap=False); u = v = H / 8.
