@@ -339,7 +339,7 @@ def write_report(runner: Any, out: Path) -> Path:
     budget = runner.budget
     hashes = {n: runner.full_hash(n) for n in runner.variants}
     labels = {n: v.label for n, v in runner.variants.items() if v.label}
-    results = Results.load(out / "runs" / budget.name, hashes, labels)
+    results = Results.load(out / "runs" / budget.name, hashes, labels, runner.data_sha256())
     curves = {
         n.removeprefix("model_"): r.get("curves", {})
         for n, r in results.runs.items()

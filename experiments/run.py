@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -67,6 +68,7 @@ class Runner:
         self.variants = plan(budget, seed, self.dataset_params)
         self.force = set(force)
         self._hashes: dict[str, str] = {}
+        self._data_sha256: Optional[str] = None
         self.handlers: dict[str, Callable[[Variant], dict[str, Any]]] = {
             "baseline": self._baseline,
             "segmenter": self._segmenter,
@@ -91,8 +93,22 @@ class Runner:
     def result_path(self, name: str) -> Path:
         return self.out / "runs" / self.budget.name / f"{name}.json"
 
+    def data_sha256(self) -> Optional[str]:
+        """sha256 of the dataset's manifest and the split files it lists (None before it exists). The config
+        hashes name the generation parameters, not what a generator made of them: a world generated again by
+        another generator version has other episodes under the same parameters."""
+        if self._data_sha256 is None and self.paths.exists():
+            manifest = self.paths.dataset_dir / "manifest.json"
+            digest = hashlib.sha256(manifest.read_bytes())
+            for name in json.loads(manifest.read_text()).get("files", []):
+                path = self.paths.dataset_dir / name
+                digest.update(name.encode() + b"\0" + (path.read_bytes() if path.is_file() else b""))
+            self._data_sha256 = digest.hexdigest()
+        return self._data_sha256
+
     def cached(self, name: str) -> Optional[dict[str, Any]]:
-        """The stored result if it is finished and matches the current config hash."""
+        """The stored result if it is finished, matches the current config hash and, where it recorded the
+        dataset it ran on (``data_sha256``), was made on this one."""
         path = self.result_path(name)
         if not path.is_file():
             return None
@@ -101,6 +117,10 @@ class Runner:
         except (OSError, json.JSONDecodeError):
             return None
         if result.get("status") != "ok" or result.get("config_hash") != self.full_hash(name):
+            return None
+        recorded = result.get("data_sha256")
+        if recorded is not None and recorded != self.data_sha256():
+            logger.info(f"[stale] {name}: made on another dataset than {self.paths.dataset_dir}")
             return None
         return result
 
@@ -135,6 +155,7 @@ class Runner:
             "config": v.config,
             "depends": list(v.depends),
             "config_hash": self.full_hash(name),
+            "data_sha256": self.data_sha256(),
             "budget": self.budget.name,
             "splits_planned": list(v.splits),
         }

@@ -5,7 +5,9 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 # Headless OpenGL (Mesa llvmpipe through EGL) for the embedded world's renderer.
-if ! ldconfig -p 2>/dev/null | grep -q "libEGL_mesa.so"; then
+# ldconfig lives in /sbin, which a minimal PATH (env -i, cron) leaves out.
+ldconfig_bin="$(command -v ldconfig || echo /sbin/ldconfig)"
+if ! "$ldconfig_bin" -p 2>/dev/null | grep -q "libEGL_mesa.so"; then
     if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
         echo "[setup] installing Mesa EGL (libegl1 libegl-mesa0 libgl1-mesa-dri)"
         apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null

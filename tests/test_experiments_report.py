@@ -282,6 +282,49 @@ def test_resume_skips_finished_variants(tmp_path: Path) -> None:
     assert (stale.with_name(stale.name + ".previous") / "episodes.jsonl").read_text() == "old\n"
 
 
+def test_a_result_made_on_another_dataset_is_stale(tmp_path: Path) -> None:
+    """A world generated again with the same parameters (another generator version) has other episodes: results
+    record the dataset they ran on, and a cached one made on another is run again and reported stale."""
+    from experiments.baselines import DataPaths
+    from experiments.run import Runner
+
+    paths = DataPaths(tmp_path / "data")
+    (paths.dataset_dir / "val_unseen").mkdir(parents=True)
+    split = paths.dataset_dir / "val_unseen" / "val_unseen.json.gz"
+    split.write_bytes(b"episodes, first world")
+    manifest = {"files": ["val_unseen/val_unseen.json.gz"], "params": BUDGETS["small"].dataset.to_dict()}
+    atomic_write_json(paths.dataset_dir / "manifest.json", manifest)
+
+    def runner() -> Runner:
+        r = Runner(BUDGETS["small"], tmp_path / "results", tmp_path / "work", data_root=paths.root)
+        r.handlers["baseline"] = lambda v: calls.append(v.name) or {"splits": {}}
+        return r
+
+    calls: list[str] = []
+    first = runner()
+    first.run("random")
+    recorded = json.loads(first.result_path("random").read_text())["data_sha256"]
+    assert recorded == first.data_sha256() and len(recorded) == 64
+    assert runner().cached("random") is not None  # the same files: still cached
+
+    split.write_bytes(b"episodes, second world")  # same manifest and parameters, other episodes
+    second = runner()
+    assert second.full_hash("random") == first.full_hash("random") and second.data_sha256() != recorded
+    assert second.cached("random") is None
+    hashes = {"random": second.full_hash("random")}
+    assert (
+        Results.load(first.result_path("random").parent, hashes, None, second.data_sha256()).status("random")
+        == "stale"
+    )
+    second.run("random")
+    assert calls == ["random", "random"] and second.cached("random") is not None
+    # Results from before the record existed still count (the small and medium reports' cached rows).
+    legacy = json.loads(second.result_path("random").read_text())
+    del legacy["data_sha256"]
+    atomic_write_json(second.result_path("random"), legacy)
+    assert runner().cached("random") is not None
+
+
 def test_dependencies_resolve_in_a_moved_work_folder(tmp_path: Path) -> None:
     from experiments.run import Runner
 

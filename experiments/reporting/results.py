@@ -24,8 +24,10 @@ class Results:
         folder: Path,
         valid_hashes: Optional[dict[str, str]] = None,
         labels: Optional[dict[str, str]] = None,
+        data_sha256: Optional[str] = None,
     ) -> Results:
-        """Every ``*.json`` in ``folder``; with ``valid_hashes``, a result whose hash differs counts as stale."""
+        """Every ``*.json`` in ``folder``; with ``valid_hashes``, a result whose hash differs counts as stale, and
+        with ``data_sha256`` one that recorded another dataset's."""
         runs: dict[str, dict[str, Any]] = {}
         for path in sorted(folder.glob("*.json")):
             try:
@@ -38,6 +40,9 @@ class Results:
                 and name in valid_hashes
                 and r.get("config_hash") != valid_hashes[name]
             ):
+                r = {**r, "status": "stale"}
+            recorded = r.get("data_sha256")
+            if data_sha256 is not None and recorded is not None and recorded != data_sha256:
                 r = {**r, "status": "stale"}
             runs[name] = r
         return cls(runs, labels)
