@@ -16,7 +16,8 @@ MAP_ENCODER_TRUNCATIONS = ("layer3", "layer2")
 
 class _SummedRows(torch.autograd.Function):
     """``embedding_bag(idx, table, mode="sum")`` with a faster weight gradient: one ``index_add_`` per column
-    of ``idx`` (torch's embedding_bag backward took 1.6x the time of the whole convolution it replaces)."""
+    of ``idx`` (torch's embedding_bag backward took ~340 ms for a batch of 8 on one Zen 3 thread, 1.6x the
+    convolution's forward; this one ~220 ms)."""
 
     @staticmethod
     def forward(ctx, idx: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
