@@ -21,6 +21,7 @@ from habitat.config import read_write
 
 from cm2_habitat.models import RGBSegmentationUNet
 from cm2_habitat.models.inference import prepare_for_inference
+from cm2_habitat.models.map_encoder import one_hot_maps
 from cm2_habitat.models.targets import start_heatmap
 from habitat_extensions.conventions import MapGeometry, world_to_local
 from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES
@@ -267,12 +268,6 @@ class ObservationMapper:
         return {"occupancy_input": occupancy, "semantic_projection": chi}
 
 
-def _one_hot(ids: torch.Tensor) -> torch.Tensor:
-    """Class ids (..., S, S) -> one-hot float (..., 27, S, S) (a scatter: 5x cheaper than F.one_hot + movedim)."""
-    out = torch.zeros(*ids.shape[:-2], NUM_CM2_CLASSES, *ids.shape[-2:], device=ids.device)
-    return out.scatter_(-3, ids.long().unsqueeze(-3), 1.0)
-
-
 def model_inputs(
     maps: Mapping[str, torch.Tensor], pose: torch.Tensor, geometry: MapGeometry, variant: str
 ) -> dict[str, torch.Tensor]:
@@ -287,7 +282,7 @@ def model_inputs(
     out: dict[str, torch.Tensor] = {}
     if variant == "cm2":
         out["occupancy_input"] = maps["occupancy_input"].float() / 255.0
-        out["semantic_projection"] = _one_hot(maps["semantic_projection"])
+        out["semantic_projection"] = one_hot_maps(maps["semantic_projection"], NUM_CM2_CLASSES)
     else:
         if maps.get("gt_semantic") is None:
             raise KeyError(

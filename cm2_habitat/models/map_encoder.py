@@ -14,6 +14,13 @@ MAP_ENCODER_STRIDE = 16  # conv1 (2) * maxpool (2) * layer2 (2) * layer3 or the 
 MAP_ENCODER_TRUNCATIONS = ("layer3", "layer2")
 
 
+def one_hot_maps(ids: torch.Tensor, num_classes: int) -> torch.Tensor:
+    """Class ids (..., H, W) -> one-hot float (..., num_classes, H, W) (a scatter: 5x cheaper than F.one_hot +
+    movedim)."""
+    out = torch.zeros(*ids.shape[:-2], num_classes, *ids.shape[-2:], device=ids.device)
+    return out.scatter_(-3, ids.long().unsqueeze(-3), 1.0)
+
+
 class _SummedRows(torch.autograd.Function):
     """``embedding_bag(idx, table, mode="sum")`` with a faster weight gradient: one ``index_add_`` per column
     of ``idx`` (torch's embedding_bag backward took ~340 ms for a batch of 8 on one Zen 3 thread, 1.6x the
@@ -106,8 +113,7 @@ class MapEncoder(nn.Module):
     def forward(self, maps: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int]]:
         if not maps.is_floating_point() and maps.device.type != "cpu":
             # On a GPU the convolution of the one-hot maps is cheap (and index_add_ would not be deterministic).
-            one_hot = torch.zeros(maps.shape[0], self.in_channels, *maps.shape[1:], device=maps.device)
-            maps = one_hot.scatter_(1, maps.long().unsqueeze(1), 1.0)
+            maps = one_hot_maps(maps, self.in_channels)
         if maps.is_floating_point():
             features = self.projection(self.backbone(maps))
         else:  # class ids on the CPU: conv1 of their one-hot maps, then the rest of the backbone
