@@ -2,10 +2,13 @@
 same measurement of a baseline commit in the same run, and a profile of one evaluation step split into its parts.
 
     python benchmarks/bench_eval_profile.py [--baseline a3ac889] [--episodes 4] [--steps 50] [--repeats 1]
+        [--processes 1 2]
 
 Steps/s: ``evaluate_checkpoint`` on ``--episodes`` train episodes capped at ``--steps`` steps with the config's
 2 environments, run in a fresh process per measurement, today's tree and the baseline (``git archive`` of
-``--baseline`` first on PYTHONPATH) interleaved; "loop" excludes the start (model build, env workers). The
+``--baseline`` first on PYTHONPATH) interleaved; today's tree also as ``--processes`` local ranks
+(``cm2.eval.processes``: 2 ranks of 1 env each). "loop" excludes the start (model build, env workers; from the
+first act of any rank). The
 profile runs one environment in this process (simulator render, lab sensors, measures; the VectorEnv transport is
 a 1-env VectorEnv's step minus the in-process step) and times every part of ``CM2Policy.act`` by wrapping it.
 On a CPU-only machine CM2's segmenter runs in the env worker (``cm2.segmenter.runs_in=auto``): its time is then
@@ -32,6 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 from bench_common import ROOT, Timers, baseline_tree, load_average, medians, prepare_world, run_child
+from habitat.config import read_write
 from habitat_baselines.common.tensorboard_utils import TensorboardWriter
 from omegaconf import OmegaConf
 
@@ -88,29 +92,56 @@ def overrides(variant: str, ckpts: Path, out: Path, episodes: int, steps: int) -
     ]
 
 
-def eval_run(variant: str, work: Path, ckpts: Path, out: Path, episodes: int, steps: int) -> dict:
-    """One evaluation in this process (run by the child processes): wall time with and without the start."""
-    first: list[float] = []
+def _first_act_recorded(record: Path) -> None:
+    """Patch PolicyAgent.act to write the wall-clock time of this process's first act to ``record``."""
     act = evaluation.PolicyAgent.act
 
     def timed_act(self, *args, **kwargs):
-        if not first:
-            first.append(time.perf_counter())
+        if not record.exists():
+            record.write_text(repr(time.time()))
         return act(self, *args, **kwargs)
 
     evaluation.PolicyAgent.act = timed_act
+
+
+def _timed_rank(config: Any) -> None:
+    """One local rank of a ``--processes`` > 1 measurement (a spawned process)."""
+    from cm2_habitat.registration import register_all
+
+    register_all()
+    rank = int(os.environ["RANK"])
+    _first_act_recorded(Path(config.cm2.eval.output_dir) / f"first_act.rank{rank}")
+    evaluation.evaluate_checkpoints(config, torch.device("cpu"))
+
+
+def eval_run(
+    variant: str, work: Path, ckpts: Path, out: Path, episodes: int, steps: int, processes: int = 1
+) -> dict:
+    """One evaluation in this process (run by the child processes), or with ``processes`` > 1 in that many
+    local ranks (today's tree only): wall time with and without the start (the first act of any rank)."""
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = ckpts / variant / "ckpt.0.pth"
     cfg = compose_config(variant, overrides(variant, ckpts, out, episodes, steps))
-    t0 = time.perf_counter()
-    stats = evaluation.evaluate_checkpoint(
-        cfg, str(ckpts / variant / "ckpt.0.pth"), TensorboardWriter(""), torch.device("cpu")
-    )
-    end = time.perf_counter()
+    t0 = time.time()
+    if processes > 1:
+        from cm2_habitat.local_ranks import run_local_ranks
+
+        with read_write(cfg):
+            cfg.habitat_baselines.eval_ckpt_path_dir = str(ckpt)
+        run_local_ranks(_timed_rank, cfg, processes)
+        stats = json.loads((out / "stats_ckpt0_train.json").read_text())
+    else:
+        _first_act_recorded(out / "first_act.rank0")
+        stats = evaluation.evaluate_checkpoint(cfg, str(ckpt), TensorboardWriter(""), torch.device("cpu"))
+    end = time.time()
+    first = min(float(p.read_text()) for p in out.glob("first_act.rank*"))
     n = stats["steps"] * stats["num_episodes"]
     metrics = {k: stats[k] for k in ("TL", "NE", "nDTW", "PCW", "steps", "num_episodes")}
     return {
         "steps": n,
+        "processes": processes,
         "steps_per_s": n / (end - t0),
-        "loop_steps_per_s": n / (end - first[0]),
+        "loop_steps_per_s": n / (end - first),
         "metrics": metrics,
     }
 
@@ -123,13 +154,20 @@ def child(
 
 
 def measure(
-    variant: str, tree: Path | None, work: Path, episodes: int, steps: int, tag: str, threads: int | None
+    variant: str,
+    tree: Path | None,
+    work: Path,
+    episodes: int,
+    steps: int,
+    tag: str,
+    threads: int | None,
+    processes: int = 1,
 ) -> dict:
     """:func:`eval_run` in a fresh process of ``tree``, with that tree's checkpoints; ``threads``: the main
-    process's torch threads (OMP_NUM_THREADS), None for the code's own choice."""
+    process's torch threads (OMP_NUM_THREADS), None for the code's own choice; ``processes``: local ranks."""
     ckpts = work / ("ckpt-today" if tree is None else "ckpt-baseline")
     out = work / "eval" / tag
-    args = ["--child", variant, "--ckpts", str(ckpts), "--out", str(out)]
+    args = ["--child", variant, "--ckpts", str(ckpts), "--out", str(out), "--processes", str(processes)]
     proc = child(tree, work, *args, "--episodes", str(episodes), "--steps", str(steps), threads=threads)
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -252,6 +290,13 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="also measure with these main-process thread counts (default: the evaluation's own choice)",
     )
+    parser.add_argument(
+        "--processes",
+        type=int,
+        nargs="+",
+        default=[1, 2],
+        help="today's tree with these numbers of local ranks (cm2.eval.processes; the baseline runs 1)",
+    )
     parser.add_argument("--data", type=Path, default=None, help="folder with datasets/ and scene_datasets/")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "eval_profile.json")
     parser.add_argument("--child", choices=VARIANTS, help=argparse.SUPPRESS)
@@ -264,7 +309,10 @@ def main(argv: list[str] | None = None) -> int:
         write_checkpoints(args.write_checkpoints)
         return 0
     if args.child:
-        print(json.dumps(eval_run(args.child, args.work, args.ckpts, args.out, args.episodes, args.steps)))
+        run = eval_run(
+            args.child, args.work, args.ckpts, args.out, args.episodes, args.steps, args.processes[0]
+        )
+        print(json.dumps(run))
         return 0
 
     result: dict[str, Any] = {
@@ -292,11 +340,18 @@ def main(argv: list[str] | None = None) -> int:
             for variant in args.variant:
                 for name, tree in trees.items():  # interleaved: baseline, today, baseline, today, ...
                     for threads in args.main_threads or [None]:
-                        row = name if threads is None else f"{name}, {threads} thread{'s' * (threads > 1)}"
-                        tag = f"{variant}-{name.split()[0]}-{threads}-{r}"
-                        runs[variant][row].append(
-                            measure(variant, tree, work, args.episodes, args.steps, tag, threads)
-                        )
+                        for processes in [1] if tree is not None else args.processes:
+                            row = (
+                                name if threads is None else f"{name}, {threads} thread{'s' * (threads > 1)}"
+                            )
+                            if processes > 1:
+                                row += f", {processes} processes"
+                            tag = f"{variant}-{name.split()[0]}-{threads}-{processes}-{r}"
+                            runs[variant][row].append(
+                                measure(
+                                    variant, tree, work, args.episodes, args.steps, tag, threads, processes
+                                )
+                            )
         result["steps_per_s"] = medians(runs, ("steps_per_s", "loop_steps_per_s"))
         result["profile"] = {v: profile_step(v, work, args.profile_steps) for v in args.variant}
     result["load_after"] = load_average()

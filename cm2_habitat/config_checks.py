@@ -118,6 +118,7 @@ RANGES: dict[str, Rule] = {
     "controller.predicted_occupied_threshold": PROBABILITY,
     "eval.max_frame_episodes": NON_NEGATIVE,
     "eval.precision": _one_of(*PRECISIONS),
+    "eval.processes": NON_NEGATIVE,
 }
 
 

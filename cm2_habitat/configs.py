@@ -171,6 +171,10 @@ class EvalConfig:
     # Frozen networks (policy, leaderboard inference, the segmenter during collection): float32 | bfloat16 |
     # auto (bf16 weights on AMX / AVX512-BF16 CPUs and bf16 GPUs, else fp32). float32 reproduces exact fp32 outputs.
     precision: str = "auto"
+    # Local processes evaluation (and leaderboard inference) runs as, each with its share of the environments
+    # and cores (cm2_habitat.local_ranks). 0: auto (one per environment up to the cores on a CPU-only machine,
+    # 1 on a GPU); ignored under torchrun / SLURM, which start the ranks themselves.
+    processes: int = 0
 
 
 @dataclass

@@ -230,7 +230,10 @@ def _run_episodes(cfg: Any, episode_ids: list[str], agent: EpisodeAgent, desc: s
         observations = envs.reset()
         episodes = _current_episodes(envs)
         steps, first = [0] * envs.num_envs, [True] * envs.num_envs
-        bar = tqdm.tqdm(total=sum(remaining), desc=desc, dynamic_ncols=True)
+        rank, world_size = distributed_ranks()
+        if world_size > 1:
+            desc = f"{desc} (rank {rank}/{world_size})"
+        bar = tqdm.tqdm(total=sum(remaining), desc=desc, dynamic_ncols=True, position=rank)
         while envs.num_envs > 0:
             step = (batch_obs(observations), episodes, steps, torch.tensor(first))
             planned = agent.planned_actions(episodes, steps)

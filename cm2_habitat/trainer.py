@@ -23,6 +23,7 @@ from cm2_habitat.configs import STAGES, data_source
 from cm2_habitat.data.collect import collect_frames, collect_training_data
 from cm2_habitat.evaluation import evaluate_checkpoints
 from cm2_habitat.inference import run_inference
+from cm2_habitat.local_ranks import local_process_count, run_local_ranks
 from cm2_habitat.training import Ranks, train_cm2, train_segmenter
 
 
@@ -54,6 +55,11 @@ class CM2Trainer(BaseTrainer):
 
     def _init_distributed(self) -> None:
         """torch.distributed from torchrun (LOCAL_RANK/RANK/WORLD_SIZE) or SLURM variables, as DD-PPO does."""
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            # A local rank (cm2_habitat.local_ranks) that joined its group before this trainer was built.
+            self.local_rank = int(os.environ.get("LOCAL_RANK", 0))
+            self.ranks = Ranks(torch.distributed.get_rank(), torch.distributed.get_world_size())
+            return
         _, _, world_size = get_distrib_size()
         if world_size <= 1:
             return
@@ -95,6 +101,11 @@ class CM2Trainer(BaseTrainer):
 
     def eval(self) -> None:
         # Under torchrun / SLURM every rank evaluates its share of the episodes; rank 0 writes the results.
+        # Started alone on a CPU-only machine it starts such ranks itself (cm2.eval.processes).
+        processes = local_process_count(self.config)
+        if processes > 1:
+            run_local_ranks(evaluate_as_rank, self.config, processes)
+            return
         self._init_distributed()
         self._setup_device()
         if self.cm2.inference.enabled:
@@ -106,4 +117,13 @@ class CM2Trainer(BaseTrainer):
             torch.distributed.destroy_process_group()
 
 
-__all__ = ["CM2Trainer"]
+def evaluate_as_rank(config: Any) -> None:
+    """One local rank of :meth:`CM2Trainer.eval` (:func:`~cm2_habitat.local_ranks.run_local_ranks`), in a
+    spawned process: the registrations habitat_baselines.run made in its parent come first."""
+    from cm2_habitat.registration import register_all
+
+    register_all()
+    CM2Trainer(config).eval()
+
+
+__all__ = ["CM2Trainer", "evaluate_as_rank"]

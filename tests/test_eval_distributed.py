@@ -1,6 +1,7 @@
 """Evaluation and leaderboard inference under torchrun: 2 gloo processes on the CPU each run their share of the
 episodes and rank 0 writes the same stats file and predictions file, byte for byte, as one process; a rerun (with
-another number of processes) skips every episode either run finished."""
+another number of processes) skips every episode either run finished. The same from one process that starts its
+own local ranks (``cm2.eval.processes``)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from tiny_config import TINY_MODEL
 
 from cm2_habitat.data.synthetic import write_synthetic_store
 from cm2_habitat.episodes import episode_share
+from cm2_habitat.local_ranks import local_process_count, rank_config
 from cm2_habitat.registration import compose_config
 from cm2_habitat.trainer import CM2Trainer
 
@@ -116,6 +118,33 @@ def test_episode_shares_cover_the_split_once() -> None:
     assert episode_share(ids, 0, 1) == ids
 
 
+def test_local_process_count_follows_the_environments_cores_and_launcher(monkeypatch) -> None:
+    import cm2_habitat.local_ranks as local_ranks
+
+    for name in ("LOCAL_RANK", "SLURM_JOBID"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(local_ranks, "available_cores", lambda: 2)
+    monkeypatch.setattr(local_ranks.torch.cuda, "is_available", lambda: False)
+
+    def count(envs: int, processes: int = 0) -> int:
+        cfg = compose_config(
+            "cm2", [f"habitat_baselines.num_environments={envs}", f"cm2.eval.processes={processes}"]
+        )
+        return local_process_count(cfg)
+
+    assert [count(1), count(2), count(4)] == [1, 2, 2]  # auto: one per environment, up to the cores
+    assert count(4, processes=3) == 3
+    cfg = rank_config(compose_config("cm2", ["habitat_baselines.num_environments=5"]), 2)
+    assert cfg.habitat_baselines.num_environments == 3  # each rank's share, rounded up
+    monkeypatch.setattr(local_ranks.torch.cuda, "is_available", lambda: True)
+    assert count(2) == 1  # on a GPU one process batches the environments
+    assert count(2, processes=2) == 2
+    monkeypatch.setenv("LOCAL_RANK", "0")
+    assert count(2, processes=2) == 1  # torchrun started the ranks already
+    with pytest.raises(ValueError, match=r"cm2\.eval\.processes"):
+        count(2, processes=-1)
+
+
 @pytest.mark.slow  # 6 habitat_baselines.run processes: ~2 min on 2 idle cores, 5 min on the shared machine
 def test_two_gloo_ranks_write_the_single_process_files(workdir: Path) -> None:
     _run(workdir, "single", 1)
@@ -141,3 +170,12 @@ def test_two_gloo_ranks_write_the_single_process_files(workdir: Path) -> None:
     name = "predictions_test.json"
     assert (workdir / "two" / name).read_bytes() == (workdir / "single" / name).read_bytes()
     assert not list((workdir / "two").glob("*.partial*"))  # rank 0 removed every rank's partial file
+
+    # One habitat_baselines.run that starts 2 local ranks itself: the same files again.
+    local = _run(workdir, "local", 1, "cm2.eval.processes=2")
+    assert "(rank 1/2)" in local.stderr  # the second rank ran its share
+    assert (workdir / "local" / stats).read_bytes() == single
+    parts = sorted((workdir / "local").glob("episodes_ckpt0_val_seen.rank*.jsonl"))
+    assert [len(p.read_text().splitlines()) for p in parts] == [1, 2]
+    _run(workdir, "local", 1, "cm2.eval.processes=2", *inference)
+    assert (workdir / "local" / name).read_bytes() == (workdir / "single" / name).read_bytes()

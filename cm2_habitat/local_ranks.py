@@ -1,0 +1,108 @@
+"""Evaluation on a CPU machine as several local processes ("local ranks"), each with its own environments.
+
+One process alternates between computing (the model and the planner, for all its environments) and waiting for
+its env workers, so on a CPU-only machine a core idles half the time and the planner never runs beside the
+model. Each local rank is the torchrun path (:mod:`cm2_habitat.episodes`: a block of the episodes per rank,
+rank 0 merges and writes), started here from one ``python -m habitat_baselines.run``: ``cm2.eval.processes``
+processes (0 = auto: one per environment up to the cores on a CPU-only machine, 1 on a GPU, where the model
+batches across the environments), each with a share of ``habitat_baselines.num_environments`` and of the cores.
+On 2 cores CM2-GT goes from 16.6 to 27 steps/s in the episode loop, the same metrics
+(benchmarks/bench_eval_profile.py --processes 1 2).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from habitat.config import read_write
+
+# What a process launched by torchrun or SLURM has (then it is a rank already and starts no others).
+_LAUNCHER_VARIABLES = ("LOCAL_RANK", "SLURM_JOBID")
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity, else the machine's)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def local_process_count(config: Any) -> int:
+    """How many local ranks evaluation runs as: ``cm2.eval.processes`` when > 0, else (auto) one per
+    environment up to the available cores on a CPU-only machine and 1 on a GPU. Always 1 in a process that
+    torchrun or SLURM started, or inside a torch.distributed group."""
+    requested = int(config.cm2.eval.processes)
+    if requested < 0:
+        raise ValueError(f"cm2.eval.processes must be >= 0 (0: auto), got {requested}")
+    launched = any(v in os.environ for v in _LAUNCHER_VARIABLES)
+    if launched or (torch.distributed.is_available() and torch.distributed.is_initialized()):
+        return 1
+    if requested > 0:
+        return requested
+    if torch.cuda.is_available():
+        return 1
+    return max(1, min(int(config.habitat_baselines.num_environments), available_cores()))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def rank_config(config: Any, processes: int) -> Any:
+    """``config`` for one of ``processes`` local ranks: its share of the environments (at least 1)."""
+    cfg = config.copy()
+    with read_write(cfg):
+        hb = cfg.habitat_baselines
+        hb.num_environments = max(1, math.ceil(int(hb.num_environments) / processes))
+    return cfg
+
+
+def _rank_main(
+    local_rank: int,
+    target: Callable[[Any], Any],
+    config: Any,
+    processes: int,
+    port: int,
+    threads: int,
+) -> None:
+    # torchrun's variables, for code that reads them (the trainer's device choice, the distributed helpers).
+    os.environ.update({"LOCAL_RANK": str(local_rank), "RANK": str(local_rank), "WORLD_SIZE": str(processes)})
+    # envs.use_all_cores / leave_cores_to_workers defer to OMP_NUM_THREADS: this rank's share of the cores.
+    os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(threads)
+    torch.set_num_threads(threads)
+    # gloo whatever the device: the ranks exchange only finished episodes' results (all_gather_object).
+    torch.distributed.init_process_group(
+        "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=local_rank, world_size=processes
+    )
+    try:
+        target(config)
+    finally:
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def run_local_ranks(target: Callable[[Any], Any], config: Any, processes: int) -> None:
+    """Run ``target(config_of_the_rank)`` in ``processes`` spawned processes, each already in one gloo group
+    (rank r = local rank r; torchrun's LOCAL_RANK / RANK / WORLD_SIZE set). Each gets ``OMP_NUM_THREADS`` (when set) or its share of the available cores. Returns
+    when all are done; a rank that fails ends the others and raises, with the rank's traceback."""
+    if processes < 2:
+        raise ValueError(f"run_local_ranks needs at least 2 processes, got {processes}")
+    threads = int(os.environ.get("OMP_NUM_THREADS", 0)) or max(1, available_cores() // processes)
+    torch.multiprocessing.start_processes(
+        _rank_main,
+        args=(target, rank_config(config, processes), processes, _free_port(), threads),
+        nprocs=processes,
+        join=True,
+        start_method="spawn",
+    )
+
+
+__all__ = ["available_cores", "local_process_count", "rank_config", "run_local_ranks"]
