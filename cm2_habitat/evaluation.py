@@ -307,7 +307,8 @@ def evaluate_checkpoint(
             previous = None
     previous = from_rank0(previous)
     if previous is not None:
-        logger.info(f"{checkpoint_path}: already evaluated ({stats_path})")
+        if rank == 0:
+            logger.info(f"{checkpoint_path}: already evaluated ({stats_path})")
         return previous
     cfg = eval_config(config, split, policy_only=not config.cm2.eval.save_frames)
     check_sensor_geometry(cfg)
