@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 from collections.abc import Callable
 from typing import Any
 
 import torch
 from habitat.config import read_write
+from habitat_baselines.rl.ddppo.ddp_utils import find_free_port
 
 # What a process launched by torchrun or SLURM has (then it is a rank already and starts no others).
 _LAUNCHER_VARIABLES = ("LOCAL_RANK", "SLURM_JOBID")
@@ -48,12 +48,6 @@ def local_process_count(config: Any) -> int:
     if torch.cuda.is_available():
         return 1
     return max(1, min(int(config.habitat_baselines.num_environments), available_cores()))
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def rank_config(config: Any, processes: int) -> Any:
@@ -90,15 +84,16 @@ def _rank_main(
 
 
 def run_local_ranks(target: Callable[[Any], Any], config: Any, processes: int) -> None:
-    """Run ``target(config_of_the_rank)`` in ``processes`` spawned processes, each already in one gloo group
-    (rank r = local rank r; torchrun's LOCAL_RANK / RANK / WORLD_SIZE set). Each gets ``OMP_NUM_THREADS`` (when set) or its share of the available cores. Returns
-    when all are done; a rank that fails ends the others and raises, with the rank's traceback."""
+    """Run ``target(config_of_the_rank)`` (a picklable function) in ``processes`` spawned processes, each
+    already in one gloo group (rank r = local rank r; torchrun's LOCAL_RANK / RANK / WORLD_SIZE set) with
+    ``OMP_NUM_THREADS`` threads when that is set, else its share of the available cores. Returns when all are
+    done; a rank that fails ends the others, and this raises naming the rank, with its traceback."""
     if processes < 2:
         raise ValueError(f"run_local_ranks needs at least 2 processes, got {processes}")
     threads = int(os.environ.get("OMP_NUM_THREADS", 0)) or max(1, available_cores() // processes)
     torch.multiprocessing.start_processes(
         _rank_main,
-        args=(target, rank_config(config, processes), processes, _free_port(), threads),
+        args=(target, rank_config(config, processes), processes, find_free_port(), threads),
         nprocs=processes,
         join=True,
         start_method="spawn",

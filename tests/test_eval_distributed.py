@@ -16,7 +16,7 @@ from tiny_config import TINY_MODEL
 
 from cm2_habitat.data.synthetic import write_synthetic_store
 from cm2_habitat.episodes import episode_share
-from cm2_habitat.local_ranks import local_process_count, rank_config
+from cm2_habitat.local_ranks import local_process_count, rank_config, run_local_ranks
 from cm2_habitat.registration import compose_config
 from cm2_habitat.trainer import CM2Trainer
 
@@ -143,6 +143,33 @@ def test_local_process_count_follows_the_environments_cores_and_launcher(monkeyp
     assert count(2, processes=2) == 1  # torchrun started the ranks already
     with pytest.raises(ValueError, match=r"cm2\.eval\.processes"):
         count(2, processes=-1)
+
+
+def _report_then_fail_on_rank_1(config) -> None:
+    import torch
+
+    rank = torch.distributed.get_rank()
+    record = Path(config.cm2.eval.output_dir) / f"rank{rank}.txt"
+    shares = (
+        torch.distributed.get_world_size(),
+        torch.get_num_threads(),
+        config.habitat_baselines.num_environments,
+    )
+    record.write_text(" ".join(str(v) for v in shares))
+    torch.distributed.barrier()  # both wrote before rank 1 fails (which ends rank 0)
+    if rank == 1:
+        raise FileNotFoundError("rank 1 found no missing.pth")
+
+
+def test_local_ranks_share_the_environments_and_report_a_failing_rank(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    cfg = compose_config("cm2", ["habitat_baselines.num_environments=4", f"cm2.eval.output_dir={tmp_path}"])
+    with pytest.raises(Exception, match=r"Process 1 terminated(.|\n)*rank 1 found no missing\.pth"):
+        run_local_ranks(_report_then_fail_on_rank_1, cfg, 2)
+    # Each rank ran in the group of 2 with one thread and half of the 4 environments.
+    assert (tmp_path / "rank0.txt").read_text() == "2 1 2"
+    with pytest.raises(ValueError, match="at least 2 processes"):
+        run_local_ranks(_report_then_fail_on_rank_1, cfg, 1)
 
 
 @pytest.mark.slow  # 6 habitat_baselines.run processes: ~2 min on 2 idle cores, 5 min on the shared machine
