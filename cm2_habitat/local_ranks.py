@@ -87,7 +87,9 @@ def run_local_ranks(target: Callable[[Any], Any], config: Any, processes: int) -
     """Run ``target(config_of_the_rank)`` (a picklable function) in ``processes`` spawned processes, each
     already in one gloo group (rank r = local rank r; torchrun's LOCAL_RANK / RANK / WORLD_SIZE set) with
     ``OMP_NUM_THREADS`` threads when that is set, else its share of the available cores. Returns when all are
-    done; a rank that fails ends the others, and this raises naming the rank, with its traceback."""
+    done; a rank that fails ends the others, and this raises naming the rank, with its traceback. The ranks
+    end with this process (torch's spawn sets PR_SET_PDEATHSIG on Linux): a killed evaluation leaves no rank
+    running on, holding the output folder's lock."""
     if processes < 2:
         raise ValueError(f"run_local_ranks needs at least 2 processes, got {processes}")
     threads = int(os.environ.get("OMP_NUM_THREADS", 0)) or max(1, available_cores() // processes)

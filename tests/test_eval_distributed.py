@@ -172,6 +172,57 @@ def test_local_ranks_share_the_environments_and_report_a_failing_rank(tmp_path: 
         run_local_ranks(_report_then_fail_on_rank_1, cfg, 1)
 
 
+SLEEPING_RANKS = """
+import os, sys, time
+from pathlib import Path
+
+def sleep_in_rank(config):
+    Path(sys.argv[1], f"rank{os.environ['RANK']}.pid").write_text(str(os.getpid()))
+    time.sleep(120)
+
+if __name__ == "__main__":
+    from cm2_habitat.local_ranks import run_local_ranks
+    from cm2_habitat.registration import compose_config
+
+    run_local_ranks(sleep_in_rank, compose_config("cm2", ["habitat_baselines.num_environments=2"]), 2)
+"""
+
+
+def test_local_ranks_end_when_their_parent_is_killed(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    script = tmp_path / "sleeping_ranks.py"
+    script.write_text(SLEEPING_RANKS)
+    parent = subprocess.Popen(
+        [sys.executable, str(script), str(tmp_path)], env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
+    try:
+        deadline = time.time() + 120
+        while len(list(tmp_path.glob("rank*.pid"))) < 2:
+            assert time.time() < deadline and parent.poll() is None, "the ranks did not start"
+            time.sleep(0.5)
+        pids = [int(p.read_text()) for p in sorted(tmp_path.glob("rank*.pid"))]
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        deadline = time.time() + 30
+        while any(_alive(pid) for pid in pids) and time.time() < deadline:
+            time.sleep(0.2)
+        assert not any(_alive(pid) for pid in pids)  # torch's spawn: SIGINT when the parent dies
+    finally:
+        parent.kill()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie (ended, not yet reaped by init) counts as ended.
+    stat = Path(f"/proc/{pid}/stat")
+    return stat.exists() and stat.read_text().split(")")[-1].split()[0] != "Z"
+
+
 @pytest.mark.slow  # 6 habitat_baselines.run processes: ~2 min on 2 idle cores, 5 min on the shared machine
 def test_two_gloo_ranks_write_the_single_process_files(workdir: Path) -> None:
     _run(workdir, "single", 1)
