@@ -25,6 +25,7 @@ from cm2_habitat.evaluation import evaluate_checkpoints
 from cm2_habitat.inference import run_inference
 from cm2_habitat.local_ranks import local_process_count, run_local_ranks
 from cm2_habitat.training import Ranks, train_cm2, train_segmenter
+from habitat_extensions.registration import register_all as register_habitat_extensions
 
 
 @baseline_registry.register_trainer(name="cm2")
@@ -119,10 +120,9 @@ class CM2Trainer(BaseTrainer):
 
 def evaluate_as_rank(config: Any) -> None:
     """One local rank of :meth:`CM2Trainer.eval` (:func:`~cm2_habitat.local_ranks.run_local_ranks`), in a
-    spawned process: the registrations habitat_baselines.run made in its parent come first."""
-    from cm2_habitat.registration import register_all
-
-    register_all()
+    spawned process: the Habitat extensions' registrations come first (CM2's own come with this module's
+    imports)."""
+    register_habitat_extensions()
     CM2Trainer(config).eval()
 
 

@@ -23,6 +23,7 @@ LAYERS: dict[str, int] = {
     "cm2_habitat.models": 0,
     "cm2_habitat.episode_metrics": 0,
     "cm2_habitat.configs": 1,
+    "cm2_habitat.local_ranks": 1,
     "cm2_habitat.data.store": 1,
     "cm2_habitat.observations": 1,
     "cm2_habitat.checkpoints": 2,
