@@ -6,8 +6,8 @@ model. Each local rank is the torchrun path (:mod:`cm2_habitat.episodes`: a bloc
 rank 0 merges and writes), started here from one ``python -m habitat_baselines.run``: ``cm2.eval.processes``
 processes (0 = auto: one per environment up to the cores on a CPU-only machine, 1 on a GPU, where the model
 batches across the environments), each with a share of ``habitat_baselines.num_environments`` and of the cores.
-On 2 cores CM2-GT goes from 16.6 to 27 steps/s in the episode loop, the same metrics
-(benchmarks/bench_eval_profile.py --processes 1 2).
+On 2 cores CM2-GT went from 21.5 to 24.7 steps/s in the episode loop in one run and from 18.9 to 22.6 (medians)
+in a noisier one, with the same metrics (benchmarks/bench_eval_profile.py --processes 1 2).
 """
 
 from __future__ import annotations
