@@ -6,12 +6,12 @@ own local ranks (``cm2.eval.processes``)."""
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from habitat_baselines.rl.ddppo.ddp_utils import find_free_port
 from tiny_config import TINY_MODEL
 
 from cm2_habitat.data.synthetic import write_synthetic_store
@@ -36,12 +36,6 @@ TINY = [
     "habitat_baselines.eval.split=val_seen",
     "habitat_baselines.test_episode_count=3",
 ]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +83,7 @@ def _run(work: Path, out: str, nproc: int, *overrides: str) -> subprocess.Comple
             "-m",
             "torch.distributed.run",
             f"--nproc_per_node={nproc}",
-            f"--master_port={_free_port()}",
+            f"--master_port={find_free_port()}",
         ]
     cmd = [
         *launcher,
@@ -105,7 +99,7 @@ def _run(work: Path, out: str, nproc: int, *overrides: str) -> subprocess.Comple
         f'cm2.inference.predictions_file="{work / out}/predictions_{{split}}.json"',  # hydra reads {...}
         *overrides,
     ]
-    env = {**os.environ, "MAIN_PORT": str(_free_port()), "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    env = {**os.environ, "MAIN_PORT": str(find_free_port()), "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
     proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-5000:]
     return proc

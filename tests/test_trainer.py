@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
+from habitat_baselines.rl.ddppo.ddp_utils import find_free_port
 from hydra.errors import ConfigCompositionException
 from tiny_config import TINY_TRAINING, logged_losses, tiny_training_config
 
@@ -140,15 +140,9 @@ def test_bad_config_is_a_clear_error(tmp_path: Path) -> None:
         )
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_ddp_two_cpu_processes_over_gloo(tmp_path: Path, store: Path) -> None:
     _with_store(tmp_path, store)
-    port = _free_port()
+    port = find_free_port()
     cmd = [
         sys.executable,
         "-m",
@@ -166,7 +160,7 @@ def test_ddp_two_cpu_processes_over_gloo(tmp_path: Path, store: Path) -> None:
         "habitat_baselines.checkpoint_interval=3",
         "cm2.train.ddp_backend=gloo",
     ]
-    env = {**os.environ, "MAIN_PORT": str(_free_port()), "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "MAIN_PORT": str(find_free_port()), "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-5000:]
     ckpt = load_checkpoint_file(list_checkpoints(str(tmp_path / "ckpt"))[-1])
