@@ -7,20 +7,31 @@ sessions: the checkpoints stay outside the work tree, this record goes in the re
 It keeps the losses every 100 updates (the last record of each update: a resumed run rewrites its tail), the
 checkpoint files, and one line per session: ``--session`` adds a line, or replaces the last one when it names the
 same session (the first word). ``--restarted`` moves the record so far under ``previous_runs`` (with the reason)
-before writing the new run's. Written atomically.
+before writing the new run's. Written atomically, with ``results/large/figures/progress_<variant>.png``: the
+losses of this run and of the previous ones against the training samples (a running median of
+``SMOOTHING`` records, as one record is one batch's loss), from the first full window on (the first records'
+~760 would flatten the rest).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments.figures import learning_curves_png
 from habitat_extensions.utils import atomic_write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_KEYS = ("machine", "work_folder", "sessions", "updates_done", "samples_done", "checkpoint_files")
+SMOOTHING = 10  # records (1,000 updates) per running median in the figure
+CURVES = {"loss": "train/loss", "loss_waypoint": "train/loss_waypoint"}  # record key -> figures' tag
 
 
 def work_folder(work: Path, variant: str) -> Path:
@@ -42,6 +53,31 @@ def loss_records(folder: Path) -> dict[int, dict[str, Any]]:
             record = json.loads(line)
             records[int(record["update"])] = record
     return records
+
+
+def smoothed_curves(records: list[dict[str, Any]], batch_size: int) -> dict[str, list[list[float]]]:
+    """``[[samples, median of this and the SMOOTHING - 1 losses before], ...]`` per tag of :data:`CURVES`, from
+    the SMOOTHING-th record on."""
+    samples = [float(r["update"]) * batch_size for r in records]
+    curves = {}
+    for key, tag in CURVES.items():
+        values = np.asarray([float(r[key]) for r in records])
+        curves[tag] = [
+            [samples[i], float(np.median(values[i + 1 - SMOOTHING : i + 1]))]
+            for i in range(SMOOTHING - 1, len(values))
+        ]
+    return curves
+
+
+def progress_figure(progress: dict[str, Any], batch_size: int, path: Path) -> str | None:
+    """The losses of the run and of each previous run (:func:`smoothed_curves`) as one PNG."""
+    runs = {
+        f"previous run {i + 1} ({run.get('updates_done', 0):,} updates)": run["losses_every_100_updates"]
+        for i, run in enumerate(progress.get("previous_runs", []))
+    }
+    runs[f"this run ({progress['updates_done']:,} updates)"] = progress["losses_every_100_updates"]
+    curves = {name: smoothed_curves(records, batch_size) for name, records in runs.items() if records}
+    return learning_curves_png(curves, path)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         }
     )
     atomic_write_json(out, progress)
-    print(f"{out}: {done:,} updates, checkpoints {progress['checkpoint_files']}")
+    figure = progress_figure(progress, args.batch_size, args.out / "figures" / f"progress_{args.variant}.png")
+    print(f"{out}: {done:,} updates, checkpoints {progress['checkpoint_files']}; {figure}")
     return 0
 
 

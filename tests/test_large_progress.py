@@ -54,3 +54,23 @@ def test_progress_keeps_the_last_record_of_each_update_and_the_sessions(tmp_path
     assert previous["sessions"] == ["first: from 0 to 350", "second: resumed"] and previous["machine"] == "m1"
     assert record["sessions"] == ["third"] and record["updates_done"] == 120
     assert [r["update"] for r in record["losses_every_100_updates"]] == [0, 100]
+
+
+def test_progress_figure_plots_running_medians_of_every_run(tmp_path: Path) -> None:
+    # 12 records: losses 0, 10, ..., 110 with one outlier at update 1000 that a median of 10 ignores.
+    records = [{"update": 100 * i, "loss": 10.0 * i, "loss_waypoint": 1.0 * i} for i in range(12)]
+    records[10]["loss"] = 1e6
+    curves = large_progress.smoothed_curves(records, batch_size=8)
+    assert curves["train/loss"] == [[7200.0, 45.0], [8000.0, 55.0], [8800.0, 65.0]]
+    assert curves["train/loss_waypoint"] == [[7200.0, 4.5], [8000.0, 5.5], [8800.0, 6.5]]
+    assert large_progress.smoothed_curves(records[:9], batch_size=8) == {
+        "train/loss": [],
+        "train/loss_waypoint": [],
+    }
+
+    work, out = tmp_path / "work", tmp_path / "out"
+    out.mkdir()
+    write_run(work, [(u, 100.0 - u / 100) for u in range(1500)], ("ckpt.0.pth",))
+    assert large_progress.main(["--work", str(work), "--out", str(out)]) == 0
+    png = (out / "figures" / "progress_model_cm2_gt.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
