@@ -14,6 +14,8 @@ import torch.nn.functional as F
 import torchvision
 from torch import nn
 
+from .unet import concat_at_bottleneck
+
 # Channels and strides of the ResNet18 stages used as encoder levels: stem (conv1+bn+relu, /2), layer1
 # (after the max-pool, /4), layer2 (/8), layer3 (/16).
 RESNET18_LEVEL_CHANNELS: tuple[int, ...] = (64, 64, 128, 256)
@@ -126,15 +128,7 @@ class ResNetUNet(nn.Module):
             levels.append(x)
         x = levels.pop()  # the deepest level is the bottleneck's input
         if self.bottleneck_channels:
-            if bottleneck_features is None:
-                raise ValueError(
-                    "this UNet concatenates features at its bottleneck: pass bottleneck_features"
-                )
-            if bottleneck_features.shape[-2:] != x.shape[-2:]:
-                bottleneck_features = F.interpolate(
-                    bottleneck_features, size=x.shape[-2:], mode="bilinear", align_corners=False
-                )
-            x = torch.cat([x, bottleneck_features], dim=1)
+            x = concat_at_bottleneck(x, bottleneck_features)
         x = self.bottleneck(x)
         skips = [lateral(level) for lateral, level in zip(self.laterals, levels)]
         for block, skip in zip(self.decoder, [*reversed(skips), full_resolution]):

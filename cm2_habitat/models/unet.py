@@ -17,6 +17,16 @@ def group_norm(channels: int) -> nn.Module:
     return nn.GroupNorm(min(8, channels), channels)
 
 
+def concat_at_bottleneck(x: torch.Tensor, features: torch.Tensor | None) -> torch.Tensor:
+    """x (B, C, h, w) with ``features`` (B, F, h', w') bilinearly resized to (h, w) and concatenated: (B, C + F,
+    h, w). A UNet built with ``bottleneck_channels`` > 0 needs the features."""
+    if features is None:
+        raise ValueError("this UNet concatenates features at its bottleneck: pass bottleneck_features")
+    if features.shape[-2:] != x.shape[-2:]:
+        features = F.interpolate(features, size=x.shape[-2:], mode="bilinear", align_corners=False)
+    return torch.cat([x, features], dim=1)
+
+
 class ConvBlock(nn.Sequential):
     """Two (3x3 conv, norm, ReLU); resolution preserved."""
 
@@ -80,15 +90,7 @@ class UNet(nn.Module):
             skips.append(x)
             x = F.max_pool2d(x, 2, ceil_mode=True)  # ceil: odd sizes (3 x 3) never shrink to 0
         if self.bottleneck_channels:
-            if bottleneck_features is None:
-                raise ValueError(
-                    "this UNet concatenates features at its bottleneck: pass bottleneck_features"
-                )
-            if bottleneck_features.shape[-2:] != x.shape[-2:]:
-                bottleneck_features = F.interpolate(
-                    bottleneck_features, size=x.shape[-2:], mode="bilinear", align_corners=False
-                )
-            x = torch.cat([x, bottleneck_features], dim=1)
+            x = concat_at_bottleneck(x, bottleneck_features)
         bottleneck = x = self.bottleneck(x)
         for block, skip in zip(self.decoder, reversed(skips)):
             x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
