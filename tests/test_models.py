@@ -19,6 +19,7 @@ from cm2_habitat.models import (
 )
 from cm2_habitat.models.map_encoder import one_hot_conv2d
 from cm2_habitat.models.precision import autocast, resolve_precision
+from cm2_habitat.models.unet import concat_at_bottleneck
 from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES, NUM_WAYPOINTS
 from habitat_extensions.semantics import NUM_CM2_CLASSES
 from habitat_extensions.text import EMBEDDED_TEXT_MODEL, TextModelNotFoundError
@@ -341,3 +342,15 @@ def test_rgb_segmentation_unet_shapes(use_depth: bool) -> None:
     assert logits.shape == (2, NUM_CM2_CLASSES, 256, 256)
     with pytest.raises(ValueError, match="input channels"):
         network(torch.rand(1, 5, 32, 32))
+
+
+def test_bottleneck_features_are_resized_to_the_bottleneck_and_required() -> None:
+    x = torch.zeros(2, 3, 4, 4)
+    features = torch.arange(2 * 2 * 2 * 2, dtype=torch.float32).view(2, 2, 2, 2)
+    joined = concat_at_bottleneck(x, features)
+    assert joined.shape == (2, 5, 4, 4)
+    # Bilinear 2 x 2 -> 4 x 4 (align_corners=False): corners keep their value, the mean is kept.
+    assert joined[0, 3, 0, 0].item() == 0.0 and joined[1, 4, 3, 3].item() == 15.0
+    assert torch.allclose(joined[:, 3:].mean(dim=(2, 3)), features.mean(dim=(2, 3)))
+    with pytest.raises(ValueError, match="pass bottleneck_features"):
+        concat_at_bottleneck(x, None)
