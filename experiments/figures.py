@@ -69,6 +69,33 @@ def learning_curves_png(curves: dict[str, dict[str, list[list[float]]]], path: P
     return str(path)
 
 
+def interim_sr_png(points: list[dict[str, Any]], path: Path) -> Optional[str]:
+    """SR with its 95 % interval against the training samples, one line per run for CM2-GT and its
+    no-language control, over a band of the random baseline's SR. ``points``: ``{"run", "samples", "rows":
+    {"cm2_gt" | "control" | "random": (SR, low, high)}}`` (fractions). None when there are no points."""
+    if not points:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    styles = {"cm2_gt": ("CM2-GT", "C0", 0.0), "control": ("CM2-GT, shuffled instructions", "C1", 2.0)}
+    for run in sorted({p["run"] for p in points}):
+        mine = sorted((p for p in points if p["run"] == run), key=lambda p: p["samples"])
+        for kind, (label, colour, offset) in styles.items():  # offset: side by side, not on top
+            sr, low, high = (np.array([100 * p["rows"][kind][i] for p in mine]) for i in range(3))
+            ax.errorbar([p["samples"] / 1000 + offset for p in mine], sr, yerr=[sr - low, high - sr],
+                        color=colour, capsize=3, lw=1.2, marker="o" if run == 1 else "s",
+                        ls="-" if run == 1 else "--", label=f"{label} (run {run})")  # fmt: skip
+    random_sr = [100 * p["rows"]["random"][0] for p in points]
+    ax.axhspan(min(random_sr), max(random_sr) + 0.3, color="0.8", label="random baseline")
+    ax.set_xlabel("training samples (thousands)")
+    ax.set_ylabel("SR (%), val_unseen subset")
+    ax.set_title("Large CM2-GT run: interim SR with 95 % intervals", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    atomic_write_bytes(path, _figure_bytes(fig))
+    return str(path)
+
+
 def episode_strips(video_dir: Path, out_dir: Path, frames_per_strip: int = 5) -> list[str]:
     """Evenly spaced frames of each episode GIF the evaluation wrote (cm2_habitat.pictures.step_picture: RGB |
     the house with reference path, goal and agent path | predicted map + waypoints | attention to the current

@@ -1,9 +1,16 @@
 """The numbers of an interim look at a large-budget CM2-GT checkpoint (scripts/large_interim_eval.sh): per row
 (the checkpoint on the spread val_unseen subset, and on the same episodes with shuffled instructions) SR with
 its 95 % Wilson interval and the VLN-CE means; the large report's random and hand-crafted baselines on the very
-same episodes; and CM2-GT minus every other row with a 95 % interval (two independent proportions).
+same episodes; and CM2-GT minus every other row with a 95 % interval (two independent proportions). Then the
+picture of every interim so far, ``results/large/figures/interim_sr.png``: SR with its interval against the
+training samples, per run, for CM2-GT and its no-language control, over the baselines' SR.
 
     python scripts/large_interim_summary.py CHECKPOINT   # e.g. .../interim/ckpt.1.pth -> results/large/interim_cm2_gt_100k.json
+    python scripts/large_interim_summary.py --figure     # the picture only
+
+The run is the training run's number in ``progress_model_cm2_gt.json`` (1 + its previous runs): the first run's
+files are ``interim_cm2_gt_<samples>k.json``, a later run's ``interim_cm2_gt_run<n>_<samples>k.json``. Files
+without a ``run`` key predate the restart of the eleventh session, so they are the first run's.
 """
 
 from __future__ import annotations
@@ -11,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -18,9 +26,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from experiments.figures import interim_sr_png
 from habitat_extensions.utils import atomic_write_json
 
 ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "results" / "large"
 LARGE = Path(os.environ.get("CM2_LARGE_WORK", Path.home() / ".cache" / "cm2-habitat" / "large"))
 INTERIM = LARGE / "interim"
 MEANS = ("success", "oracle_success", "spl", "ndtw", "sdtw", "distance_to_goal", "path_length", "steps_taken")
@@ -61,6 +71,41 @@ def row(metrics: dict[str, dict]) -> dict:
             **means}  # fmt: skip
 
 
+def run_number(results: Path = RESULTS) -> int:
+    """The training run now under way: 1 + the previous runs its progress record keeps."""
+    progress = results / "progress_model_cm2_gt.json"
+    if not progress.is_file():
+        return 1
+    return 1 + len(json.loads(progress.read_text()).get("previous_runs", []))
+
+
+def interim_file(results: Path, run: int, samples: int) -> Path:
+    tag = f"{samples // 1000}k" if run == 1 else f"run{run}_{samples // 1000}k"
+    return results / f"interim_cm2_gt_{tag}.json"
+
+
+def interim_points(results: Path = RESULTS) -> list[dict]:
+    """One point per interim file: run, samples, and per row (CM2-GT, its control, the random baseline) the
+    SR and its 95 % interval, sorted by run and samples."""
+    points = []
+    for path in results.glob("interim_cm2_gt_*k.json"):
+        record = json.loads(path.read_text())
+        samples = record.get("samples") or int(re.search(r"(\d+)k\.json$", path.name).group(1)) * 1000
+        rows = {}
+        for name, r in record["rows"].items():
+            kind = "control" if name.endswith("_shuffled") else "cm2_gt"
+            rows[kind] = (r["successes"] / r["episodes"], *r["SR_95ci"])
+        random = record["baselines_on_the_same_episodes"]["random"]
+        rows["random"] = (random["successes"] / random["episodes"], *random["SR_95ci"])
+        points.append({"run": int(record.get("run", 1)), "samples": int(samples), "rows": rows})
+    return sorted(points, key=lambda p: (p["run"], p["samples"]))
+
+
+def interim_figure(results: Path = RESULTS) -> str | None:
+    """``figures/interim_sr.png`` of :func:`interim_points`; None when there is no interim yet."""
+    return interim_sr_png(interim_points(results), results / "figures" / "interim_sr.png")
+
+
 def main(checkpoint_path: Path) -> None:
     name = checkpoint_path.stem  # the evaluation folders' names (scripts/large_interim_eval.sh)
     checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
@@ -72,7 +117,7 @@ def main(checkpoint_path: Path) -> None:
     ids = set(episode_metrics(INTERIM / f"eval_{name}_subset"))
     baselines = {}
     for agent in ("random", "handcrafted"):
-        report = json.loads((ROOT / "results" / "large" / "runs" / "large" / f"{agent}.json").read_text())
+        report = json.loads((RESULTS / "runs" / "large" / f"{agent}.json").read_text())
         episodes = [e for e in report["splits"]["val_unseen"]["episodes"] if str(e["episode_id"]) in ids]
         k = sum(round(float(e["metrics"]["success"])) for e in episodes)
         baselines[agent] = {
@@ -88,7 +133,10 @@ def main(checkpoint_path: Path) -> None:
         p2, n2 = r["successes"] / r["episodes"], r["episodes"]
         se = math.sqrt(p1 * (1 - p1) / n1 + p2 * (1 - p2) / n2)
         differences[other] = {"SR_difference": p1 - p2, "95ci": (p1 - p2 - 1.96 * se, p1 - p2 + 1.96 * se)}
+    run = run_number()
     out = {
+        "run": run,
+        "samples": samples,
         "what": f"interim: the large CM2-GT run's {name} (update {update:,} = {samples:,} samples) on a spread subset "
         "of val_unseen at the 500-step budget; control = the same episodes with instructions of other paths",
         "subset": f"{n1} val_unseen episodes over its houses (experiments.cm2_runs.select_spread of the large "
@@ -97,11 +145,15 @@ def main(checkpoint_path: Path) -> None:
         "baselines_on_the_same_episodes": baselines,
         "cm2_gt_minus": differences,
     }
-    target = ROOT / "results" / "large" / f"interim_cm2_gt_{samples // 1000}k.json"
+    target = interim_file(RESULTS, run, samples)
     atomic_write_json(target, out, indent=1)
     print(target)
     print(json.dumps(out, indent=1))
+    print(interim_figure())
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]))
+    if sys.argv[1:] == ["--figure"]:
+        print(interim_figure())
+    else:
+        main(Path(sys.argv[1]))

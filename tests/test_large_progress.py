@@ -74,3 +74,39 @@ def test_progress_figure_plots_running_medians_of_every_run(tmp_path: Path) -> N
     assert large_progress.main(["--work", str(work), "--out", str(out)]) == 0
     png = (out / "figures" / "progress_model_cm2_gt.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+spec = importlib.util.spec_from_file_location(
+    "large_interim_summary", ROOT / "scripts" / "large_interim_summary.py"
+)
+large_interim_summary = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(large_interim_summary)
+
+
+def _interim(successes: int, control: int, random: int, **keys: int) -> dict:
+    def row(k: int) -> dict:
+        return {"episodes": 20, "successes": k, "SR_95ci": large_interim_summary.wilson(k, 20)}
+
+    rows = {"eval_ckpt.0_subset": row(successes), "eval_ckpt.0_subset_shuffled": row(control)}
+    return {**keys, "rows": rows, "baselines_on_the_same_episodes": {"random": row(random)}}
+
+
+def test_interim_points_name_their_run_and_samples(tmp_path: Path) -> None:
+    # Run 1's files predate the run key; a later run's carry it and their own name.
+    (tmp_path / "interim_cm2_gt_50k.json").write_text(json.dumps(_interim(2, 1, 0)))
+    assert large_interim_summary.run_number(tmp_path) == 1
+    (tmp_path / "progress_model_cm2_gt.json").write_text(json.dumps({"previous_runs": [{}]}))
+    assert large_interim_summary.run_number(tmp_path) == 2
+    later = large_interim_summary.interim_file(tmp_path, 2, 50_000)
+    assert later.name == "interim_cm2_gt_run2_50k.json"
+    later.write_text(json.dumps(_interim(5, 2, 1, run=2, samples=50_000)))
+
+    points = large_interim_summary.interim_points(tmp_path)
+    assert [(p["run"], p["samples"]) for p in points] == [(1, 50_000), (2, 50_000)]
+    sr, low, high = points[1]["rows"]["cm2_gt"]
+    assert sr == 0.25 and low < 0.25 < high and points[1]["rows"]["control"][0] == 0.1
+    assert points[0]["rows"]["random"][0] == 0.0
+
+    png = Path(large_interim_summary.interim_figure(tmp_path)).read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert large_interim_summary.interim_figure(tmp_path / "nothing") is None
