@@ -182,22 +182,19 @@ def latest_checkpoint(folder: Path) -> Optional[Path]:
 
 
 def read_eval_output(out_dir: Path, split: str) -> dict[str, Any]:
-    """The evaluation's ``stats_ckpt<id>_<split>.json`` and per-episode ``episodes_ckpt<id>_<split>.jsonl``."""
+    """The evaluation's ``stats_ckpt<id>_<split>.json`` and its per-episode records: ``episodes_ckpt<id>_<split>
+    .jsonl`` and every local rank's ``.rank<r>.jsonl`` beside it, those written under the stats' settings."""
+    from cm2_habitat.evaluation import read_rank_files
+
     stats_files = sorted(out_dir.glob(f"stats_ckpt*_{split}.json"))
     if not stats_files:
         raise StageError(f"no stats_ckpt*_{split}.json in {out_dir}")
     stats = json.loads(stats_files[-1].read_text())
     ckpt_id = stats.get("checkpoint_id", stats_files[-1].name.split("_")[1][4:])
-    episodes = []
-    jsonl = out_dir / f"episodes_ckpt{ckpt_id}_{split}.jsonl"
-    if jsonl.is_file():
-        seen = set()
-        for line in jsonl.read_text().splitlines():
-            if line.strip():
-                rec = json.loads(line)
-                if rec["episode_id"] not in seen:
-                    seen.add(rec["episode_id"])
-                    episodes.append({"episode_id": str(rec["episode_id"]), "metrics": rec["metrics"]})
+    records = read_rank_files(
+        out_dir / f"episodes_ckpt{ckpt_id}_{split}.jsonl", "metrics", stats.get("settings_key")
+    )
+    episodes = [{"episode_id": str(k), "metrics": v} for k, v in records.items()]
     return {"stats": stats, "episodes": episodes}
 
 

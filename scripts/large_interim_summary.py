@@ -26,6 +26,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from experiments.cm2_runs import StageError, read_eval_output
 from experiments.figures import interim_sr_png
 from habitat_extensions.utils import atomic_write_json
 
@@ -45,17 +46,12 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 
 def episode_metrics(folder: Path) -> dict[str, dict]:
-    """episode id -> metrics of an evaluation folder's per-episode records (the last record of an episode)."""
-    records: dict[str, dict] = {}
-    for path in sorted(folder.glob("episodes_ckpt*_val_unseen.jsonl")):
-        for line in path.read_text().splitlines():
-            record = json.loads(line)
-            records[str(record["episode_id"])] = record["metrics"]
-    if not records:
-        raise FileNotFoundError(
-            f"no per-episode records in {folder}: run scripts/large_interim_eval.sh first"
-        )
-    return records
+    """episode id -> metrics of an evaluation folder's per-episode records (every local rank's)."""
+    try:
+        episodes = read_eval_output(folder, "val_unseen")["episodes"]
+    except StageError as err:
+        raise FileNotFoundError(f"{err}: run scripts/large_interim_eval.sh first") from err
+    return {e["episode_id"]: e["metrics"] for e in episodes}
 
 
 def row(metrics: dict[str, dict]) -> dict:

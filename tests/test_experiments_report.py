@@ -497,3 +497,26 @@ def test_large_budget_plan() -> None:
     assert "spread_store_episodes" not in BUDGETS["medium"].to_dict()
     assert "spread_over_scenes" not in medium["store_cm2"].config
     assert "extra_train_scenes" not in BUDGETS["medium"].dataset.to_dict()
+
+
+def test_eval_output_reads_every_local_rank_and_only_the_stats_settings(tmp_path: Path) -> None:
+    # A 2-rank evaluation (cm2.eval.processes): its records are in the ranks' files, none in the main one;
+    # a record of other settings (an earlier run in the same folder) is left out.
+    (tmp_path / "stats_ckpt3_val_unseen.json").write_text(
+        json.dumps({"SR": 0.5, "checkpoint_id": 3, "settings_key": "new"})
+    )
+
+    def record(episode: str, success: float, key: str = "new") -> str:
+        return json.dumps({"episode_id": episode, "metrics": {"success": success}, "settings_key": key})
+
+    rank0 = tmp_path / "episodes_ckpt3_val_unseen.rank0.jsonl"
+    rank0.write_text(record("1", 1.0) + "\n" + record("9", 1.0, key="old") + "\n")
+    (tmp_path / "episodes_ckpt3_val_unseen.rank1.jsonl").write_text(record("2", 0.0) + "\n")
+    out = cm2_runs.read_eval_output(tmp_path, "val_unseen")
+    assert out["stats"]["SR"] == 0.5
+    assert out["episodes"] == [
+        {"episode_id": "1", "metrics": {"success": 1.0}},
+        {"episode_id": "2", "metrics": {"success": 0.0}},
+    ]
+    with pytest.raises(cm2_runs.StageError, match="no stats_ckpt"):
+        cm2_runs.read_eval_output(tmp_path, "val_seen")
