@@ -58,6 +58,24 @@ def house_glbs(scenes_dir: Path) -> dict[str, Path]:
     return {p.stem: p for p in sorted(scenes_dir.glob("*/*.glb"))}
 
 
+def pointnav_dataset(vln: dict, scene_id: str) -> object:
+    """A PointNav dataset of one episode: a VLN episode's start and its goal (radius 0.2 m) in ``scene_id``."""
+    from habitat.datasets.pointnav.pointnav_dataset import PointNavDatasetV1
+    from habitat.tasks.nav.nav import NavigationEpisode, NavigationGoal
+
+    dataset = PointNavDatasetV1()
+    dataset.episodes = [
+        NavigationEpisode(
+            episode_id="0",
+            scene_id=scene_id,
+            start_position=vln["start_position"],
+            start_rotation=vln["start_rotation"],
+            goals=[NavigationGoal(position=vln["goals"][0]["position"], radius=0.2)],
+        )
+    ]
+    return dataset
+
+
 def make_habitat_config(
     scene: str, size: int = 64, semantic: bool = True, extra: tuple[str, ...] = ()
 ) -> object:

@@ -11,6 +11,7 @@ import pytest
 
 pytest.importorskip("habitat_sim", reason="habitat_sim is not installed: Sim-v0 cannot run")
 
+from conftest import pointnav_dataset
 from test_dataset_world import tiny_dataset_root
 
 from habitat_extensions.conventions import Action, Occupancy
@@ -24,8 +25,6 @@ SIZE = 64
 def test_pointnav_task_with_lab_sensors_on_habitat_sim(tmp_path_factory, tmp_path: Path) -> None:
     import habitat
     from habitat.config import read_write
-    from habitat.datasets.pointnav.pointnav_dataset import PointNavDatasetV1
-    from habitat.tasks.nav.nav import NavigationEpisode, NavigationGoal
 
     import habitat_extensions.task.configs  # noqa: F401  (registers the lab sensor / measure configs)
 
@@ -47,16 +46,7 @@ def test_pointnav_task_with_lab_sensors_on_habitat_sim(tmp_path_factory, tmp_pat
         cfg.habitat.task.lab_sensors.gt_occupancy_map.cache_dir = str(tmp_path)
         for sensor in cfg.habitat.simulator.agents.main_agent.sim_sensors.values():
             sensor.width = sensor.height = SIZE
-    dataset = PointNavDatasetV1()
-    dataset.episodes = [
-        NavigationEpisode(
-            episode_id="0",
-            scene_id=cfg.habitat.simulator.scene,
-            start_position=vln["start_position"],
-            start_rotation=vln["start_rotation"],
-            goals=[NavigationGoal(position=vln["goals"][0]["position"], radius=0.2)],
-        )
-    ]
+    dataset = pointnav_dataset(vln, cfg.habitat.simulator.scene)
     env = habitat.Env(cfg, dataset=dataset)
     try:
         assert type(env.sim).__name__ == "HabitatSim" and env.task.__class__.__name__ == "NavigationTask"

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import pointnav_dataset
 from test_dataset_world import tiny_dataset_root
 
 from habitat_extensions.conventions import (
@@ -236,8 +237,6 @@ def test_relative_pose_and_waypoints_follow_the_simulator(tiny_root, tmp_path):
 def test_pointnav_task_with_lab_sensors_from_overrides(tiny_root):
     import habitat
     from habitat.config import read_write
-    from habitat.datasets.pointnav.pointnav_dataset import PointNavDatasetV1
-    from habitat.tasks.nav.nav import NavigationEpisode, NavigationGoal
 
     _registered()
     layout = gen.Layout(tiny_root)
@@ -254,16 +253,7 @@ def test_pointnav_task_with_lab_sensors_from_overrides(tiny_root):
         cfg.habitat.task.lab_sensors.gt_occupancy_map.cache_dir = None
         for sensor in cfg.habitat.simulator.agents.main_agent.sim_sensors.values():
             sensor.width = sensor.height = SIZE
-    dataset = PointNavDatasetV1()
-    dataset.episodes = [
-        NavigationEpisode(
-            episode_id="0",
-            scene_id=cfg.habitat.simulator.scene,
-            start_position=vln["start_position"],
-            start_rotation=vln["start_rotation"],
-            goals=[NavigationGoal(position=vln["goals"][0]["position"], radius=0.2)],
-        )
-    ]
+    dataset = pointnav_dataset(vln, cfg.habitat.simulator.scene)
     env = habitat.Env(cfg, dataset=dataset)
     try:
         assert env.task.__class__.__name__ == "NavigationTask"

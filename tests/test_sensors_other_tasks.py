@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import pointnav_dataset
 from test_dataset_world import tiny_dataset_root
 
 from habitat_extensions.embedded.datasets import generate as gen
@@ -31,8 +32,6 @@ def _pointnav_env(
 ):
     import habitat
     from habitat.config import read_write
-    from habitat.datasets.pointnav.pointnav_dataset import PointNavDatasetV1
-    from habitat.tasks.nav.nav import NavigationEpisode, NavigationGoal
 
     import habitat_extensions.embedded.simulator  # (registers CM2Embedded-v0)
     import habitat_extensions.task.configs  # noqa: F401  (registers the lab sensor configs)
@@ -57,16 +56,7 @@ def _pointnav_env(
             sensors.semantic_sensor.width, sensors.semantic_sensor.height = semantic_size
         if rgb_size is not None:
             sensors.rgb_sensor.width, sensors.rgb_sensor.height = rgb_size
-    dataset = PointNavDatasetV1()
-    dataset.episodes = [
-        NavigationEpisode(
-            episode_id="0",
-            scene_id=cfg.habitat.simulator.scene,
-            start_position=vln["start_position"],
-            start_rotation=vln["start_rotation"],
-            goals=[NavigationGoal(position=vln["goals"][0]["position"], radius=0.2)],
-        )
-    ]
+    dataset = pointnav_dataset(vln, cfg.habitat.simulator.scene)
     return habitat.Env(cfg, dataset=dataset)
 
 
