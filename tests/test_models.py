@@ -272,17 +272,15 @@ def _learnable_targets(batch: dict[str, torch.Tensor], config: CM2ModelConfig) -
     }
 
 
-@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
-def test_overfitting_a_few_samples_drives_every_loss_term_down(precision: str) -> None:
-    """Every head learns from the one joint loss (L_m summed over pixels as in the paper): the waypoint,
-    occupancy and traversed terms fall tenfold in 150 steps, the 27-class semantic term at least halves.
-    Also under bf16 autocast, the trainer's mixed precision (outputs cast to fp32 for the loss)."""
+def overfit(
+    config: CM2ModelConfig, batch_size: int, steps: int, dtype: torch.dtype = torch.float32
+) -> tuple[dict[str, float], dict[str, float]]:
+    """The loss terms of the first and the last of ``steps`` Adam steps (lr 3e-3) on one batch of learnable
+    targets, the frozen transformer's features encoded once, under :func:`autocast` to ``dtype`` (outputs cast
+    to fp32 for the loss, as the trainer does)."""
     torch.manual_seed(0)
-    dtype = resolve_precision(precision, "cpu")
-    # 32 x 32 maps (2 x 2 tokens, 4 x 4 heatmaps) and a frozen transformer encoded once keep this at ~10 s.
-    config = dataclasses.replace(SMALL, trainable_bert_layers=0, map_size=32)
     model, criterion = CM2(config), CM2Loss()
-    batch = make_batch(config, 2)
+    batch = make_batch(config, batch_size)
     targets = _learnable_targets(batch, config)
     with torch.no_grad():
         batch["instruction_features"], _ = model.encode_instruction(
@@ -291,7 +289,7 @@ def test_overfitting_a_few_samples_drives_every_loss_term_down(precision: str) -
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=3e-3)
     model.train()
     losses: list[dict[str, float]] = []
-    for _ in range(150):
+    for _ in range(steps):
         optimizer.zero_grad()
         with autocast(dtype, "cpu"):
             outputs = model(batch)
@@ -299,7 +297,17 @@ def test_overfitting_a_few_samples_drives_every_loss_term_down(precision: str) -
         terms["loss"].backward()
         optimizer.step()
         losses.append({k: v.item() for k, v in terms.items()})
-    first, last = losses[0], losses[-1]
+    return losses[0], losses[-1]
+
+
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_overfitting_a_few_samples_drives_every_loss_term_down(precision: str) -> None:
+    """Every head learns from the one joint loss (L_m summed over pixels as in the paper): the waypoint,
+    occupancy and traversed terms fall tenfold in 150 steps, the 27-class semantic term at least halves.
+    Also under bf16 autocast, the trainer's mixed precision (outputs cast to fp32 for the loss)."""
+    # 32 x 32 maps (2 x 2 tokens, 4 x 4 heatmaps) and a frozen transformer encoded once keep this at ~10 s.
+    config = dataclasses.replace(SMALL, trainable_bert_layers=0, map_size=32)
+    first, last = overfit(config, 2, 150, resolve_precision(precision, "cpu"))
     for term in ("loss_waypoint", "loss_occupancy", "loss_traversed"):
         assert last[term] < first[term] / 10, (term, first, last)
     assert last["loss_semantic"] < first["loss_semantic"] / 2, (first, last)

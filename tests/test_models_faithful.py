@@ -28,7 +28,7 @@ from cm2_habitat.models.precision import autocast, bfloat16_is_fast, resolve_pre
 from cm2_habitat.registration import compose_config, register_all
 from habitat_extensions.conventions import NUM_WAYPOINTS
 from habitat_extensions.text import EMBEDDED_TEXT_MODEL
-from tests.test_models import _learnable_targets, make_batch
+from tests.test_models import _learnable_targets, make_batch, overfit
 
 register_all()
 
@@ -263,27 +263,10 @@ def test_overfitting_drives_every_loss_term_down_faithful() -> None:
     2 samples their BatchNorm normalises 2 values and its gradient into the predicted map is ~10^4 x the
     map loss's (measured), which stalls the map terms; at 192 x 192 (3 x 3 there) it does not arise. For the
     same reason bf16 autocast overflows at this toy size (gradients ~1e31): bf16 is checked at full size below."""
-    torch.manual_seed(0)
     config = CM2ModelConfig(
         text_encoder_name_or_path=EMBEDDED_TEXT_MODEL, feature_dim=32, map_size=32, trainable_bert_layers=0
     )
-    model, criterion = CM2(config), CM2Loss()
-    batch = make_batch(config, 8)
-    targets = _learnable_targets(batch, config)
-    with torch.no_grad():
-        batch["instruction_features"], _ = model.encode_instruction(
-            batch["instruction_ids"], batch["instruction_mask"]
-        )
-    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=3e-3)
-    model.train()
-    losses: list[dict[str, float]] = []
-    for _ in range(40):
-        optimizer.zero_grad()
-        terms = criterion(model(batch), targets)
-        terms["loss"].backward()
-        optimizer.step()
-        losses.append({k: v.item() for k, v in terms.items()})
-    first, last = losses[0], losses[-1]
+    first, last = overfit(config, 8, 40)
     for term in ("loss_waypoint", "loss_occupancy"):
         assert last[term] < first[term] / 10, (term, first, last)
     assert last["loss_semantic"] < first["loss_semantic"] / 3, (first, last)
