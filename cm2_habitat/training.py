@@ -141,12 +141,11 @@ class Progress:
 RESUME_POINT = "resume.pth"  # beside the numbered checkpoints; list_checkpoints never lists it
 
 
-def resume(folder: str, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ranks) -> Progress:
-    """Load the newest state of ``folder`` (weights, optimizer, this rank's RNG state), if there is one: its
-    resume point when that is further on than the latest numbered checkpoint, else that checkpoint."""
+def resume_source(folder: str) -> tuple[str, dict] | None:
+    """The file a run in ``folder`` resumes from, loaded: its resume point when that is further on than the latest
+    numbered checkpoint, else that checkpoint; None for a fresh run."""
     checkpoints = list_checkpoints(folder)
     latest = checkpoints[-1] if checkpoints else None
-    path, checkpoint = latest, None
     point = os.path.join(folder, RESUME_POINT)
     if os.path.isfile(point):
         try:
@@ -159,11 +158,18 @@ def resume(folder: str, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ran
             if latest is None or int(get_checkpoint_id(latest) or 0) < int(
                 candidate["extra_state"]["checkpoint_id"]
             ):
-                path, checkpoint = point, candidate
-    if path is None:
+                return point, candidate
+    return (latest, load_checkpoint_file(latest)) if latest is not None else None
+
+
+def resume(folder: str, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ranks) -> Progress:
+    """Load the newest state of ``folder`` (:func:`resume_source`: weights, optimizer, this rank's RNG state), if
+    there is one."""
+    source = resume_source(folder)
+    if source is None:
         return Progress()
-    if checkpoint is None:
-        checkpoint = load_checkpoint_file(path)
+    path, checkpoint = source
+    checkpoints = list_checkpoints(folder)
     check_geometry(
         checkpoint_geometry(checkpoint), model.config.geometry, f"checkpoint {path!r}", "cm2.model's"
     )
@@ -176,8 +182,10 @@ def resume(folder: str, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ran
     set_rng_state(rng[ranks.rank] if isinstance(rng, list) and len(rng) > ranks.rank else rng)
     logger.info(f"resuming from {path} at update {int(extra['update'])}")
     # A resume point records the id the next numbered checkpoint gets; a numbered checkpoint its own.
-    next_id = int(extra["checkpoint_id"]) + (0 if path == point else 1)
-    return Progress(int(extra["update"]), int(extra["samples_seen"]), next_id, latest)
+    next_id = int(extra["checkpoint_id"]) + (0 if os.path.basename(path) == RESUME_POINT else 1)
+    return Progress(
+        int(extra["update"]), int(extra["samples_seen"]), next_id, checkpoints[-1] if checkpoints else None
+    )
 
 
 class CheckpointWriter:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import logging
 import math
@@ -33,8 +32,8 @@ from pathlib import Path
 from typing import Any, Callable, Optional
 
 from experiments import baselines as bl
-from experiments import cm2_runs
-from experiments.common import atomic_write_json, config_hash
+from experiments import carry, cm2_runs
+from experiments.common import atomic_write_json, config_hash, dataset_sha256
 from experiments.variants import (
     BUDGETS,
     MODEL_SPECS,
@@ -61,8 +60,10 @@ class Runner:
         seed: int = 0,
         force: Sequence[str] = (),
         data_root: Optional[Path] = None,
+        carry_root: Optional[Path] = None,
     ) -> None:
         self.budget, self.out, self.work, self.seed = budget, out, work, seed
+        self.carry_root = carry_root  # training states carried in the repository (experiments.carry)
         self.paths = bl.DataPaths(data_root or (bl.REPO / budget.data_root))
         self.dataset_params = self._existing_params() or budget.dataset.to_dict()
         self.variants = plan(budget, seed, self.dataset_params)
@@ -94,16 +95,9 @@ class Runner:
         return self.out / "runs" / self.budget.name / f"{name}.json"
 
     def data_sha256(self) -> Optional[str]:
-        """sha256 of the dataset's manifest and the split files it lists (None before it exists). The config
-        hashes name the generation parameters, not what a generator made of them: a world generated again by
-        another generator version has other episodes under the same parameters."""
-        if self._data_sha256 is None and self.paths.exists():
-            manifest = self.paths.dataset_dir / "manifest.json"
-            digest = hashlib.sha256(manifest.read_bytes())
-            for name in json.loads(manifest.read_text()).get("files", []):
-                path = self.paths.dataset_dir / name
-                digest.update(name.encode() + b"\0" + (path.read_bytes() if path.is_file() else b""))
-            self._data_sha256 = digest.hexdigest()
+        """:func:`experiments.common.dataset_sha256` of this budget's dataset (None before it exists)."""
+        if self._data_sha256 is None:
+            self._data_sha256 = dataset_sha256(self.paths.dataset_dir)
         return self._data_sha256
 
     def cached(self, name: str) -> Optional[dict[str, Any]]:
@@ -311,6 +305,12 @@ class Runner:
                 "cm2.data.source": "store",
                 "cm2.data.store_path": self.dep(f"store_{spec['store']}")["store_path"],
             }
+        # A forced rerun starts from nothing, so it takes nothing carried either.
+        restored = None
+        if self.carry_root is not None and v.name not in self.force:
+            restored = carry.restore(self.carry_root, wd, self.data_sha256())
+        if restored is not None:
+            logger.info(f"[carry] {v.name}: restored update {restored['update']:,} from {self.carry_root}")
         updates, batch = int(v.config["updates"]), int(v.config["batch_size"])
         interval = max(1, math.ceil(updates / max(1, int(v.config["checkpoints"]))))
         o = {
@@ -469,6 +469,11 @@ def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     p.add_argument("--data-root", default=None, help="dataset root (default: the budget's, e.g. data)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
+        "--carry",
+        default=None,
+        help="training states carried in the repository (python -m experiments.carry): restored before a training",
+    )
+    p.add_argument(
         "--force",
         nargs="*",
         default=[],
@@ -498,7 +503,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     out = Path(args.out)
     data_root = Path(args.data_root) if args.data_root else bl.REPO / budget.data_root
     work = Path(args.work) if args.work else data_root / "experiments" / budget.name
-    runner = Runner(budget, out, work, seed=args.seed, force=args.force, data_root=data_root)
+    runner = Runner(
+        budget,
+        out,
+        work,
+        seed=args.seed,
+        force=args.force,
+        data_root=data_root,
+        carry_root=Path(args.carry) if args.carry else None,
+    )
     default = list(budget.default_variants) if budget.default_variants else list(runner.variants)
     names = closure(runner.variants, args.only or default)
     if args.list:

@@ -5,10 +5,16 @@
 # trainer from its resume point, evaluations per episode), so rerunning this after a kill carries on.
 #   bash scripts/large_run.sh                      # everything (days on 2 CPU cores; see results/large/README.md)
 #   bash scripts/large_run.sh --only cm2_gt        # one row and what it needs
+#   bash scripts/large_run.sh --save-carry         # carry every training's state into results/large/carry
+# On a new machine a training starts from the state carried in results/large/carry (experiments.carry): save it
+# before a session ends, and commit it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK="${CM2_LARGE_WORK:-$HOME/.cache/cm2-habitat/large}"
 bash scripts/setup_env.sh >/dev/null
 mkdir -p "$WORK"
+if [ "${1:-}" = "--save-carry" ]; then
+    exec .venv/bin/python -m experiments.carry --work "$WORK/work" --data-root "$WORK/data" --carry results/large/carry
+fi
 exec .venv/bin/python -m experiments.run --budget large --data-root "$WORK/data" --work "$WORK/work" \
-    --out results/large "$@"
+    --out results/large --carry results/large/carry "$@"

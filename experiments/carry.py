@@ -1,0 +1,160 @@
+"""A long training carried across machines: its resume state kept in the repository.
+
+A run's work folder lives outside the work tree (``~/.cache``), so a later session on the *same* machine resumes
+it; a new machine starts with none of it, and the large run lost its progress that way twice (updates 26,500
+and ~6,900). ``save`` copies each training folder's newest resume state (the file
+:func:`cm2_habitat.training.resume_source` picks: the resume point or the latest numbered checkpoint) and its loss
+log into ``<carry>/<work folder name>/``, beside a record of the dataset it trained on; the experiment runner
+(``python -m experiments.run --carry <carry>``) restores it before the training stage when the work folder is
+behind it. A world generated again by the same generator has the same dataset hash; another one is an error.
+
+What is carried is compact, ~44 MB for the large run's CM2-GT (7.3M weights) instead of the 88 MB resume file:
+the weights exactly, Adam's second moments in bf16 (a 0.4 % error on a running average over ~1,000 updates),
+and not its first moments, which the restored run starts from zero: with beta1 = 0.9 they are made again from
+the next ~20 gradients. So a carried run goes on close to, not bit for bit like, one that never moved.
+
+    python -m experiments.carry --work ~/.cache/cm2-habitat/large/work --data-root ~/.cache/cm2-habitat/large/data \\
+        --carry results/large/carry            # save every training folder's state (before a session ends)
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Optional
+
+import torch
+
+from cm2_habitat.checkpoints import atomic_torch_save, save_checkpoint
+from cm2_habitat.training import resume_source
+from experiments.common import atomic_write_bytes, atomic_write_json, dataset_sha256
+from habitat_extensions.utils import file_sha256
+
+RECORD = "carry.json"
+LOSS_LOG = "losses.jsonl.gz"
+STATE = "state.pt"
+DROPPED = "exp_avg"  # Adam's first moment: rebuilt within ~20 updates, so not worth its 29 MB
+
+
+def compact_optimizer(optimizer: dict[str, Any]) -> dict[str, Any]:
+    """An optimizer state dict without :data:`DROPPED` and its other float tensors (second moments) in bf16."""
+    state = {
+        key: {
+            name: value.to(torch.bfloat16) if value.is_floating_point() and value.dim() > 0 else value
+            for name, value in entry.items()
+            if name != DROPPED
+        }
+        for key, entry in optimizer["state"].items()
+    }
+    return {**optimizer, "state": state}
+
+
+def expand_optimizer(optimizer: dict[str, Any]) -> dict[str, Any]:
+    """:func:`compact_optimizer` undone: fp32 tensors, and zero first moments shaped like the second ones."""
+    state = {}
+    for key, entry in optimizer["state"].items():
+        full = {
+            name: value.float() if value.is_floating_point() and value.dim() > 0 else value
+            for name, value in entry.items()
+        }
+        if "exp_avg_sq" in full:
+            full[DROPPED] = torch.zeros_like(full["exp_avg_sq"])
+        state[key] = full
+    return {**optimizer, "state": state}
+
+
+class CarryError(ValueError):
+    """A carried state that does not belong to the run it would be restored into."""
+
+
+def _update(source: Optional[tuple[str, dict]]) -> int:
+    return -1 if source is None else int(source[1]["extra_state"]["update"])
+
+
+def save(work_dir: Path, carry_root: Path, data_sha256: Optional[str]) -> Optional[dict[str, Any]]:
+    """Carry ``work_dir``'s newest resume state (and loss log) into ``carry_root/<work_dir.name>/``; returns the
+    record, or None when the folder has no state yet. A carry already at that update is left as it is."""
+    source = resume_source(str(work_dir / "checkpoints"))
+    if source is None:
+        return None
+    path, checkpoint = source
+    entry = carry_root / work_dir.name
+    record_path = entry / RECORD
+    old = json.loads(record_path.read_text()) if record_path.is_file() else None
+    record = {
+        "file": Path(path).name,
+        "update": int(checkpoint["extra_state"]["update"]),
+        "samples_seen": int(checkpoint["extra_state"]["samples_seen"]),
+        "data_sha256": data_sha256,
+        "work_folder": work_dir.name,
+    }
+    if old is not None and {k: old.get(k) for k in record} == record and (entry / STATE).is_file():
+        return old
+    compact = {**checkpoint, "optimizer": compact_optimizer(checkpoint["optimizer"])}
+    atomic_torch_save(compact, entry / STATE)
+    log = work_dir / "tb" / "losses.jsonl"
+    if log.is_file():
+        atomic_write_bytes(entry / LOSS_LOG, gzip.compress(log.read_bytes(), mtime=0))
+    record["state_sha256"] = file_sha256(entry / STATE)
+    atomic_write_json(record_path, record)  # last: a record names only files that are complete
+    return record
+
+
+def restore(carry_root: Path, work_dir: Path, data_sha256: Optional[str]) -> Optional[dict[str, Any]]:
+    """Put the state carried for ``work_dir`` back when the folder is behind it (a new machine); returns the
+    record when it restored one. Raises :class:`CarryError` when it was trained on another dataset."""
+    entry = carry_root / work_dir.name
+    if not (entry / RECORD).is_file():
+        return None
+    record = json.loads((entry / RECORD).read_text())
+    if record.get("data_sha256") != data_sha256:
+        raise CarryError(
+            f"the state carried in {entry} was trained on dataset {str(record.get('data_sha256'))[:16]}..., "
+            f"but {work_dir.name} now trains on {str(data_sha256)[:16]}... (a world from another generator): "
+            f"remove {entry} to start this training again"
+        )
+    checkpoints = work_dir / "checkpoints"
+    if _update(resume_source(str(checkpoints))) >= int(record["update"]):
+        return None
+    if file_sha256(entry / STATE) != record["state_sha256"]:
+        raise CarryError(f"{entry / STATE} is damaged: its sha256 is not the one {entry / RECORD} records")
+    compact = torch.load(entry / STATE, map_location="cpu", weights_only=False)
+    save_checkpoint(
+        checkpoints / record["file"], {**compact, "optimizer": expand_optimizer(compact["optimizer"])}
+    )
+    if (entry / LOSS_LOG).is_file():  # the trainer drops the lines past the resume point itself
+        atomic_write_bytes(work_dir / "tb" / "losses.jsonl", gzip.decompress((entry / LOSS_LOG).read_bytes()))
+    return record
+
+
+def training_folders(work: Path) -> list[Path]:
+    """The experiment runner's training work folders (``model_<name>-<hash>``) under ``work``."""
+    return sorted(p for p in work.glob("model_*-*") if (p / "checkpoints").is_dir())
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--work", type=Path, required=True, help="the runner's --work folder")
+    p.add_argument(
+        "--data-root", type=Path, required=True, help="the runner's --data-root (the dataset's hash)"
+    )
+    p.add_argument("--carry", type=Path, required=True, help="where the states are kept (in the repository)")
+    args = p.parse_args(argv)
+    from experiments.baselines import DataPaths
+
+    data = dataset_sha256(DataPaths(args.data_root.expanduser()).dataset_dir)
+    for folder in training_folders(args.work.expanduser()):
+        record = save(folder, args.carry, data)
+        state = (
+            "nothing to carry yet" if record is None else f"update {record['update']:,} ({record['file']})"
+        )
+        print(f"{folder.name}: {state}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
