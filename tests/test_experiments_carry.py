@@ -46,7 +46,11 @@ def write_state(folder: Path, name: str, update: int, checkpoint_id: int) -> Pat
 
 
 def test_a_carried_state_restores_into_a_new_machines_empty_folder(tmp_path: Path) -> None:
-    old_machine, new_machine, carried = tmp_path / "old" / FOLDER, tmp_path / "new" / FOLDER, tmp_path / "carry"
+    old_machine, new_machine, carried = (
+        tmp_path / "old" / FOLDER,
+        tmp_path / "new" / FOLDER,
+        tmp_path / "carry",
+    )
     point = write_state(old_machine, RESUME_POINT, 500, checkpoint_id=0)
 
     record = carry.save(old_machine, carried, "data-a")
@@ -85,7 +89,11 @@ def test_the_carry_follows_the_run_from_its_resume_point_to_a_numbered_checkpoin
 
     record = carry.save(run, carried, "data-a")
     assert record["file"] == "ckpt.0.pth" and record["update"] == 625
-    assert sorted(p.name for p in (carried / FOLDER).iterdir()) == ["carry.json", "losses.jsonl.gz", "state.pt"]
+    assert sorted(p.name for p in (carried / FOLDER).iterdir()) == [
+        "carry.json",
+        "losses.jsonl.gz",
+        "state.pt",
+    ]
     assert len(gzip.decompress((carried / FOLDER / "losses.jsonl.gz").read_bytes()).splitlines()) == 625
     # A folder behind it (its own resume point at 500) takes the checkpoint, which resuming then prefers.
     behind = tmp_path / "new" / FOLDER
@@ -99,7 +107,9 @@ def test_a_state_of_another_world_or_with_damaged_bytes_is_refused(tmp_path: Pat
     run, carried = tmp_path / "work" / FOLDER, tmp_path / "carry"
     write_state(run, RESUME_POINT, 500, checkpoint_id=0)
     carry.save(run, carried, "a" * 64)
-    with pytest.raises(carry.CarryError, match=r"dataset aaaaaaaaaaaaaaaa\.\.\., but .* bbbbbbbbbbbbbbbb\.\.\."):
+    with pytest.raises(
+        carry.CarryError, match=r"dataset aaaaaaaaaaaaaaaa\.\.\., but .* bbbbbbbbbbbbbbbb\.\.\."
+    ):
         carry.restore(carried, tmp_path / "new" / FOLDER, "b" * 64)
     state = carried / FOLDER / carry.STATE
     state.write_bytes(state.read_bytes()[:-100])
