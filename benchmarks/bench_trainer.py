@@ -13,11 +13,12 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from bench_common import prepare_world
 
 from habitat_extensions.utils import atomic_write_json
 
@@ -290,29 +291,7 @@ def main() -> int:
 
     with tempfile.TemporaryDirectory(prefix="cm2_bench_") as tmp:
         work = Path(tmp)
-        data = Path(args.data) if args.data else work / "data"
-        if not args.data:
-            subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "habitat_extensions.embedded.datasets.generate",
-                    "--out",
-                    str(data),
-                    "--scenes",
-                    "3",
-                    "--episodes-per-scene",
-                    "3",
-                    "--no-progress",
-                ],
-                check=True,
-                capture_output=True,
-            )
-        (work / "cwd").mkdir()
-        os.chdir(work / "cwd")  # the configs' relative data/ paths resolve here
-        Path("data").mkdir()
-        for name in ("datasets", "scene_datasets"):
-            (Path("data") / name).symlink_to(data / name)
+        os.chdir(prepare_world(work, Path(args.data) if args.data else None, 3, 3))  # relative data/ paths
         result: dict = {
             "map_size": args.map_size,
             "batch_size": args.batch_size,
