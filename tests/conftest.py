@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -40,6 +42,26 @@ def corridor_house(obstacle: bool = False, scene_id: Optional[str] = None) -> Ho
     ]
     sid = scene_id or ("corridor_obstacle" if obstacle else "corridor")
     return House(sid, 0, [Room("hallway_0", "hallway", (-w, -ln), (w, ln))], objects, [], h, 0.0)
+
+
+def generate_command(out: Path, scenes: int = 3, episodes_per_scene: int = 3, *extra: str) -> list[str]:
+    """The dataset generator's command line, as a user runs it (``--no-progress``)."""
+    return [sys.executable, "-m", "habitat_extensions.embedded.datasets.generate", "--out", str(out),
+            "--scenes", str(scenes), "--episodes-per-scene", str(episodes_per_scene), "--no-progress",
+            *extra]  # fmt: skip
+
+
+def generate_world(out: Path, scenes: int = 3, episodes_per_scene: int = 3, timeout: int = 300) -> Path:
+    """A generated world (:func:`generate_command`, run from ``out``'s parent); its stderr fails the test."""
+    gen = subprocess.run(
+        generate_command(out, scenes, episodes_per_scene),
+        cwd=out.parent,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert gen.returncode == 0, gen.stderr[-3000:]
+    return out
 
 
 @pytest.fixture(scope="session")

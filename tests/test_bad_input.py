@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import pytest
+from conftest import generate_world
 
 from cm2_habitat.envs import dataset_episodes
 from cm2_habitat.registration import compose_config
@@ -25,25 +26,7 @@ SPLIT = "val_unseen"
 
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("bad_input") / "data"
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "habitat_extensions.embedded.datasets.generate",
-            "--out",
-            str(out),
-            "--scenes",
-            "3",
-            "--episodes-per-scene",
-            "3",
-            "--no-progress",
-        ],
-        check=True,
-        capture_output=True,
-        timeout=300,
-    )
-    return out
+    return generate_world(tmp_path_factory.mktemp("bad_input") / "data")
 
 
 def _copy(generated: Path, tmp_path: Path) -> tuple[Path, Path]:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import generate_command
 
 from habitat_extensions.conventions import SUCCESS_DISTANCE_M, Action
 from habitat_extensions.embedded.datasets import generate as gen
@@ -226,9 +227,7 @@ def test_second_dataset_under_the_same_out_leaves_the_first_scenes_alone(tiny_ro
 
 
 def _cli(out: Path, extra: tuple[str, ...] = ()) -> list[str]:
-    return [sys.executable, "-m", "habitat_extensions.embedded.datasets.generate", "--out", str(out), "--scenes",
-            str(TINY.scenes), "--episodes-per-scene", str(TINY.episodes_per_scene), "--seed", str(TINY.seed),
-            "--no-progress", *extra]  # fmt: skip
+    return generate_command(out, TINY.scenes, TINY.episodes_per_scene, "--seed", str(TINY.seed), *extra)
 
 
 @pytest.mark.slow

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import generate_world
 from tiny_config import TINY_MODEL
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,25 +44,7 @@ def run(cwd: Path, *overrides: str, config: str = "cm2", timeout: int = 600) -> 
 def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     work = tmp_path_factory.mktemp("e2e")
     assert not str(work).startswith(str(ROOT))
-    gen = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "habitat_extensions.embedded.datasets.generate",
-            "--out",
-            str(work / "data"),
-            "--scenes",
-            "3",
-            "--episodes-per-scene",
-            "3",
-            "--no-progress",
-        ],
-        cwd=work,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert gen.returncode == 0, gen.stderr[-3000:]
+    generate_world(work / "data")
     return work
 
 

@@ -6,11 +6,10 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from conftest import generate_world
 
 pytest.importorskip("habitat_sim", reason="habitat_sim is not installed: Sim-v0 cannot run")
 
@@ -27,12 +26,7 @@ ON_HABITAT_SIM = (
 def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     work = tmp_path_factory.mktemp("e2e_hsim")
     assert not str(work).startswith(str(ROOT))
-    gen = subprocess.run(
-        [sys.executable, "-m", "habitat_extensions.embedded.datasets.generate", "--out", str(work / "data"),
-         "--scenes", "3", "--episodes-per-scene", "3", "--no-progress"],
-        cwd=work, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert gen.returncode == 0, gen.stderr[-3000:]
+    generate_world(work / "data")
     scans = sorted((work / "data/scene_datasets_habitat_sim/cm2_embedded").iterdir())
     assert len(scans) == 3 and all((s / f"{s.name}.navmesh").is_file() for s in scans)
     return work

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import generate_world
 from habitat_baselines.rl.ddppo.ddp_utils import find_free_port
 from tiny_config import TINY_MODEL
 
@@ -42,23 +43,7 @@ TINY = [
 def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A generated dataset (3 houses) and a tiny checkpoint (2 updates on a synthetic store)."""
     work = tmp_path_factory.mktemp("dist_eval")
-    gen = subprocess.run(
-        [
-            *(
-                sys.executable,
-                "-m",
-                "habitat_extensions.embedded.datasets.generate",
-                "--out",
-                str(work / "data"),
-            ),
-            *("--scenes", "3", "--episodes-per-scene", "3", "--no-progress"),
-        ],
-        cwd=work,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert gen.returncode == 0, gen.stderr[-3000:]
+    generate_world(work / "data")
     write_synthetic_store(str(work / "store"), episodes=2, steps=4, map_size=64)
     config = compose_config(
         "cm2",

@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import generate_world
 from tiny_config import TINY_MODEL
 
 from cm2_habitat.configs import check_sensor_geometry
@@ -64,12 +63,7 @@ def gt_config(work: Path, *overrides: str, store: Path | None = None):
 def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A generated dataset (2 houses, 4 episodes each) and the cm2_gt store collected from its train split."""
     work = tmp_path_factory.mktemp("gt_data")
-    gen = subprocess.run(
-        [sys.executable, "-m", "habitat_extensions.embedded.datasets.generate", "--out", str(work / "data"),
-         "--scenes", "2", "--episodes-per-scene", "4", "--no-progress"],
-        cwd=work, capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert gen.returncode == 0, gen.stderr[-3000:]
+    generate_world(work / "data", scenes=2, episodes_per_scene=4, timeout=600)
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(work)
         collect_training_data(gt_config(work))

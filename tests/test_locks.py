@@ -8,12 +8,12 @@ import multiprocessing as mp
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import torch
+from conftest import generate_command
 from tiny_config import TINY_MODEL
 
 from cm2_habitat.data.collect import collect_training_data
@@ -60,8 +60,7 @@ def test_second_holder_is_refused_and_a_killed_holders_lock_is_taken_over(tmp_pa
 
 
 def _generate_cmd(out: Path) -> list[str]:
-    return [sys.executable, "-m", "habitat_extensions.embedded.datasets.generate", "--out", str(out),
-            "--scenes", "4", "--episodes-per-scene", "3", "--no-progress"]  # fmt: skip
+    return generate_command(out, 4, 3)
 
 
 def test_concurrent_generation_is_refused_and_a_killed_one_is_cleaned_up(tmp_path: Path) -> None:
