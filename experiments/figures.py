@@ -52,6 +52,8 @@ def learning_curves_png(curves: dict[str, dict[str, list[list[float]]]], path: P
     if not panels:
         return None
     plt = _plt()
+    from matplotlib.ticker import LogFormatter
+
     # One colour per model in every panel (map-loss panels have only the CM2 models).
     colours = {model: f"C{i % 10}" for i, model in enumerate(curves)}
     fig, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.2), squeeze=False)
@@ -61,6 +63,9 @@ def learning_curves_png(curves: dict[str, dict[str, list[list[float]]]], path: P
             ax.plot(a[:, 0], a[:, 1], label=model, lw=1.2, color=colours[model])
         if log:
             ax.set_yscale("log")
+            # Plain numbers (12, 14, ...), not 1.2 x 10^1, on the narrow ranges a loss spans.
+            ax.yaxis.set_major_formatter(LogFormatter())
+            ax.yaxis.set_minor_formatter(LogFormatter(minor_thresholds=(2, 0.5)))
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("training samples")
         ax.grid(alpha=0.3)
