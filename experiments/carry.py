@@ -31,6 +31,7 @@ import torch
 
 from cm2_habitat.checkpoints import atomic_torch_save, save_checkpoint
 from cm2_habitat.training import resume_source
+from experiments.baselines import DataPaths
 from experiments.common import atomic_write_bytes, atomic_write_json, dataset_sha256
 from habitat_extensions.utils import file_sha256
 
@@ -82,6 +83,10 @@ def save(work_dir: Path, carry_root: Path, data_sha256: Optional[str]) -> Option
     if source is None:
         return None
     path, checkpoint = source
+    if "optimizer" not in checkpoint:
+        raise CarryError(
+            f"{path} has no optimizer state: it is not a run's latest state, nothing to resume from"
+        )
     entry = carry_root / work_dir.name
     record_path = entry / RECORD
     old = json.loads(record_path.read_text()) if record_path.is_file() else None
@@ -132,8 +137,11 @@ def restore(carry_root: Path, work_dir: Path, data_sha256: Optional[str]) -> Opt
 
 
 def training_folders(work: Path) -> list[Path]:
-    """The experiment runner's training work folders (``model_<name>-<hash>``) under ``work``."""
-    return sorted(p for p in work.glob("model_*-*") if (p / "checkpoints").is_dir())
+    """The experiment runner's training work folders (``model_<name>-<hash>``) under ``work``; not the
+    ``.previous`` folders that ``--force`` leaves."""
+    return sorted(
+        p for p in work.glob("model_*-*") if (p / "checkpoints").is_dir() and p.suffix != ".previous"
+    )
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -144,8 +152,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     )
     p.add_argument("--carry", type=Path, required=True, help="where the states are kept (in the repository)")
     args = p.parse_args(argv)
-    from experiments.baselines import DataPaths
-
     data = dataset_sha256(DataPaths(args.data_root.expanduser()).dataset_dir)
     for folder in training_folders(args.work.expanduser()):
         record = save(folder, args.carry, data)

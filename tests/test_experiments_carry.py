@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from cm2_habitat.checkpoints import save_checkpoint
+from cm2_habitat.checkpoints import load_checkpoint_file, save_checkpoint
 from cm2_habitat.training import RESUME_POINT, resume_source
 from experiments import carry, cm2_runs
 from experiments.run import Runner
@@ -148,3 +148,26 @@ def test_the_runner_restores_the_carried_state_before_its_training_stage(
     runner._train(variant)
     assert seen == {"ran": True}
     assert resume_source(str(runner.workdir(variant.name) / "checkpoints")) is None
+
+
+def test_the_cli_carries_every_training_folder_but_forced_reruns_leftovers(tmp_path: Path) -> None:
+    work, carried = tmp_path / "work", tmp_path / "carry"
+    write_state(work / FOLDER, RESUME_POINT, 500, checkpoint_id=0)
+    write_state(work / "model_cm2-fedcba9876543210", "ckpt.1.pth", 700, checkpoint_id=1)
+    write_state(work / f"{FOLDER}.previous", RESUME_POINT, 100, checkpoint_id=0)  # what --force moved aside
+    (work / "model_cm2_scaled-0000000000000000" / "checkpoints").mkdir(parents=True)  # nothing trained yet
+    assert (
+        carry.main(["--work", str(work), "--data-root", str(tmp_path / "data"), "--carry", str(carried)]) == 0
+    )
+    assert sorted(p.name for p in carried.iterdir()) == ["model_cm2-fedcba9876543210", FOLDER]
+    assert json.loads((carried / "model_cm2-fedcba9876543210" / "carry.json").read_text())["update"] == 700
+
+
+def test_a_state_without_optimizer_is_refused_by_name(tmp_path: Path) -> None:
+    run = tmp_path / "work" / FOLDER
+    path = write_state(run, "ckpt.0.pth", 625, checkpoint_id=0)
+    checkpoint = load_checkpoint_file(str(path))
+    del checkpoint["optimizer"]
+    save_checkpoint(path, checkpoint)
+    with pytest.raises(carry.CarryError, match=r"ckpt\.0\.pth has no optimizer state"):
+        carry.save(run, tmp_path / "carry", "data-a")
