@@ -20,6 +20,7 @@ from habitat_extensions.embedded.habitat_sim_export import (
 )
 from habitat_extensions.embedded.worlds.house import generate_house
 from habitat_extensions.embedded.worlds.mesh import house_mesh
+from habitat_extensions.embedded.worlds.scene_files import write_scene
 
 HAS_HABITAT_SIM = importlib.util.find_spec("habitat_sim") is not None
 
@@ -118,3 +119,34 @@ def test_generator_writes_the_habitat_sim_copy(house, tmp_path: Path) -> None:
     assert not _world.habitat_sim_files_missing(house.scene_id, scenes_dir)
     (copy / f"{house.scene_id}_semantic.ply").unlink()
     assert _world.habitat_sim_files_missing(house.scene_id, scenes_dir)
+
+
+def test_the_cli_puts_navmeshes_beside_the_scenes_on_request(tmp_path: Path, monkeypatch, capsys) -> None:
+    """``--navmesh-beside-scenes``: each house's navmesh is also copied beside its embedded scene, where the
+    embedded simulator loads it (habitat-sim's navmesh stands in for recast here: the recorded test file)."""
+    from habitat_extensions.embedded import habitat_sim_export as export
+    from habitat_extensions.embedded.scenes import LoadedScene
+
+    recorded = (Path(__file__).parent / "data" / "navmesh" / "house.navmesh").read_bytes()
+
+    def fake_recast(house, out_path: Path, settings=None) -> Path:
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        out_path.write_bytes(recorded)
+        return out_path
+
+    monkeypatch.setattr(export, "compute_navmesh", fake_recast)
+    monkeypatch.setattr(export, "habitat_sim_available", lambda: True)
+    house = generate_house(4, min_rooms=3, max_rooms=4)
+    scenes_dir = tmp_path / "cm2_embedded"
+    glb = write_scene(house, scenes_dir)
+    assert export.main(["--scenes-dir", str(scenes_dir), "--out", str(tmp_path / "hs")]) == 0
+    assert not glb.with_suffix(".navmesh").exists()  # not without the flag
+    assert (
+        export.main(
+            ["--scenes-dir", str(scenes_dir), "--out", str(tmp_path / "hs"), "--navmesh-beside-scenes"]
+        )
+        == 0
+    )
+    assert glb.with_suffix(".navmesh").read_bytes() == recorded
+    assert "1 navmeshes copied beside their scenes" in capsys.readouterr().out
+    assert LoadedScene(glb, house, 0.1, 1.5).pathfinder.navmesh is not None

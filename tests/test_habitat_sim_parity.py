@@ -8,6 +8,7 @@ process, beside each other (habitat-sim's renderer is created first, the embedde
 from __future__ import annotations
 
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -47,7 +48,8 @@ def _config(scene: str, sim_type: str) -> object:
 
 @pytest.fixture(scope="module")
 def pair(tmp_path_factory):
-    """(house, habitat-sim Sim-v0, CM2Embedded-v0) on the same house; closed at the end."""
+    """(house, habitat-sim Sim-v0, CM2Embedded-v0, CM2Embedded-v0 on habitat-sim's navmesh) on the same house;
+    closed at the end."""
     from habitat.sims import make_sim
 
     import habitat_extensions.embedded.simulator  # noqa: F401  (registers CM2Embedded-v0)
@@ -59,7 +61,16 @@ def pair(tmp_path_factory):
     assert exported.navmesh is not None
     hsim = make_sim("Sim-v0", config=_config(str(exported.glb), "Sim-v0").habitat.simulator)
     emb = make_sim("CM2Embedded-v0", config=_config(str(embedded_glb), "CM2Embedded-v0").habitat.simulator)
-    yield house, hsim, emb
+    # The same embedded scene with habitat-sim's navmesh beside it: the embedded agent then moves on it.
+    on_navmesh = root / "embedded_on_navmesh" / embedded_glb.parent.name
+    shutil.copytree(embedded_glb.parent, on_navmesh)
+    shutil.copy(exported.navmesh, (on_navmesh / embedded_glb.name).with_suffix(".navmesh"))
+    emb_nav = make_sim(
+        "CM2Embedded-v0",
+        config=_config(str(on_navmesh / embedded_glb.name), "CM2Embedded-v0").habitat.simulator,
+    )
+    yield house, hsim, emb, emb_nav
+    emb_nav.close()
     emb.close()
     hsim.close()
 
@@ -102,7 +113,7 @@ def _observations(sim, position: np.ndarray, rotation: np.ndarray) -> dict:
 def test_cameras_agree_pixel_by_pixel(pair) -> None:
     """Depth (the tilted camera) within 2 cm on >= 99 % of pixels, 27-class semantics (level) equal on >= 98 %,
     RGB the same scene (each visible instance's mean colour correlates across the two renderers)."""
-    house, hsim, emb = pair
+    house, hsim, emb, _ = pair
     depth_ok, sem_eq, explained, means_h, means_e = [], [], [], [], []
     for position, rotation in _poses(emb, N_POSES, seed=1):
         h, e = _observations(hsim, position, rotation), _observations(emb, position, rotation)
@@ -131,8 +142,9 @@ def test_cameras_agree_pixel_by_pixel(pair) -> None:
     assert min(channel_corr) >= 0.7
 
 
-def _walk(hsim, emb, position, rotation, actions) -> tuple[np.ndarray, int]:
-    """Position difference (m) after each of the actions from the same pose, and the embedded collisions."""
+def _walk(hsim, emb, position, rotation, actions, same_collisions: bool = False) -> tuple[np.ndarray, int]:
+    """Position difference (m) after each of the actions from the same pose, and the embedded collisions
+    (with ``same_collisions``, asserted equal to habitat-sim's step by step)."""
     for sim in (hsim, emb):
         _observations(sim, position, rotation)
     errors, collisions = [], 0
@@ -143,6 +155,8 @@ def _walk(hsim, emb, position, rotation, actions) -> tuple[np.ndarray, int]:
         pe = np.asarray(emb.get_agent_state().position, dtype=np.float64)
         errors.append(float(np.linalg.norm(ph - pe)))
         collisions += int(emb.previous_step_collided)
+        if same_collisions:
+            assert emb.previous_step_collided == hsim.previous_step_collided, len(errors)
     return np.asarray(errors), collisions
 
 
@@ -152,8 +166,9 @@ def test_random_walks_move_the_agent_the_same(pair) -> None:
     corner's polygon cuts up to ~2 cm inside the round footprint, or Detour refuses a slide and leaves the
     agent on a polygon vertex while the embedded agent slides on (the walks then part for good).
     Measured: 91.8 % of the steps within 1 cm, the median walk's worst difference 2.3 cm, 4 walks within
-    1 cm throughout (square footprints with a face slide before, same navmesh: 65.5 %, 48 cm, 3 walks)."""
-    _, hsim, emb = pair
+    1 cm throughout (square footprints with a face slide before, same navmesh: 65.5 %, 48 cm, 3 walks).
+    With the navmesh beside the embedded scene every step agrees (the next test)."""
+    _, hsim, emb, _ = pair
     rng = np.random.default_rng(7)
     worst, steps_within, collisions = [], [], 0
     for position, rotation in _poses(emb, 12, seed=3):
@@ -170,12 +185,56 @@ def test_random_walks_move_the_agent_the_same(pair) -> None:
     assert np.median(worst) <= 0.03
 
 
+def test_on_habitat_sims_navmesh_every_step_of_every_walk_is_the_same(pair) -> None:
+    """The same 12 walks of 200 random actions with habitat-sim's navmesh beside the embedded scene: the
+    embedded agent moves on it by habitat-sim's own tryStep (ported, :mod:`...worlds.navmesh`), so every step
+    of every walk agrees within 1 cm (measured: within float32 rounding, 1e-6 m) and so does every collision."""
+    _, hsim, emb, emb_nav = pair
+    rng = np.random.default_rng(7)
+    worst, collisions = [], 0
+    for position, rotation in _poses(emb, 12, seed=3):
+        actions = rng.choice([Action.MOVE_FORWARD] * 3 + [Action.TURN_LEFT, Action.TURN_RIGHT], size=200)
+        errors, hits = _walk(hsim, emb_nav, position, rotation, actions, same_collisions=True)
+        worst.append(float(errors.max()))
+        collisions += hits
+    print(f"parity: walks on habitat-sim's navmesh, worst step difference {max(worst) * 1000:.4f} mm "
+          f"({collisions} collisions)")  # fmt: skip
+    assert collisions >= 12 * 40
+    assert max(worst) <= 0.01
+
+
+def test_on_habitat_sims_navmesh_blocked_moves_end_where_habitat_sim_ends_them(pair) -> None:
+    """try_step and try_step_no_sliding of one forward step (any heading) from points near obstacles, on
+    habitat-sim's navmesh: the port answers as habitat-sim does (measured: max difference ~2e-7 m)."""
+    _, hsim, emb, emb_nav = pair
+    rng = np.random.default_rng(0)
+    emb.pathfinder.seed(1)
+    errors = {"slide": [], "no slide": []}
+    while len(errors["slide"]) < 300:
+        p = np.asarray(emb.pathfinder.get_random_navigable_point(), dtype=np.float64)
+        if emb.pathfinder.distance_to_closest_obstacle(p, 0.5) > 0.3:
+            continue
+        p = np.asarray(hsim.pathfinder.snap_point(p.astype(np.float32)), dtype=np.float64)
+        heading = rng.uniform(-math.pi, math.pi)
+        target = (p + 0.25 * np.array([math.cos(heading), 0.0, math.sin(heading)])).astype(np.float32)
+        p32 = p.astype(np.float32)
+        for key, ours, theirs in (
+            ("slide", emb_nav.pathfinder.try_step, hsim.pathfinder.try_step),
+            ("no slide", emb_nav.pathfinder.try_step_no_sliding, hsim.pathfinder.try_step_no_sliding),
+        ):
+            q = np.asarray(ours(p32, target), dtype=np.float64)
+            errors[key].append(float(np.linalg.norm(q - np.asarray(theirs(p32, target), dtype=np.float64))))
+    worst = {k: max(v) for k, v in errors.items()}
+    print(f"parity: blocked moves on habitat-sim's navmesh, worst difference {worst}")
+    assert max(worst.values()) <= 1e-4
+
+
 def test_blocked_moves_end_where_detour_ends_them(pair) -> None:
     """try_step of one forward step (0.25 m, any heading) from points near obstacles, where either simulator
     is blocked: the embedded slide ends at the reachable free point nearest the target, as Detour's
     moveAlongSurface does. Measured: 94.0 % within 1 cm, 99.3 % within 5 cm (the square footprints and face
     slide before, same navmesh: 83.0 % and 90.2 %)."""
-    _, hsim, emb = pair
+    _, hsim, emb, _ = pair
     rng = np.random.default_rng(0)
     emb.pathfinder.seed(1)
     errors = []
@@ -203,7 +262,7 @@ def test_blocked_moves_end_where_detour_ends_them(pair) -> None:
 def test_forward_into_a_furnished_corner_is_the_same(pair) -> None:
     """30 steps from the largest room's centre into a furnished corner: the agent meets a box's corner nearly
     head-on, goes round it (recast's eroded footprint is round there, not square) and slides on."""
-    house, hsim, emb = pair
+    house, hsim, emb, _ = pair
     room = max(house.rooms, key=lambda r: r.area)
     cx, cz = (room.min_xz[0] + room.max_xz[0]) / 2, (room.min_xz[1] + room.max_xz[1]) / 2
     start = np.asarray(emb.pathfinder.snap_point([cx, house.floor_y, cz]), dtype=np.float64)
@@ -220,7 +279,7 @@ def test_navmesh_has_no_floor_inside_obstacles(pair) -> None:
     """No navmesh inside a box taller than the agent (capped in the navmesh source), and no island beyond the
     main one worth a step (the embedded grid keeps one component). Uncapped, every wardrobe and thick wall held
     an island, and habitat-sim's try_step refuses any target whose nearest polygon is on another island."""
-    house, hsim, emb = pair
+    house, hsim, emb, _ = pair
     pf = hsim.pathfinder
     # Footprints wide enough to hold a floor island.
     inside = [b for b in emb.pathfinder.grid.boxes if b[2] - b[0] > 0.3 and b[3] - b[1] > 0.3]
@@ -235,7 +294,7 @@ def test_navmesh_has_no_floor_inside_obstacles(pair) -> None:
 
 def test_navmesh_geodesics_match_the_embedded_fmm(pair) -> None:
     """Geodesic distances between random navigable pairs: within 5 % or 0.25 m."""
-    _, hsim, emb = pair
+    _, hsim, emb, _ = pair
     points = [p for p, _ in _poses(emb, 40, seed=11)]
     worst_rel, bad = 0.0, []
     for a, b in zip(points[::2], points[1::2]):
@@ -253,7 +312,7 @@ def test_gt_maps_from_habitat_sim_annotations_match_the_house(pair) -> None:
     """The scene map built from habitat-sim's navmesh + semantic scene against the house's exact one:
     IoU >= 0.9 for every class present (free space, structure, each object class). Measured: 1.0 for every
     object class, structure 0.92, free space 0.98 (walls differ by a cell at the floor's edge)."""
-    house, hsim, emb = pair
+    house, hsim, emb, _ = pair
     cell = 0.05
     bands = HeightBands()
     from_hsim = build_from_habitat_sim(hsim, house.floor_y, cell, bands)

@@ -6,7 +6,8 @@ For a house ``<scan>`` the exporter writes, under ``<out>/<scan>/`` (VLN-CE's ``
     <scan>.house          MP3D's ASCII 1.1 house file: one level, a region per room, one category line per
                           mpcat40 class used, one object per instance (its box as the OBB)
     <scan>_semantic.ply   binary PLY, per-face ``object_id`` = the instance id (the ``.house`` object index)
-    <scan>.navmesh        habitat-sim's recast navmesh of the floor (only where habitat_sim is importable)
+    <scan>.navmesh        habitat-sim's recast navmesh of the floor (only where habitat_sim is importable);
+                          beside an embedded scene (``--navmesh-beside-scenes``) the embedded agent moves on it
 
 habitat-sim treats an MP3D scan as z-up: it rotates the .glb, the semantic .ply and the .house coordinates by
 the rotation that takes file -z to gravity, i.e. file (x, y, z) -> world (x, z, -y). The .glb and the .house
@@ -374,11 +375,24 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument(
         "--no-navmesh", action="store_true", help="skip the navmesh (written when habitat_sim is importable)"
     )
+    ap.add_argument(
+        "--navmesh-beside-scenes",
+        action="store_true",
+        help="also copy each navmesh beside its embedded scene, where the embedded simulator then moves the "
+        "agent on it as habitat-sim does (reference paths recorded on the grid may then replay a little off)",
+    )
     args = ap.parse_args(argv)
     out = Path(args.out) if args.out else habitat_sim_scenes_dir(args.scenes_dir)
     results = export_scenes(args.scenes_dir, out, navmesh=False if args.no_navmesh else None)
     with_nav = sum(r.navmesh is not None for r in results)
     print(f"habitat-sim export: {len(results)} houses under {out} ({with_nav} with a navmesh)")
+    if args.navmesh_beside_scenes:
+        for r in results:
+            if r.navmesh is not None:
+                atomic_write_bytes(
+                    Path(args.scenes_dir) / r.navmesh.parent.name / r.navmesh.name, r.navmesh.read_bytes()
+                )
+        print(f"  {with_nav} navmeshes copied beside their scenes under {args.scenes_dir}")
     if with_nav < len(results):
         print(
             "  no navmesh: habitat_sim is not importable (install it and rerun to add them)", file=sys.stderr

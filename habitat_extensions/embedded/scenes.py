@@ -4,6 +4,8 @@ semantic scene and top-down maps, built once per scene).
 Scene resolution (``config.scene``): the path as given (relative to the working directory), then relative to
 the repository root; a bare name ``<scene>`` is looked up as
 ``data/scene_datasets/cm2_embedded/<scene>/<scene>.glb``. The .json next to the .glb is what is loaded.
+A ``<scene>.navmesh`` beside them (habitat-sim's, e.g. copied from the habitat-sim export) is used as
+habitat-sim uses it: the agent moves on it; without one it moves on the grid's exact geometry.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from habitat_extensions.embedded.semantic_scene import SemanticScene
 from habitat_extensions.embedded.worlds.mesh import house_mesh
 from habitat_extensions.embedded.worlds.model import House
 from habitat_extensions.embedded.worlds.navigation import GridPathfinder, NavGrid, SemanticTopdown
+from habitat_extensions.embedded.worlds.navmesh import DetourNavMesh
 
 EMBEDDED_SCENES_SUBDIR = "data/scene_datasets/cm2_embedded"
 _REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -35,10 +38,12 @@ class LoadedScene:
     ) -> None:
         self.path = path
         self.house = house
+        navmesh_file = path.with_suffix(".navmesh")
         self.pathfinder = GridPathfinder(
             NavGrid.from_house(
                 house, agent_radius=agent_radius, agent_height=agent_height, max_climb=max_climb
-            )
+            ),
+            navmesh=DetourNavMesh.load(navmesh_file) if navmesh_file.is_file() else None,
         )
         self.mesh = house_mesh(house)
         self._semantic: Optional[SemanticScene] = None

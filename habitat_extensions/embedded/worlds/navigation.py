@@ -6,8 +6,9 @@ between floor + ``max_climb`` and floor + agent height: lintels, ceilings and wa
 agent do not block), so grown footprints have round corners as recast's eroded navmesh does. Only the largest
 4-connected component is kept, as a navmesh without islands. Collision uses the same rounded footprints in
 continuous coordinates, and a blocked move ends where Detour's ``moveAlongSurface`` ends it (the reachable free
-point nearest the target), so a pose that motion can reach is navigable up to one cell. :class:`GridPathfinder` mirrors the method names of habitat-sim's
-``PathFinder`` that habitat-lab uses.
+point nearest the target), so a pose that motion can reach is navigable up to one cell. Given habitat-sim's
+navmesh of the scene, motion is habitat-sim's own on it instead (:mod:`.navmesh`). :class:`GridPathfinder`
+mirrors the method names of habitat-sim's ``PathFinder`` that habitat-lab uses.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from habitat_extensions.semantics import MPCAT40_ID
 
 if TYPE_CHECKING:
     from habitat_extensions.embedded.worlds.model import House
+    from habitat_extensions.embedded.worlds.navmesh import DetourNavMesh
 
 # habitat-lab's default AgentConfig (radius 0.1 m, height 1.5 m, as VLN-CE uses).
 DEFAULT_AGENT_RADIUS = 0.1
@@ -440,8 +442,13 @@ class GridPathfinder:
 
     _FIELD_CACHE_SIZE = 32
 
-    def __init__(self, grid: NavGrid, seed: Optional[int] = None) -> None:
+    def __init__(
+        self, grid: NavGrid, seed: Optional[int] = None, navmesh: Optional[DetourNavMesh] = None
+    ) -> None:
+        """``navmesh``: habitat-sim's navmesh of the scene; when given, ``try_step`` moves on it exactly as
+        habitat-sim does (geodesics, sampling and navigability stay the grid's)."""
         self.grid = grid
+        self.navmesh = navmesh
         self._rng = np.random.default_rng(seed)
         self._fields: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._nearest: Optional[np.ndarray] = None
@@ -675,6 +682,8 @@ class GridPathfinder:
         return [p3(p) for p in out]
 
     def _step(self, start: PointLike, end: PointLike, slide: bool) -> np.ndarray:
+        if self.navmesh is not None:
+            return self.navmesh.try_step(start, end, allow_sliding=slide)
         s = np.asarray(start, dtype=np.float64)
         p, e = s[[0, 2]], np.asarray(end, dtype=np.float64)[[0, 2]]
         d = e - p
