@@ -6,7 +6,9 @@ fresh process, interleaved:
   blocked ones apart (a blocked move is where the slide is solved);
 - with habitat_sim importable, parity with habitat-sim's navmesh ``try_step`` (the house exported by today's
   tree, so both trees meet the same navmesh): blocked moves near obstacles within 1 / 5 cm, and 24 random
-  walks of 200 actions (forward, 15-degree turns) stepped on both pathfinders.
+  walks of 200 actions (forward, 15-degree turns) stepped on both pathfinders;
+- with habitat_sim importable, also today's tree moving on that navmesh (the navmesh beside a scene:
+  ``worlds.navmesh``'s port of habitat-sim's tryStep), the same rows.
 
 Usage: python benchmarks/bench_motion.py [--baseline badbac9] [--repeats 2] [--out benchmarks/results/motion.json]
 """
@@ -107,10 +109,14 @@ def _parity(pf: Any, navmesh: str) -> dict[str, float]:
     }
 
 
-def child(navmesh: str | None) -> None:
-    from habitat_extensions.embedded.worlds.navigation import GridPathfinder
+def child(navmesh: str | None, on_navmesh: bool) -> None:
+    from habitat_extensions.embedded.worlds.navigation import GridPathfinder, NavGrid
 
-    pf = GridPathfinder.from_house(_house())
+    pf = GridPathfinder(NavGrid.from_house(_house()))
+    if on_navmesh:
+        from habitat_extensions.embedded.worlds.navmesh import DetourNavMesh
+
+        pf.navmesh = DetourNavMesh.load(navmesh)
     result = _cost(pf)
     if navmesh:
         result.update(_parity(pf, navmesh))
@@ -124,9 +130,10 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/motion.json")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--navmesh", default="", help=argparse.SUPPRESS)
+    parser.add_argument("--on-navmesh", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        child(args.navmesh or None)
+        child(args.navmesh or None, args.on_navmesh)
         return
 
     from habitat_extensions.embedded.habitat_sim_export import compute_navmesh, habitat_sim_available
@@ -136,21 +143,23 @@ def main() -> None:
         navmesh = ""
         if habitat_sim_available():
             navmesh = str(compute_navmesh(_house(), work / "house.navmesh"))
-        trees: dict[str, Path | None] = {"today": None}
+        trees: dict[str, tuple[Path | None, list[str]]] = {"today": (None, [])}
+        if navmesh:
+            trees["today on the navmesh"] = (None, ["--on-navmesh"])
         if args.baseline:
-            trees[f"baseline {args.baseline}"] = baseline_tree(args.baseline, work / "baseline")
+            trees[f"baseline {args.baseline}"] = (baseline_tree(args.baseline, work / "baseline"), [])
         runs: dict[str, dict[str, list[dict]]] = {"motion": {name: [] for name in trees}}
         for _ in range(args.repeats):
-            for name, tree in trees.items():
-                proc = run_child(__file__, tree, ROOT, ["--child", "--navmesh", navmesh], threads=1)
+            for name, (tree, extra) in trees.items():
+                proc = run_child(__file__, tree, ROOT, ["--child", "--navmesh", navmesh, *extra], threads=1)
                 line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))
                 runs["motion"][name].append(json.loads(line.removeprefix("RESULT ")))
     keys = list(next(iter(runs["motion"].values()))[0])
     table = medians(runs, tuple(keys))["motion"]
     print(f"embedded motion, house seed {HOUSE_SEED}, {args.repeats} repeat(s), load {load_average()}")
-    print(f"{'':<22}" + "".join(f"{name:>20}" for name in table))
+    print(f"{'':<22}" + "".join(f"{name:>22}" for name in table))
     for key in keys:
-        print(f"{key:<28}" + "".join(f"{row[f'median_{key}']:>14.4f}      " for row in table.values()))
+        print(f"{key:<28}" + "".join(f"{row[f'median_{key}']:>14.4f}        " for row in table.values()))
     if not navmesh:
         print("(habitat_sim is not installed: no parity rows)")
     out = Path(args.out)
