@@ -205,7 +205,7 @@ def test_on_habitat_sims_navmesh_every_step_of_every_walk_is_the_same(pair) -> N
 
 def test_on_habitat_sims_navmesh_blocked_moves_end_where_habitat_sim_ends_them(pair) -> None:
     """try_step and try_step_no_sliding of one forward step (any heading) from points near obstacles, on
-    habitat-sim's navmesh: the port answers as habitat-sim does (measured: max difference ~2e-7 m)."""
+    habitat-sim's navmesh: the port answers as habitat-sim does (measured: bit for bit)."""
     _, hsim, emb, emb_nav = pair
     rng = np.random.default_rng(0)
     emb.pathfinder.seed(1)

@@ -5,6 +5,7 @@ comparison is in ``test_habitat_sim_parity.py``)."""
 from __future__ import annotations
 
 import shutil
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from habitat_extensions.embedded.worlds.navmesh import DetourNavMesh, NavMeshFor
 from habitat_extensions.embedded.worlds.scene_files import write_scene
 
 DATA = Path(__file__).parent / "data" / "navmesh"
+DNAV = ord("D") << 24 | ord("N") << 16 | ord("A") << 8 | ord("V")
 
 
 @pytest.fixture(scope="module")
@@ -59,9 +61,9 @@ def test_try_step_answers_as_habitat_sim_did(navmesh: DetourNavMesh, recorded: d
 
 def test_the_embedded_agent_walks_as_habitat_sims_did(recorded: dict, make_sim, tmp_path: Path) -> None:
     """The house's embedded scene with the navmesh beside it: the embedded simulator's agent takes the
-    recorded walks step for step as habitat-sim's agent did (positions to 0.1 mm, every collision; measured:
-    2.1e-5 m at worst, where an agent pinned in a corner is nudged by float32 rounding, 1.5e-6 elsewhere);
-    the same scene without the file moves on the embedded grid's geometry instead."""
+    recorded walks step for step as habitat-sim's agent did (positions to 1e-5 m, every collision; measured:
+    1.4e-6 m at worst, the headings' float32 rounding; computed in float64, a slide into a corner where two
+    wall points tie in float32 ended 2.1e-5 m off); the same scene without the file moves on the grid."""
     from habitat_extensions.conventions import quaternion_coeffs_from_yaw
 
     seed, lo, hi = (int(v) for v in recorded["house"])
@@ -78,7 +80,7 @@ def test_the_embedded_agent_walks_as_habitat_sims_did(recorded: dict, make_sim, 
         for step, (a, want, hit) in enumerate(zip(actions, positions, collided)):
             sim.step(int(a))
             got = np.asarray(sim.get_agent_state().position, dtype=np.float64)
-            assert got == pytest.approx(want, abs=1e-4), step
+            assert got == pytest.approx(want, abs=1e-5), step
             assert sim.previous_step_collided == bool(hit), step
             collisions += int(hit)
     assert collisions >= 100  # the walks slid along walls
@@ -86,12 +88,52 @@ def test_the_embedded_agent_walks_as_habitat_sims_did(recorded: dict, make_sim, 
     assert make_sim(glb, size=16, semantic=False).pathfinder.navmesh is None
 
 
+def _tile_offsets(data: bytes) -> dict[str, int]:
+    """Byte offsets in the fixture file of its tile, its polygons and its BV tree (Detour's layout)."""
+    tile = data.find(struct.pack("<i", DNAV))
+    counts = struct.unpack_from("<9i", data, tile + 24)  # polyCount ... offMeshConCount
+    polys = tile + 100 + counts[1] * 12
+    links = polys + counts[0] * 32
+    detail = links + counts[2] * 12
+    bv = detail + counts[3] * 12 + counts[4] * 12 + counts[5] * 4
+    return {"tile": tile, "polys": polys, "bv": bv, "poly_count": counts[0]}
+
+
+def test_polygons_the_filter_refuses_are_walls(
+    navmesh: DetourNavMesh, recorded: dict, tmp_path: Path
+) -> None:
+    """habitat-sim's filter passes walkable polygons only: with the polygon a free move ends on marked
+    disabled (flags 4, as habitat-sim marks zero-area ones), the same move stops short of it."""
+    data = bytearray((DATA / "house.navmesh").read_bytes())
+    at = _tile_offsets(bytes(data))
+    for start, target, slide in zip(recorded["starts"], recorded["targets"], recorded["try_step"]):
+        a, b = navmesh.find_nearest_poly(start)[0], navmesh.find_nearest_poly(target)[0]
+        if np.linalg.norm(slide - target) < 1e-6 and a != b:
+            break
+    struct.pack_into("<H", data, at["polys"] + b * 32 + 28, 4)  # dtPoly.flags
+    (tmp_path / "disabled.navmesh").write_bytes(bytes(data))
+    refused = DetourNavMesh.load(tmp_path / "disabled.navmesh")
+    assert not refused.passable[b] and refused.passable.sum() == navmesh.passable.sum() - 1
+    moved = refused.try_step(start, target)
+    assert np.linalg.norm(moved - target) > 1e-3
+    assert refused.find_nearest_poly(moved)[0] != b and refused.find_nearest_poly(target)[0] != b
+
+
 def test_a_damaged_navmesh_is_refused_by_name(tmp_path: Path, make_sim) -> None:
     data = (DATA / "house.navmesh").read_bytes()
+    at = _tile_offsets(data)
+    version1 = bytearray(data[:44])
+    struct.pack_into("<i", version1, 4, 1)  # version 1: the tile header right after the set header
+    bad_vert_count, bad_leaf = bytearray(data), bytearray(data)
+    bad_vert_count[at["polys"] + 30] = 7  # dtPoly.vertCount of polygon 0
+    struct.pack_into("<i", bad_leaf, at["bv"] + 12, at["poly_count"] + 5)  # dtBVNode.i of node 0
     cases = {
         "short.navmesh": data[:20],
         "not_mset.navmesh": b"XXXX" + data[4:],
         "truncated.navmesh": data[: len(data) // 2],
+        "version1_short.navmesh": bytes(version1),
+        "seven_vertices.navmesh": bytes(bad_vert_count),
+        "leaf_past_polygons.navmesh": bytes(bad_leaf),
     }
     for name, content in cases.items():
         (tmp_path / name).write_bytes(content)
