@@ -32,8 +32,14 @@ TINY = [
 ]
 
 
+ONE_ENV = "habitat_baselines.num_environments=1"  # one-episode evaluations: one process, one env worker
+
+
 def run(cwd: Path, *overrides: str, config: str = "cm2", timeout: int = 600) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "habitat_baselines.run", f"--config-name={config}", *TINY, *overrides]
+    """``python -m habitat_baselines.run`` with TINY, where ``overrides`` replace TINY's keys they name."""
+    keys = {o.split("=", 1)[0] for o in overrides}
+    tiny = [o for o in TINY if o.split("=", 1)[0] not in keys]
+    cmd = [sys.executable, "-m", "habitat_baselines.run", f"--config-name={config}", *tiny, *overrides]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
     proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
     assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
@@ -101,8 +107,9 @@ def test_train_eval_inference_end_to_end(workdir: Path) -> None:
         assert 0.0 <= stats["PCW"] <= 1.0 and stats["steps"] <= 12
     # Again with the same settings: nothing left to do. With another stop rule: evaluated again, the earlier
     # stats kept beside under their settings key.
+    # (One environment now, not two: the number of environments is not an evaluation setting.)
     same = ("habitat_baselines.evaluate=True", "habitat_baselines.test_episode_count=1",
-            "habitat.environment.max_episode_steps=12")  # fmt: skip
+            "habitat.environment.max_episode_steps=12", ONE_ENV)  # fmt: skip
     proc = run(workdir, *same)
     assert (proc.stdout + proc.stderr).count("already evaluated") == 2
     first = json.loads((workdir / "data/cm2/cm2/eval/stats_ckpt1_val_unseen.json").read_text())
@@ -128,6 +135,7 @@ def test_train_eval_inference_end_to_end(workdir: Path) -> None:
         "cm2.inference.enabled=True",
         "habitat_baselines.test_episode_count=2",
         "habitat.environment.max_episode_steps=10",
+        ONE_ENV,
     )
     predictions = json.loads((workdir / "data/cm2/cm2/predictions_test.json").read_text())
     assert len(predictions) == 2
@@ -168,6 +176,7 @@ def test_readme_variants_train_and_evaluate(workdir: Path, config: str, folder: 
         "habitat_baselines.evaluate=True",
         "habitat_baselines.test_episode_count=1",
         "habitat.environment.max_episode_steps=8",
+        ONE_ENV,
         config=config,
     )
     stats = json.loads((workdir / folder / "eval/stats_ckpt0_val_unseen.json").read_text())

@@ -18,7 +18,7 @@ from cm2_habitat.models import (
     RGBSegmentationUNet,
 )
 from cm2_habitat.models.map_encoder import one_hot_conv2d
-from cm2_habitat.models.precision import autocast, resolve_precision
+from cm2_habitat.models.precision import autocast, bfloat16_is_fast, resolve_precision
 from cm2_habitat.models.unet import concat_at_bottleneck
 from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES, NUM_WAYPOINTS
 from habitat_extensions.semantics import NUM_CM2_CLASSES
@@ -300,7 +300,14 @@ def overfit(
     return losses[0], losses[-1]
 
 
-@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+EMULATED_BF16 = pytest.mark.skipif(
+    not bfloat16_is_fast("cpu"),
+    reason="bf16 is emulated on this CPU (no AMX, no AVX512-BF16): 150 bf16 steps take ~110 s here, against ~15 "
+    "in fp32; cm2.train.precision=auto trains in fp32 on it, and test_training_speedups still trains under bf16",
+)
+
+
+@pytest.mark.parametrize("precision", ["float32", pytest.param("bfloat16", marks=EMULATED_BF16)])
 def test_overfitting_a_few_samples_drives_every_loss_term_down(precision: str) -> None:
     """Every head learns from the one joint loss (L_m summed over pixels as in the paper): the waypoint,
     occupancy and traversed terms fall tenfold in 150 steps, the 27-class semantic term at least halves.
