@@ -6,7 +6,9 @@ and ~6,900). ``save`` copies each training folder's newest resume state (the fil
 :func:`cm2_habitat.training.resume_source` picks: the resume point or the latest numbered checkpoint) and its loss
 log into ``<carry>/<work folder name>/``, beside a record of the dataset it trained on; the experiment runner
 (``python -m experiments.run --carry <carry>``) restores it before the training stage when the work folder is
-behind it. A world generated again by the same generator has the same dataset hash; another one is an error.
+behind it, and while the training runs it saves it every 30 minutes and when it ends (:class:`Keeper`), so a
+session cut off mid-training still leaves its latest resume point in the work tree. A world generated again
+by the same generator has the same dataset hash; another one is an error.
 
 What is carried is compact, ~44 MB for the large run's CM2-GT (7.3M weights) instead of the 88 MB resume file:
 the weights exactly, Adam's second moments in bf16 (a 0.4 % error on a running average over ~1,000 updates),
@@ -22,7 +24,9 @@ from __future__ import annotations
 import argparse
 import gzip
 import json
+import logging
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Optional
@@ -39,6 +43,9 @@ RECORD = "carry.json"
 LOSS_LOG = "losses.jsonl.gz"
 STATE = "state.pt"
 DROPPED = "exp_avg"  # Adam's first moment: rebuilt within ~20 updates, so not worth its 29 MB
+KEEP_EVERY_S = 1800.0  # how often a running training's state is carried (a save takes a few seconds)
+
+logger = logging.getLogger("experiments")
 
 
 def compact_optimizer(optimizer: dict[str, Any]) -> dict[str, Any]:
@@ -134,6 +141,51 @@ def restore(carry_root: Path, work_dir: Path, data_sha256: Optional[str]) -> Opt
     if (entry / LOSS_LOG).is_file():  # the trainer drops the lines past the resume point itself
         atomic_write_bytes(work_dir / "tb" / "losses.jsonl", gzip.decompress((entry / LOSS_LOG).read_bytes()))
     return record
+
+
+class Keeper:
+    """Carries ``work_dir``'s state every ``every_s`` seconds while a training runs, and once when it ends, so
+    a session cut off in the middle of a training leaves its latest resume point in the work tree::
+
+        with Keeper(work_dir, carry_root, data_sha256):
+            run_the_training()
+
+    A failed save is logged with its reason and does not stop the training; the last save's record or error
+    is in :attr:`record` / :attr:`error`."""
+
+    def __init__(
+        self, work_dir: Path, carry_root: Path, data_sha256: Optional[str], every_s: float = KEEP_EVERY_S
+    ) -> None:
+        if not every_s > 0:
+            raise ValueError(
+                f"the carry's save interval must be positive, got {every_s} s (--carry-every-min)"
+            )
+        self.work_dir, self.carry_root = work_dir, carry_root
+        self.data_sha256, self.every_s = data_sha256, every_s
+        self.record: Optional[dict[str, Any]] = None
+        self.error: Optional[Exception] = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name=f"carry {work_dir.name}", daemon=True)
+
+    def save(self) -> None:
+        try:
+            self.record, self.error = save(self.work_dir, self.carry_root, self.data_sha256), None
+        except (CarryError, OSError, RuntimeError) as err:  # a damaged or half-seen file: try again later
+            self.error = err
+            logger.warning(f"[carry] {self.work_dir.name}: not carried this time: {err}")
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.every_s):
+            self.save()
+
+    def __enter__(self) -> Keeper:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.save()
 
 
 def training_folders(work: Path) -> list[Path]:

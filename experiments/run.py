@@ -61,9 +61,12 @@ class Runner:
         force: Sequence[str] = (),
         data_root: Optional[Path] = None,
         carry_root: Optional[Path] = None,
+        carry_every_s: float = carry.KEEP_EVERY_S,
     ) -> None:
         self.budget, self.out, self.work, self.seed = budget, out, work, seed
-        self.carry_root = carry_root  # training states carried in the repository (experiments.carry)
+        # Training states carried in the repository (experiments.carry): restored before a training, saved
+        # every carry_every_s while it runs and when it ends.
+        self.carry_root, self.carry_every_s = carry_root, carry_every_s
         self.paths = bl.DataPaths(data_root or (bl.REPO / budget.data_root))
         self.dataset_params = self._existing_params() or budget.dataset.to_dict()
         self.variants = plan(budget, seed, self.dataset_params)
@@ -328,7 +331,16 @@ class Runner:
             "habitat_baselines.tensorboard_dir": str(wd / "tb"),
             "habitat_baselines.log_interval": max(1, min(25, updates // 20)),
         }
-        wall = cm2_runs.run_stage(spec["config_name"], o, self.work / "logs" / f"{v.name}.log")
+        log = self.work / "logs" / f"{v.name}.log"
+        if self.carry_root is None:
+            wall = cm2_runs.run_stage(spec["config_name"], o, log)
+        else:
+            with carry.Keeper(wd, self.carry_root, self.data_sha256(), self.carry_every_s) as keeper:
+                wall = cm2_runs.run_stage(spec["config_name"], o, log)
+            if keeper.record is not None:
+                logger.info(
+                    f"[carry] {v.name}: update {keeper.record['update']:,} carried to {self.carry_root}"
+                )
         ckpt = cm2_runs.latest_checkpoint(wd / "checkpoints")
         if ckpt is None:
             raise cm2_runs.StageError(f"training {v.name} left no checkpoint in {wd / 'checkpoints'}")
@@ -471,7 +483,14 @@ def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     p.add_argument(
         "--carry",
         default=None,
-        help="training states carried in the repository (python -m experiments.carry): restored before a training",
+        help="training states carried in the repository (python -m experiments.carry): restored before a "
+        "training, saved while it runs (--carry-every-min) and when it ends",
+    )
+    p.add_argument(
+        "--carry-every-min",
+        type=float,
+        default=carry.KEEP_EVERY_S / 60,
+        help="with --carry: minutes between two saves of a running training's state",
     )
     p.add_argument(
         "--force",
@@ -511,6 +530,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         force=args.force,
         data_root=data_root,
         carry_root=Path(args.carry) if args.carry else None,
+        carry_every_s=60 * args.carry_every_min,
     )
     default = list(budget.default_variants) if budget.default_variants else list(runner.variants)
     names = closure(runner.variants, args.only or default)

@@ -5,9 +5,9 @@
 # trainer from its resume point, evaluations per episode), so rerunning this after a kill carries on.
 #   bash scripts/large_run.sh                      # everything (days on 2 CPU cores; see results/large/README.md)
 #   bash scripts/large_run.sh --only cm2_gt        # one row and what it needs
-#   bash scripts/large_run.sh --save-carry         # carry every training's state into results/large/carry
-# On a new machine a training starts from the state carried in results/large/carry (experiments.carry): save it
-# before a session ends, and commit it.
+#   bash scripts/large_run.sh --save-carry         # carry every training's state into results/large/carry now
+# On a new machine a training starts from the state carried in results/large/carry (experiments.carry); a running
+# training saves its state there every 30 min (--carry-every-min) and when it ends. Commit it before a session ends.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK="${CM2_LARGE_WORK:-$HOME/.cache/cm2-habitat/large}"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -171,3 +172,56 @@ def test_a_state_without_optimizer_is_refused_by_name(tmp_path: Path) -> None:
     save_checkpoint(path, checkpoint)
     with pytest.raises(carry.CarryError, match=r"ckpt\.0\.pth has no optimizer state"):
         carry.save(run, tmp_path / "carry", "data-a")
+
+
+def _wait_for(condition, what: str, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.02)
+
+
+def test_a_running_training_is_carried_while_it_runs_and_when_it_ends(tmp_path: Path) -> None:
+    run, carried = tmp_path / "work" / FOLDER, tmp_path / "carry"
+    record = carried / FOLDER / carry.RECORD
+
+    def carried_update() -> int:
+        return json.loads(record.read_text())["update"] if record.is_file() else -1
+
+    with carry.Keeper(run, carried, "data-a", every_s=0.05) as keeper:  # saves every 0.05 s, and at the end
+        write_state(run, RESUME_POINT, 500, checkpoint_id=0)
+        _wait_for(lambda: carried_update() == 500, "the resume point at 500 was not carried while running")
+        # A state that cannot be carried is logged and kept as the error; the training goes on, and the carry
+        # keeps the last good state.
+        path = write_state(run, RESUME_POINT, 750, checkpoint_id=0)
+        broken = load_checkpoint_file(str(path))
+        del broken["optimizer"]
+        save_checkpoint(path, broken)
+        _wait_for(lambda: isinstance(keeper.error, carry.CarryError), "the failed save was not reported")
+        assert carried_update() == 500
+        write_state(run, RESUME_POINT, 1000, checkpoint_id=0)
+    assert carried_update() == 1000 and keeper.error is None and keeper.record["update"] == 1000
+    assert carry.restore(carried, tmp_path / "new" / FOLDER, "data-a")["update"] == 1000
+    with pytest.raises(ValueError, match="--carry-every-min"):
+        carry.Keeper(run, carried, "data-a", every_s=0)
+
+
+def test_the_runner_carries_what_its_training_stage_reached(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    carried = tmp_path / "carry"
+    runner = Runner(
+        BUDGETS["large"], tmp_path / "out", tmp_path / "work", data_root=tmp_path / "data", carry_root=carried
+    )
+    variant = runner.variants["model_cm2_gt"]
+
+    def stage(config_name: str, overrides: dict, log: Path) -> float:  # a training that reaches update 7
+        write_state(Path(overrides["habitat_baselines.checkpoint_folder"]).parent, RESUME_POINT, 7, 0)
+        return 0.0
+
+    monkeypatch.setattr(cm2_runs, "run_stage", stage)
+    monkeypatch.setattr(cm2_runs, "latest_checkpoint", lambda folder: Path(folder) / RESUME_POINT)
+    monkeypatch.setattr(cm2_runs, "learning_curves", lambda folder, batch: {})
+    runner._train(variant)  # the default interval (30 min) never elapses: this is the save at the end
+    record = json.loads((carried / runner.workdir(variant.name).name / carry.RECORD).read_text())
+    assert record["update"] == 7 and record["data_sha256"] == runner.data_sha256()
