@@ -9,10 +9,22 @@ from typing import Optional
 
 import pytest
 
+from cm2_habitat.models.precision import bfloat16_is_fast
 from habitat_extensions.embedded.worlds.house import generate_house
 from habitat_extensions.embedded.worlds.model import FLOOR_THICKNESS, WALL_THICKNESS, House, Room, SceneObject
 from habitat_extensions.embedded.worlds.scene_files import write_scene
 from habitat_extensions.semantics import MPCAT40_ID
+
+
+def skip_where_bf16_is_emulated(cost: str) -> pytest.MarkDecorator:
+    """Skips a bf16 test on a CPU without AMX or AVX512-BF16, where it costs ``cost`` and
+    ``cm2.train.precision=auto`` trains in fp32 anyway."""
+    return pytest.mark.skipif(
+        not bfloat16_is_fast("cpu"),
+        reason=f"bf16 is emulated on this CPU (no AMX, no AVX512-BF16): {cost}, "
+        "and cm2.train.precision=auto trains in fp32 on it",
+    )
+
 
 CORRIDOR_HALF_WIDTH = 1.0  # wall centre lines at x = +-1
 CORRIDOR_HALF_LENGTH = 5.0  # wall centre lines at z = +-5

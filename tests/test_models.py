@@ -7,6 +7,7 @@ import dataclasses
 import pytest
 import torch
 import torchvision
+from conftest import skip_where_bf16_is_emulated
 
 from cm2_habitat.models import (
     CM2,
@@ -18,7 +19,7 @@ from cm2_habitat.models import (
     RGBSegmentationUNet,
 )
 from cm2_habitat.models.map_encoder import one_hot_conv2d
-from cm2_habitat.models.precision import autocast, bfloat16_is_fast, resolve_precision
+from cm2_habitat.models.precision import autocast, resolve_precision
 from cm2_habitat.models.unet import concat_at_bottleneck
 from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES, NUM_WAYPOINTS
 from habitat_extensions.semantics import NUM_CM2_CLASSES
@@ -300,10 +301,8 @@ def overfit(
     return losses[0], losses[-1]
 
 
-EMULATED_BF16 = pytest.mark.skipif(
-    not bfloat16_is_fast("cpu"),
-    reason="bf16 is emulated on this CPU (no AMX, no AVX512-BF16): 150 bf16 steps take ~110 s here, against ~15 "
-    "in fp32; cm2.train.precision=auto trains in fp32 on it, and test_training_speedups still trains under bf16",
+EMULATED_BF16 = skip_where_bf16_is_emulated(
+    "150 bf16 steps take ~110 s here against ~15 in fp32 (test_training_speedups still trains under bf16)"
 )
 
 

@@ -12,6 +12,7 @@ import re
 import pytest
 import torch
 import torchvision
+from conftest import skip_where_bf16_is_emulated
 from omegaconf import OmegaConf
 
 from cm2_habitat.configs import CM2Config, model_config
@@ -24,7 +25,7 @@ from cm2_habitat.models import (
     MapEncoder,
     ResNetUNet,
 )
-from cm2_habitat.models.precision import autocast, bfloat16_is_fast, resolve_precision
+from cm2_habitat.models.precision import autocast, resolve_precision
 from cm2_habitat.registration import compose_config, register_all
 from habitat_extensions.conventions import NUM_WAYPOINTS
 from habitat_extensions.text import EMBEDDED_TEXT_MODEL
@@ -274,11 +275,7 @@ def test_overfitting_drives_every_loss_term_down_faithful() -> None:
     assert last["loss"] < first["loss"] / 3, (first, last)
 
 
-@pytest.mark.skipif(
-    not bfloat16_is_fast("cpu"),
-    reason="bf16 is emulated on this CPU (no AMX, no AVX512-BF16): these 3 full-size steps take ~17 min here, "
-    "and cm2.train.precision=auto trains in fp32 on it",
-)
+@skip_where_bf16_is_emulated("these 3 full-size steps take ~17 min here")
 def test_faithful_bf16_training_steps_at_full_size_stay_finite() -> None:
     """Two Adam steps of the trainer's bf16 autocast at 192 x 192, batch 2: every gradient finite, loss falls."""
     torch.manual_seed(0)
