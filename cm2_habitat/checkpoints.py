@@ -68,19 +68,35 @@ def list_checkpoints(folder: str) -> list[str]:
 
 # ---- RNG state -------------------------------------------------------------------------------------------------
 def rng_state() -> dict:
+    """This process's RNG states. On CUDA only its own GPU's (``cuda_device``): a rank draws on one GPU, and a run
+    may resume with other GPUs visible."""
     # The legacy global numpy RNG is what third-party code draws from, so it is the state to keep.
     state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}  # noqa: NPY002
     if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
+        state["cuda_device"] = torch.cuda.get_rng_state()
     return state
 
 
 def set_rng_state(state: dict) -> None:
+    """Restore :func:`rng_state`'s states. The GPU's: this process's current GPU gets ``cuda_device``, or its
+    own entry of the list of every visible GPU's (``cuda``) that older checkpoints hold, when that has one."""
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])  # noqa: NPY002
     random.setstate(state["python"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+    if not torch.cuda.is_available():
+        return
+    if "cuda_device" in state:
+        torch.cuda.set_rng_state(state["cuda_device"])
+    elif "cuda" in state and torch.cuda.current_device() < len(state["cuda"]):
+        torch.cuda.set_rng_state(state["cuda"][torch.cuda.current_device()])
+
+
+def rank_rng_state(saved: Any, rank: int) -> dict | None:
+    """Rank ``rank``'s RNG state in a checkpoint's ``extra_state["rng"]``: its entry of a distributed run's list,
+    a single process's state for rank 0; None where the checkpoint has none for it (more ranks than saved)."""
+    if isinstance(saved, list):
+        return saved[rank] if rank < len(saved) else None
+    return saved if rank == 0 else None
 
 
 # ---- map geometry ----------------------------------------------------------------------------------------------
@@ -251,6 +267,7 @@ __all__ = [
     "load_checkpoint_file",
     "load_weights",
     "model_from_checkpoint",
+    "rank_rng_state",
     "rng_state",
     "save_checkpoint",
     "set_rng_state",

@@ -19,9 +19,8 @@ from cm2_habitat.configs import STAGES, CM2Config, model_config
 from cm2_habitat.models.cm2 import MODEL_PRESETS, VARIANTS
 from cm2_habitat.models.map_encoder import MAP_ENCODER_STRIDE, MAP_ENCODER_TRUNCATIONS
 from cm2_habitat.models.map_predictor import UNET_KINDS
+from cm2_habitat.models.precision import PRECISIONS
 from cm2_habitat.observations import SEGMENTER_PLACES
-
-PRECISIONS = ("auto", "float32", "bfloat16")
 
 
 @dataclass(frozen=True)
@@ -103,6 +102,7 @@ RANGES: dict[str, Rule] = {
     "data.compression_level": Rule(lambda v: -1 <= v <= 9, "a zlib level in [-1, 9]"),
     "train.lr": POSITIVE,
     "train.batch_size": AT_LEAST_ONE,
+    "train.num_samples": Rule(lambda v: v == -1 or v >= 1, "-1 (habitat_baselines.num_updates) or >= 1"),
     "train.num_workers": NON_NEGATIVE,
     "train.max_grad_norm": NON_NEGATIVE,
     "train.weight_decay": NON_NEGATIVE,

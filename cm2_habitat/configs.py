@@ -48,6 +48,9 @@ class ModelConfig:
     use_start_heatmap: bool = True
     # A local torchvision resnet18 state dict initialising every ResNet18 (None: random init; never downloaded).
     imagenet_weights: Optional[str] = None
+    # How depth and labels become o_t and chi_hat: authors (ggeorgak11/CM2's map_utils.py) | plugin; None: authors
+    # for CM2 with the faithful preset, else plugin (cm2_habitat.observations.projection_rule, docs/fidelity.md).
+    projection: Optional[str] = None
     # From the preset unless set: attention heads / layers / feed-forward width (0: 4 x feature_dim), dropout,
     # map encoder truncation (layer2 | layer3), UNet kinds (resnet18 | plain) and the plain UNets' widths.
     num_heads: Optional[int] = None
@@ -80,6 +83,10 @@ class SegmenterConfig:
     # tests without a pretrained segmenter).
     use_gt_semantics: bool = False
     widths: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
+    # plain (the UNet of ``widths``) | resnet18 (the authors' ResNet18-encoder UNet, docs/fidelity.md), whose
+    # ResNet18 starts from ``pretrained``: a local torchvision resnet18 state dict (None: random initialisation).
+    architecture: str = "plain"
+    pretrained: Optional[str] = None
     use_depth: bool = False
     frames_path: str = "data/cm2/frames_lmdb"
     num_frames: int = 2000  # frames collected from train episodes for pretraining
@@ -126,7 +133,12 @@ class DataConfig:
 @dataclass
 class TrainConfig:
     lr: float = 2e-4
+    # Per rank: under torchrun / SLURM an update trains batch_size x ranks samples (DDP averages the gradients).
     batch_size: int = 8
+    # The training's length in samples over all ranks, with habitat_baselines.num_updates: -1 (habitat's
+    # convention): ceil(num_samples / (batch_size x ranks)) updates, the same samples on any number of GPUs.
+    # -1: habitat_baselines.num_updates updates of every rank.
+    num_samples: int = -1
     num_workers: int = 0
     max_grad_norm: float = 0.0  # 0: no clipping
     weight_decay: float = 0.0
@@ -182,7 +194,9 @@ class InferenceConfig:
     enabled: bool = False  # with habitat_baselines.evaluate=True: write the leaderboard predictions file
     split: str = "test"
     predictions_file: str = "data/cm2/predictions_{split}.json"
-    ckpt_path: str = ""  # default: habitat_baselines.eval_ckpt_path_dir
+    # default: habitat_baselines.eval_ckpt_path_dir. A folder means its newest checkpoint, not the best one on
+    # val_unseen: name the file to submit another.
+    ckpt_path: str = ""
 
 
 @dataclass

@@ -27,6 +27,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 import cm2_habitat.sensors  # noqa: F401  (registers CM2's lab sensor in the workers too)
+from cm2_habitat.local_ranks import available_cores
 from habitat_extensions.conventions import quaternion_to_coeffs
 from habitat_extensions.registration import register_all
 from habitat_extensions.task.follower import GreedyFollower
@@ -189,7 +190,7 @@ def leave_cores_to_workers(num_workers: int) -> int:
     samples/s). OMP_NUM_THREADS, when set, wins. Returns the thread count in use.
     """
     if "OMP_NUM_THREADS" not in os.environ:
-        spare = max(1, (os.cpu_count() or 1) - num_workers)
+        spare = max(1, available_cores() - num_workers)
         torch.set_num_threads(min(torch.get_num_threads(), spare))
     return torch.get_num_threads()
 
@@ -198,7 +199,7 @@ def use_all_cores() -> int:
     """This process's torch threads on every core (OMP_NUM_THREADS, when set, wins), for a main process whose
     env workers wait while it computes. Returns the thread count in use."""
     if "OMP_NUM_THREADS" not in os.environ:
-        torch.set_num_threads(os.cpu_count() or 1)
+        torch.set_num_threads(available_cores())
     return torch.get_num_threads()
 
 

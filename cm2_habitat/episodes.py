@@ -112,7 +112,8 @@ def episode_share(episode_ids: list[str], rank: int, world_size: int) -> list[st
 
 def gather_episode_results(local: dict[str, Any]) -> dict[str, Any]:
     """Every rank's ``{episode_id: result}`` merged (a collective: every rank calls it); ``local`` itself in a
-    single process. gloo's default 30 min timeout bounds how long a rank that is done waits for the others."""
+    single process. A rank that is done waits here for the others up to the group's timeout (evaluation's:
+    :data:`~cm2_habitat.local_ranks.EXCHANGE_TIMEOUT`)."""
     _, world_size = distributed_ranks()
     if world_size == 1:
         return dict(local)

@@ -71,8 +71,12 @@ def with_checkpoint_model(config: Any, checkpoint: dict) -> Any:
     if not (config.habitat_baselines.eval.use_ckpt_config and "cm2" in checkpoint["config"]):
         return config
     cfg = config.copy()
+    trained = checkpoint["config"]["cm2"]["model"]
     with read_write(cfg):
-        cfg.cm2.model = OmegaConf.merge(cfg.cm2.model, checkpoint["config"]["cm2"]["model"])
+        cfg.cm2.model = OmegaConf.merge(cfg.cm2.model, trained)
+        # A checkpoint trained before the projection rule was a setting was trained on the plugin's inputs.
+        if "projection" not in trained:
+            cfg.cm2.model.projection = "plugin"
     return cfg
 
 
@@ -387,7 +391,9 @@ def _evaluate_checkpoints_locked(config: Any, device: torch.device) -> list[dict
         evaluated: set[str] = set()
         damaged: list[str] = []
         while True:
-            pending = [p for p in list_checkpoints(path) if p not in evaluated]
+            # Rank 0's listing on every rank: a checkpoint written while the ranks list the folder must not
+            # give them different lists (and so different collectives).
+            pending = from_rank0([p for p in list_checkpoints(path) if p not in evaluated])
             for p in pending:
                 try:
                     results.append(evaluate_checkpoint(config, p, writer, device))

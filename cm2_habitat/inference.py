@@ -20,6 +20,7 @@ from cm2_habitat.configs import check_sensor_geometry
 from cm2_habitat.episodes import (
     distributed_ranks,
     episode_share,
+    from_rank0,
     gather_episode_results,
     run_episodes,
     split_episode_ids,
@@ -56,14 +57,18 @@ class InferenceAgent(PolicyAgent):
 
 
 def run_inference(config: Any, device: torch.device) -> str:
-    """Write the VLN-CE leaderboard predictions of ``cm2.inference.split`` (resumable per episode)."""
+    """Write the VLN-CE leaderboard predictions of ``cm2.inference.split`` (resumable per episode) with the
+    checkpoint ``cm2.inference.ckpt_path`` (else ``habitat_baselines.eval_ckpt_path_dir``); a folder means its
+    newest checkpoint, not the best one on val_unseen: name that one (from the evaluation's stats files) to
+    submit it."""
     inf = config.cm2.inference
     ckpt_path = inf.ckpt_path or config.habitat_baselines.eval_ckpt_path_dir
     if os.path.isdir(ckpt_path):
-        found = list_checkpoints(ckpt_path)
+        found = from_rank0(list_checkpoints(ckpt_path))  # one listing for every rank
         if not found:
             raise FileNotFoundError(f"no ckpt.<id>.pth checkpoints in {ckpt_path!r} for inference")
         ckpt_path = found[-1]
+        logger.info(f"leaderboard inference with the newest checkpoint of the folder: {ckpt_path}")
     checkpoint = load_checkpoint_file(ckpt_path)
     config = with_checkpoint_model(config, checkpoint)
     cfg = eval_config(config, inf.split, policy_only=True)

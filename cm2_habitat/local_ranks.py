@@ -15,18 +15,24 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable
+from datetime import timedelta
 from typing import Any
 
 import torch
 from habitat.config import read_write
 from habitat_baselines.rl.ddppo.ddp_utils import find_free_port
 
+# How long an evaluation rank that is done waits in the exchange of results for the others, which may still run
+# their episodes for hours (MP3D): far past torch's collective timeouts (NCCL 10 min, gloo 30 min).
+EXCHANGE_TIMEOUT = timedelta(days=7)
+
 # What a process launched by torchrun or SLURM has (then it is a rank already and starts no others).
 _LAUNCHER_VARIABLES = ("LOCAL_RANK", "SLURM_JOBID")
 
 
 def available_cores() -> int:
-    """The cores this process may run on (its CPU affinity, else the machine's)."""
+    """The cores this process may run on: its CPU affinity (what SLURM's and docker's cpusets leave it), else the
+    machine's."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
@@ -74,7 +80,11 @@ def _rank_main(
     torch.set_num_threads(threads)
     # gloo whatever the device: the ranks exchange only finished episodes' results (all_gather_object).
     torch.distributed.init_process_group(
-        "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=local_rank, world_size=processes
+        "gloo",
+        init_method=f"tcp://127.0.0.1:{port}",
+        rank=local_rank,
+        world_size=processes,
+        timeout=EXCHANGE_TIMEOUT,
     )
     try:
         target(config)
@@ -102,4 +112,4 @@ def run_local_ranks(target: Callable[[Any], Any], config: Any, processes: int) -
     )
 
 
-__all__ = ["available_cores", "local_process_count", "rank_config", "run_local_ranks"]
+__all__ = ["EXCHANGE_TIMEOUT", "available_cores", "local_process_count", "rank_config", "run_local_ranks"]

@@ -25,7 +25,15 @@ from cm2_habitat.models.map_encoder import one_hot_maps
 from cm2_habitat.models.targets import start_heatmap
 from habitat_extensions.conventions import MapGeometry, world_to_local
 from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES
-from habitat_extensions.task.mapping import CameraIntrinsics, GlobalMap, GroundProjector, ProjectedPoints
+from habitat_extensions.task.mapping import (
+    CameraIntrinsics,
+    GlobalMap,
+    GroundProjector,
+    ProjectedPoints,
+    authors_occupancy_evidence,
+    authors_projector,
+    check_projection_rule,
+)
 
 # Observation uuids (habitat's stock sensors and habitat_extensions.task.sensors).
 RGB, DEPTH = "rgb", "depth"
@@ -51,6 +59,25 @@ CAMERA_UUIDS = {
 }
 FREE_SPACE = CM2_CLASS_ID["free-space"]
 SEGMENTER_PLACES = ("auto", "main", "env_workers")  # cm2.segmenter.runs_in
+
+
+def projection_rule(cm2_cfg: Any) -> str:
+    """How depth and labels become o_t and chi_hat (:data:`~habitat_extensions.task.mapping.PROJECTION_RULES`):
+    ``cm2.model.projection`` if set, else the authors' for CM2 with the ``faithful`` preset and the plugin's
+    otherwise (the ``cpu_small`` configs, and CM2-GT, whose only projected map is its planner's o_t)."""
+    rule = cm2_cfg.model.get("projection")
+    if rule is None:
+        # No preset: a config from before presets, whose network is cpu_small (configs.LEGACY_MODEL_PRESET).
+        faithful_cm2 = cm2_cfg.model.get("preset") == "faithful" and cm2_cfg.model.variant == "cm2"
+        rule = "authors" if faithful_cm2 else "plugin"
+    rule = check_projection_rule(str(rule), "cm2.model.projection")
+    if rule == "authors" and cm2_cfg.model.variant == "cm2" and cm2_cfg.segmenter.use_gt_semantics:
+        raise ValueError(
+            "cm2.segmenter.use_gt_semantics gives chi_hat as class ids (the plugin's projection); with "
+            "cm2.model.projection=authors chi_hat is the segmenter's class histograms: set "
+            "cm2.model.projection=plugin or cm2.segmenter.use_gt_semantics=False"
+        )
+    return rule
 
 
 def segmenter_runs_in_env_workers(cm2_cfg: Any) -> bool:
@@ -117,7 +144,10 @@ def quantize(probs: torch.Tensor) -> torch.Tensor:
     return (probs.clamp(0, 1) * 255.0).round().to(torch.uint8)
 
 
-_MISSING_SEGMENTER_HINT = "run the segmenter stage (--config-name=rgb_segmentation) first, or set cm2.segmenter.use_gt_semantics=True"
+_MISSING_SEGMENTER_HINT = (
+    "run the segmenter stage first (--config-name=rgb_segmentation for the embedded configs, "
+    "--config-name=mp3d/rgb_segmentation for config/mp3d/), or set cm2.segmenter.use_gt_semantics=True"
+)
 
 
 def load_segmenter(
@@ -134,7 +164,12 @@ def load_segmenter(
         raise FileNotFoundError(f"segmenter checkpoint {path!r} ({setting}) does not exist: {hint}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
-        net = RGBSegmentationUNet(use_depth=bool(state["use_depth"]), widths=tuple(state["widths"]))
+        # A checkpoint that names no architecture holds the plain UNet (the only one before the choice).
+        net = RGBSegmentationUNet(
+            use_depth=bool(state["use_depth"]),
+            widths=tuple(state["widths"]),
+            architecture=str(state.get("architecture", "plain")),
+        )
         net.load_state_dict(state["state_dict"])
     except Exception as err:
         raise ValueError(f"segmenter checkpoint {path!r} ({setting}) is unusable: {err}") from err
@@ -176,6 +211,21 @@ def segment_logits(
     return logits
 
 
+def authors_chi_hat(
+    projector: GroundProjector, labels: torch.Tensor, points: ProjectedPoints
+) -> torch.Tensor:
+    """The authors' chi_hat of per-pixel class ids (B, H, W) through ``points``: (B, 27, S, S) uint8, the quantized
+    :meth:`~habitat_extensions.task.mapping.GroundProjector.label_histograms` (written on the cells with points
+    only: the same values at a fraction of the dense passes)."""
+    s = projector.geometry.size
+    uniform = quantize(torch.tensor(1.0 / NUM_CM2_CLASSES))
+    out = torch.empty(labels.shape[0], NUM_CM2_CLASSES, s * s, dtype=torch.uint8, device=labels.device)
+    out.copy_(uniform.expand_as(out))
+    for env, (cells, hist) in enumerate(projector.label_histogram_cells(labels, NUM_CM2_CLASSES, points)):
+        out[env][:, cells] = quantize(hist)
+    return out.view(-1, NUM_CM2_CLASSES, s, s)
+
+
 def segmented_chi_hat(
     segmenter: RGBSegmentationUNet,
     projector: GroundProjector,
@@ -183,11 +233,16 @@ def segmented_chi_hat(
     depth: torch.Tensor,
     points: ProjectedPoints,
     downsample: int = 1,
+    rule: str = "plugin",
 ) -> torch.Tensor:
-    """chi_hat (B, S, S) uint8 class ids: the segmenter's per-pixel class probabilities of RGB (B, H, W, 3)
-    uint8 ground-projected through the depth observation (B, 1, H, W) whose points are ``points`` (a cell's
-    most probable class over its points, objects over free-space)."""
+    """chi_hat of RGB (B, H, W, 3) uint8 ground-projected through the depth observation (B, 1, H, W) whose
+    points are ``points``. ``rule`` "plugin": (B, S, S) uint8 class ids, a cell's most probable class over its
+    points' segmenter probabilities, objects over free-space; "authors": (B, 27, S, S) uint8 quantized class
+    histograms of the segmenter's per-pixel most probable classes (uniform 1/27 where no point fell;
+    ``projector`` is then :func:`~habitat_extensions.task.mapping.authors_projector`'s)."""
     logits = segment_logits(segmenter, rgb, projector.camera.metric_depth(depth), downsample)
+    if check_projection_rule(rule) == "authors":
+        return authors_chi_hat(projector, logits.argmax(1), points)
     return projector.project_labels(logits, NUM_CM2_CLASSES, points, free_class=FREE_SPACE, softmax=True).ids
 
 
@@ -205,11 +260,17 @@ class ObservationMapper:
         global_size: int | None = None,
         segmenter_downsample: int = 1,
         semantic_projection: bool = True,
+        projection: str = "plugin",
     ) -> None:
+        """projection: the rule of o_t and chi_hat (:func:`projection_rule`)."""
         self.geometry, self.device = geometry, device
         # False (CM2-GT, whose input is the ground-truth map): no chi_hat, no segmenter.
         self.semantic_projection = semantic_projection
-        self.projector = GroundProjector(camera, geometry, device=device)
+        self.projection = check_projection_rule(projection, "projection")
+        if self.projection == "authors":
+            self.projector = authors_projector(camera, geometry, device=device)
+        else:
+            self.projector = GroundProjector(camera, geometry, device=device)
         # Large enough for a 500-step episode (125 m of travel is unlikely; VLN-CE paths are ~10 m).
         self.global_map = GlobalMap(
             num_envs,
@@ -217,6 +278,7 @@ class ObservationMapper:
             cell_size=geometry.cell_size,
             egocentric=geometry,
             device=device,
+            rule=self.projection,
         )
         # chi_hat: read from the observation ``chi_hat_uuid`` if given, else segmented here.
         self.segmenter, self.chi_hat_uuid = segmenter, chi_hat_uuid
@@ -236,14 +298,20 @@ class ObservationMapper:
     @torch.no_grad()
     def step(self, observations: dict[str, torch.Tensor], reset: torch.Tensor) -> dict[str, torch.Tensor]:
         """reset (B,) bool: first step of a new episode. Returns uint8 "occupancy_input" (B, 3, S, S) quantized
-        accumulated occupancy and (unless built without) "semantic_projection" (B, S, S) chi_hat class ids of
-        this frame: new tensors, never views of ``observations``."""
+        accumulated occupancy and (unless built without) "semantic_projection", chi_hat of this frame: (B, S, S)
+        class ids (plugin rule) or (B, 27, S, S) quantized class histograms (authors' rule). New tensors, never
+        views of ``observations``."""
         if reset.any():
             self.global_map.reset(torch.nonzero(reset).flatten().tolist())
         depth = observations[DEPTH].to(self.device).float().permute(0, 3, 1, 2)  # (B, 1, H, W)
         pose = observations[RELATIVE_POSE].to(self.device).float()
         points = self.projector.points(depth)
-        self.global_map.update(self.projector.occupancy_from_points(points).ids, pose)
+        if self.projection == "authors":
+            self.global_map.update_evidence(
+                authors_occupancy_evidence(self.projector.occupancy_counts(points)), pose
+            )
+        else:
+            self.global_map.update(self.projector.occupancy_from_points(points).ids, pose)
         occupancy = quantize(self.global_map.egocentric_crop(pose, self.geometry.size).probs)
         if not self.semantic_projection:
             return {"occupancy_input": occupancy}
@@ -264,6 +332,7 @@ class ObservationMapper:
                 depth,
                 points,
                 self.segmenter_downsample,
+                self.projection,
             )
         return {"occupancy_input": occupancy, "semantic_projection": chi}
 
@@ -273,16 +342,21 @@ def model_inputs(
 ) -> dict[str, torch.Tensor]:
     """uint8 maps + relative poses -> the float tensors CM2 takes, batched (B, ...) or one sample.
 
-    maps: "occupancy_input" (..., 3, S, S) quantized probabilities and "semantic_projection" (..., S, S) chi_hat
-    class ids for ``cm2``; "gt_semantic" (..., S, S) ground-truth class ids for ``cm2_gt``. pose: (..., 3) the
-    agent's pose in the episode-start frame. Returns "occupancy_input" (..., 3, S, S) and "semantic_projection"
+    maps: "occupancy_input" (..., 3, S, S) quantized probabilities and "semantic_projection" chi_hat for
+    ``cm2``, (..., S, S) class ids (one-hot here) or (..., 27, S, S) quantized class histograms (the authors'
+    rule; de-quantized here), told apart by the batch dims of ``pose``; "gt_semantic" (..., S, S) ground-truth
+    class ids for ``cm2_gt``. pose: (..., 3) the agent's pose in the episode-start frame. Returns "occupancy_input" (..., 3, S, S) and "semantic_projection"
     (..., 27, S, S) (cm2) or "semantic_map_gt" (..., S, S) int64 class ids (cm2_gt), and "start_heatmap"
     (..., 1, u, v).
     """
     out: dict[str, torch.Tensor] = {}
     if variant == "cm2":
         out["occupancy_input"] = maps["occupancy_input"].float() / 255.0
-        out["semantic_projection"] = one_hot_maps(maps["semantic_projection"], NUM_CM2_CLASSES)
+        chi = maps["semantic_projection"]
+        if chi.dim() == pose.dim() + 2:  # (..., 27, S, S) histograms
+            out["semantic_projection"] = chi.float() / 255.0
+        else:
+            out["semantic_projection"] = one_hot_maps(chi, NUM_CM2_CLASSES)
     else:
         if maps.get("gt_semantic") is None:
             raise KeyError(
@@ -312,6 +386,7 @@ __all__ = [
     "SEMANTIC",
     "SEMANTIC_FRAME",
     "ObservationMapper",
+    "authors_chi_hat",
     "camera_of",
     "chi_hat_observation",
     "keep_observations",
@@ -320,6 +395,7 @@ __all__ = [
     "main_process_segmenter",
     "model_inputs",
     "policy_observations",
+    "projection_rule",
     "quantize",
     "segment_logits",
     "segmented_chi_hat",

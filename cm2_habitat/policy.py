@@ -34,6 +34,7 @@ from cm2_habitat.observations import (
     chi_hat_observation,
     main_process_segmenter,
     model_inputs,
+    projection_rule,
 )
 from cm2_habitat.planner import FMMPlanner, PlannerConfig
 from habitat_extensions.conventions import Action, Occupancy, local_to_world, world_to_local
@@ -84,6 +85,7 @@ class CM2Policy(nn.Module, Policy):
             self.device,
             segmenter_downsample=int(cm2_cfg.segmenter.input_downsample),
             semantic_projection=self.variant == "cm2",
+            projection=projection_rule(cm2_cfg),
         )
         c = cm2_cfg.controller
         local_policy = None
@@ -183,7 +185,8 @@ class CM2Policy(nn.Module, Policy):
         observed_occupied = (occ[1] > occ[2]) & (occ[0] < 0.5)
         obstacles = observed_occupied.cpu().numpy()
         if occupied_prob is not None:
-            unobserved = (occ[0] >= 0.5).cpu().numpy()
+            # Void at least as probable as either class: [1, 0, 0] (plugin rule) or uniform (authors' rule).
+            unobserved = ((occ[0] >= occ[1]) & (occ[0] >= occ[2])).cpu().numpy()
             obstacles |= unobserved & (
                 occupied_prob.cpu().numpy() > self.cfg.controller.predicted_occupied_threshold
             )

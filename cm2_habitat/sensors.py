@@ -26,11 +26,13 @@ from cm2_habitat.observations import (
     SEGMENTED_SEMANTICS,
     chi_hat_observation,
     load_segmenter,
+    projection_rule,
     segmented_chi_hat,
 )
 from habitat_extensions.conventions import DEFAULT_MAP
 from habitat_extensions.semantics import NUM_CM2_CLASSES
 from habitat_extensions.task.configs import ProjectedOccupancySensorConfig
+from habitat_extensions.task.mapping import GroundProjector, authors_projector, check_projection_rule
 from habitat_extensions.task.sensors import GroundProjectionMixin, check_paired_cameras
 from habitat_extensions.utils import config_get
 
@@ -41,13 +43,16 @@ _KEY = f"habitat.task.lab_sensors.{SEGMENTED_SEMANTICS}"
 class SegmentedSemanticsSensorConfig(ProjectedOccupancySensorConfig):
     """The segmenter in ``checkpoint`` (written by the segmenter stage) on camera ``rgb_sensor_uuid``, its input
     downsampled ``input_downsample`` x, weights at ``precision`` (float32 | bfloat16 | auto), projected through
-    the depth camera ``depth_sensor_uuid`` (which must pair its pixels with the RGB camera's)."""
+    the depth camera ``depth_sensor_uuid`` (which must pair its pixels with the RGB camera's) by the projection
+    rule ``projection`` (plugin | authors: ``cm2.model.projection``, whose authors' rule ignores the height
+    bands and point counts here)."""
 
     type: str = "SegmentedSemanticsSensor"
     rgb_sensor_uuid: str = RGB
     checkpoint: str = "data/cm2/segmenter.pth"
     precision: str = "auto"
     input_downsample: int = 1
+    projection: str = "plugin"
 
 
 ConfigStore.instance().store(
@@ -61,7 +66,9 @@ ConfigStore.instance().store(
 @registry.register_sensor
 class SegmentedSemanticsSensor(GroundProjectionMixin, Sensor):
     """chi_hat of the current frame: (S, S) uint8 CM2 class ids (0 void) of the segmenter's per-pixel
-    probabilities, ground-projected (a cell's most probable class over its points, objects over free-space)."""
+    probabilities, ground-projected (a cell's most probable class over its points, objects over free-space); by
+    the authors' rule (27, S, S) uint8 quantized per-cell class histograms
+    (:func:`~cm2_habitat.observations.segmented_chi_hat`)."""
 
     cls_uuid: str = SEGMENTED_SEMANTICS
 
@@ -79,6 +86,15 @@ class SegmentedSemanticsSensor(GroundProjectionMixin, Sensor):
             hint="set it to a checkpoint the segmenter stage (--config-name=rgb_segmentation) wrote",
         )
         self._downsample = int(config_get(config, "input_downsample", 1))
+        self._rule = check_projection_rule(
+            str(config_get(config, "projection", "plugin")), f"{_KEY}.projection"
+        )
+
+    def _get_projector(self) -> GroundProjector:
+        projector = super()._get_projector()
+        if self._rule == "authors" and projector.depth_range is None:
+            self._projector = projector = authors_projector(projector.camera, projector.geometry)
+        return projector
 
     def _get_uuid(self, *args: Any, **kwargs: Any) -> str:
         return self.cls_uuid
@@ -88,6 +104,8 @@ class SegmentedSemanticsSensor(GroundProjectionMixin, Sensor):
 
     def _get_observation_space(self, *args: Any, **kwargs: Any) -> spaces.Box:
         s = int(config_get(self.config, "map_size", DEFAULT_MAP.size))
+        if str(config_get(self.config, "projection", "plugin")) == "authors":
+            return spaces.Box(low=0, high=255, shape=(NUM_CM2_CLASSES, s, s), dtype=np.uint8)
         return spaces.Box(low=0, high=NUM_CM2_CLASSES - 1, shape=(s, s), dtype=np.uint8)
 
     @torch.no_grad()
@@ -98,7 +116,8 @@ class SegmentedSemanticsSensor(GroundProjectionMixin, Sensor):
         rgb = torch.as_tensor(np.asarray(observations[uuid])[None, ..., :3])  # (1, H, W, 3) uint8
         projector, depth = self._get_projector(), self._depth(observations)
         points = projector.points(depth)
-        return segmented_chi_hat(self._segmenter, projector, rgb, depth, points, self._downsample)[0].numpy()
+        chi = segmented_chi_hat(self._segmenter, projector, rgb, depth, points, self._downsample, self._rule)
+        return chi[0].numpy()
 
 
 def add_segmenter_sensor(config: Any) -> Any:
@@ -115,6 +134,7 @@ def add_segmenter_sensor(config: Any) -> Any:
         "checkpoint": str(cm2.segmenter.checkpoint),
         "precision": str(cm2.eval.precision),
         "input_downsample": int(cm2.segmenter.input_downsample),
+        "projection": projection_rule(cm2),
     }
     cfg = config.copy()
     with read_write(cfg):

@@ -34,6 +34,7 @@ from cm2_habitat.checkpoints import (
     list_checkpoints,
     load_checkpoint_file,
     load_weights,
+    rank_rng_state,
     rng_state,
     save_checkpoint,
     set_rng_state,
@@ -53,7 +54,7 @@ from cm2_habitat.data.frames import FrameDataset
 from cm2_habitat.data.ground_truth import GroundTruthSampleDataset
 from cm2_habitat.data.store_settings import check_store_for_training
 from cm2_habitat.models import CM2, CM2Loss, ConfusionMatrix, PCWMeter, RGBSegmentationUNet, decode_waypoints
-from cm2_habitat.models.precision import autocast, resolve_precision
+from cm2_habitat.models.precision import autocast, grad_scaler, resolve_precision
 from cm2_habitat.pictures import training_example_image
 from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES, MapGeometry
 from habitat_extensions.semantics import NUM_CM2_CLASSES
@@ -91,9 +92,15 @@ def train_segmenter(config: Any, device: torch.device) -> None:
     seg = config.cm2.segmenter
     seed_everything(int(config.cm2.seed))
     dataset = FrameDataset(seg.frames_path, use_depth=seg.use_depth, downsample=seg.input_downsample)
-    net = RGBSegmentationUNet(use_depth=seg.use_depth, widths=tuple(seg.widths)).to(device)
+    net = RGBSegmentationUNet(
+        use_depth=seg.use_depth,
+        widths=tuple(seg.widths),
+        architecture=str(seg.get("architecture", "plain")),
+        pretrained=seg.get("pretrained"),
+    ).to(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=seg.lr)
     train_dtype = resolve_precision(config.cm2.train.precision, device, "cm2.train.precision")
+    scaler = grad_scaler(train_dtype, device)
     generator = torch.Generator().manual_seed(int(config.cm2.seed))
     log_every = max(1, config.habitat_baselines.log_interval)
     with open_writer(config, Ranks()) as writer:
@@ -108,34 +115,36 @@ def train_segmenter(config: Any, device: torch.device) -> None:
             if not torch.isfinite(loss):
                 raise NonFiniteLossError(f"segmenter loss is {loss.item()} at update {update}")
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
             if update % log_every == 0:
                 accuracy = (logits.argmax(1) == labels).float().mean().item()
                 writer.add_scalar("segmenter/loss", loss.item(), update)
                 writer.add_scalar("segmenter/pixel_accuracy", accuracy, update)
-    atomic_torch_save(
-        {
-            "state_dict": net.state_dict(),
-            "use_depth": bool(seg.use_depth),
-            "widths": list(seg.widths),
-            "num_updates": int(seg.num_updates),
-        },
-        seg.checkpoint,
-    )
+    state = {
+        "state_dict": net.state_dict(),
+        "use_depth": bool(seg.use_depth),
+        "widths": list(seg.widths),
+        "num_updates": int(seg.num_updates),
+    }
+    if net.architecture != "plain":  # a plain segmenter's file stays as it was (stores record its sha256)
+        state["architecture"] = net.architecture
+    atomic_torch_save(state, seg.checkpoint)
     logger.info(f"segmenter saved to {seg.checkpoint}")
 
 
 # ---- CM2 training: the pieces with state ---------------------------------------------------------------------
 @dataclass
 class Progress:
-    """Where training stands: the next update, samples this rank has consumed, the next checkpoint id and the
-    checkpoint it resumed from (None: a fresh run)."""
+    """Where training stands: the next update, samples this rank has consumed, samples every rank together has
+    trained, the next checkpoint id and the checkpoint it resumed from (None: a fresh run)."""
 
     update: int = 0
     samples_seen: int = 0
     next_checkpoint_id: int = 0
     last_checkpoint: str | None = None
+    samples_total: int = 0
 
 
 RESUME_POINT = "resume.pth"  # beside the numbered checkpoints; list_checkpoints never lists it
@@ -162,9 +171,16 @@ def resume_source(folder: str) -> tuple[str, dict] | None:
     return (latest, load_checkpoint_file(latest)) if latest is not None else None
 
 
-def resume(folder: str, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ranks) -> Progress:
-    """Load the newest state of ``folder`` (:func:`resume_source`: weights, optimizer, this rank's RNG state), if
-    there is one."""
+def resume(
+    folder: str,
+    model: CM2,
+    optimizer: torch.optim.Optimizer,
+    ranks: Ranks,
+    scaler: torch.amp.GradScaler | None = None,
+) -> Progress:
+    """Load the newest state of ``folder`` (:func:`resume_source`: weights, optimizer, gradient scaler, this
+    rank's RNG state), if there is one. A rank the checkpoint has no RNG state for (a run resumed on more ranks
+    than it was saved with) keeps the state its seed gave it."""
     source = resume_source(folder)
     if source is None:
         return Progress()
@@ -178,13 +194,21 @@ def resume(folder: str, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ran
         raise ValueError(f"checkpoint {path!r} has no optimizer state to resume from (not a run's latest)")
     optimizer.load_state_dict(checkpoint["optimizer"])
     extra = checkpoint["extra_state"]
-    rng = extra["rng"]
-    set_rng_state(rng[ranks.rank] if isinstance(rng, list) and len(rng) > ranks.rank else rng)
+    if scaler is not None and scaler.is_enabled() and "grad_scaler" in checkpoint:
+        scaler.load_state_dict(checkpoint["grad_scaler"])
+    state = rank_rng_state(extra["rng"], ranks.rank)
+    if state is not None:
+        set_rng_state(state)
+    else:
+        logger.warning(f"{path} has no RNG state for rank {ranks.rank}: it keeps the one its seed gave it")
     logger.info(f"resuming from {path} at update {int(extra['update'])}")
     # A resume point records the id the next numbered checkpoint gets; a numbered checkpoint its own.
     next_id = int(extra["checkpoint_id"]) + (0 if os.path.basename(path) == RESUME_POINT else 1)
+    samples_seen = int(extra["samples_seen"])
+    # Checkpoints without the total were written by ranks that all trained samples_seen each.
+    samples_total = int(extra.get("samples_total", samples_seen * int(extra.get("world_size", 1))))
     return Progress(
-        int(extra["update"]), int(extra["samples_seen"]), next_id, checkpoints[-1] if checkpoints else None
+        int(extra["update"]), samples_seen, next_id, checkpoints[-1] if checkpoints else None, samples_total
     )
 
 
@@ -193,11 +217,17 @@ class CheckpointWriter:
     frozen encoder's record, the geometry, the config, the optimizer (dropped from the previous checkpoint)."""
 
     def __init__(
-        self, config: Any, model: CM2, optimizer: torch.optim.Optimizer, ranks: Ranks, progress: Progress
+        self,
+        config: Any,
+        model: CM2,
+        optimizer: torch.optim.Optimizer,
+        ranks: Ranks,
+        progress: Progress,
+        scaler: torch.amp.GradScaler | None = None,
     ):
         self.folder = config.habitat_baselines.checkpoint_folder
         self.config = OmegaConf.to_container(config, resolve=True)
-        self.model, self.optimizer, self.ranks = model, optimizer, ranks
+        self.model, self.optimizer, self.ranks, self.scaler = model, optimizer, ranks, scaler
         self.next_id, self.previous = progress.next_checkpoint_id, progress.last_checkpoint
         self.text_encoder = text_encoder_record(model)  # the frozen weights never change: hash them once
 
@@ -209,10 +239,10 @@ class CheckpointWriter:
             states = gathered
         return states
 
-    def save(self, update: int, samples_seen: int) -> str:
+    def save(self, update: int, samples_seen: int, samples_total: int | None = None) -> str:
         """Checkpoint the state after ``update`` updates as ``ckpt.<id>.pth``; returns the path. The resume point,
         now behind it, is removed."""
-        checkpoint = self._state(update, samples_seen)
+        checkpoint = self._state(update, samples_seen, samples_total)
         path = os.path.join(self.folder, f"ckpt.{self.next_id}.pth")
         if self.ranks.rank == 0:
             save_checkpoint(path, checkpoint, previous=self.previous)
@@ -220,17 +250,18 @@ class CheckpointWriter:
         self.next_id, self.previous = self.next_id + 1, path
         return path
 
-    def save_resume_point(self, update: int, samples_seen: int) -> str:
+    def save_resume_point(self, update: int, samples_seen: int, samples_total: int | None = None) -> str:
         """The state after ``update`` updates as the folder's resume point (replaced atomically)."""
-        checkpoint = self._state(update, samples_seen)
+        checkpoint = self._state(update, samples_seen, samples_total)
         path = os.path.join(self.folder, RESUME_POINT)
         if self.ranks.rank == 0:
             save_checkpoint(path, checkpoint)
         return path
 
-    def _state(self, update: int, samples_seen: int) -> dict:
-        """Everything a run resumes from (a collective under DDP: every rank calls it)."""
-        return {
+    def _state(self, update: int, samples_seen: int, samples_total: int | None = None) -> dict:
+        """Everything a run resumes from (a collective under DDP: every rank calls it); the fp16 gradient
+        scaler's state only when it is active."""
+        state = {
             "state_dict": trainable_state_dict(self.model),
             "text_encoder": self.text_encoder,
             "geometry": geometry_record(self.model.config.geometry),
@@ -245,6 +276,11 @@ class CheckpointWriter:
                 "time": time.time(),
             },
         }
+        if samples_total is not None:  # every rank's samples together (a run may resume on other GPU counts)
+            state["extra_state"]["samples_total"] = samples_total
+        if self.scaler is not None and self.scaler.is_enabled():
+            state["grad_scaler"] = self.scaler.state_dict()
+        return state
 
 
 class LossLog:
@@ -308,17 +344,27 @@ class TrainMeters:
 
 # ---- CM2 training: the steps ---------------------------------------------------------------------------------
 def make_loader(
-    dataset: torch.utils.data.Dataset, config: Any, ranks: Ranks, start_sample: int
+    dataset: torch.utils.data.Dataset,
+    config: Any,
+    ranks: Ranks,
+    start_sample: int,
+    device: torch.device | str = "cpu",
 ) -> torch.utils.data.DataLoader:
+    """This rank's batches from ``start_sample`` on, made by ``cm2.train.num_workers`` worker processes (the same
+    batches as in this process: the order is the sampler's, each sample a function of its index alone), in pinned
+    memory when they go to a GPU (so that ``to_device``'s copies are asynchronous)."""
     seed, tc = int(config.cm2.seed), config.cm2.train
     sampler = ResumableBatchSampler(
         len(dataset), int(tc.batch_size), seed, ranks.rank, ranks.world_size, start_sample=start_sample
     )
+    workers = int(tc.num_workers)
     return torch.utils.data.DataLoader(
         dataset,
         batch_sampler=sampler,
         collate_fn=collate,
-        num_workers=int(tc.num_workers),
+        num_workers=workers,
+        pin_memory=torch.device(device).type == "cuda",
+        persistent_workers=workers > 0,
         generator=torch.Generator().manual_seed(seed),
     )
 
@@ -336,11 +382,34 @@ def to_device(
     }
 
 
-def checkpoint_interval(hb: Any) -> int:
-    """Updates between checkpoints: ``checkpoint_interval``, or ``num_updates / num_checkpoints`` when <= 0."""
+def planned_updates(config: Any, world_size: int, progress: Progress | None = None) -> int:
+    """How many updates the training runs. ``cm2.train.batch_size`` is per rank, so an update of ``world_size``
+    ranks trains ``batch_size x world_size`` samples: ``habitat_baselines.num_updates`` updates, or, with
+    ``cm2.train.num_samples`` set and ``num_updates: -1`` (habitat's convention for a length given another way),
+    ``ceil(num_samples / (batch_size x world_size))``: the same samples on any number of GPUs. A run resumed
+    (``progress``) trains the samples still missing, at its own number of ranks."""
+    hb, tc = config.habitat_baselines, config.cm2.train
+    updates, samples = int(hb.num_updates), int(tc.num_samples)
+    if (updates > 0) == (samples > 0):
+        raise ValueError(
+            f"set one training length: habitat_baselines.num_updates ({updates}) or cm2.train.num_samples "
+            f"({samples}), the other -1"
+        )
+    if updates > 0:
+        return updates
+    per_update = int(tc.batch_size) * world_size
+    if progress is None:
+        return max(1, math.ceil(samples / per_update))
+    return progress.update + max(0, math.ceil((samples - progress.samples_total) / per_update))
+
+
+def checkpoint_interval(hb: Any, num_updates: int | None = None) -> int:
+    """Updates between checkpoints: ``checkpoint_interval``, or ``num_updates / num_checkpoints`` when <= 0
+    (``num_updates``: :func:`planned_updates`; None: ``hb.num_updates``)."""
     interval = int(hb.checkpoint_interval)
     if interval <= 0:
-        interval = max(1, math.ceil(int(hb.num_updates) / max(1, int(hb.num_checkpoints))))
+        total = int(hb.num_updates) if num_updates is None else num_updates
+        interval = max(1, math.ceil(total / max(1, int(hb.num_checkpoints))))
     return interval
 
 
@@ -380,6 +449,8 @@ def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
     hb, tc = config.habitat_baselines, config.cm2.train
     seed_everything(int(config.cm2.seed) + ranks.rank)
     if tc.deterministic:
+        if device.type == "cuda":  # cuBLAS is deterministic only with a fixed workspace (CUDA's docs)
+            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
         torch.use_deterministic_algorithms(True)
     model = CM2(model_config(config.cm2)).to(device)
     if tc.channels_last:
@@ -387,6 +458,7 @@ def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
     criterion = CM2Loss(loss_config(config.cm2)).to(device)
     train_dtype = resolve_precision(tc.precision, device, "cm2.train.precision")
     logger.info(f"training CM2 in {train_dtype} (cm2.train.precision={tc.precision!r})")
+    scaler = grad_scaler(train_dtype, device)
     geometry = check_sensor_geometry(config)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=tc.lr, weight_decay=tc.weight_decay)
@@ -395,14 +467,15 @@ def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
     else:
         dataset = CM2SampleDataset(config.cm2.data.store_path, geometry, model.config.variant)
         check_store_for_training(config, config.cm2.data.store_path)
-    progress = resume(hb.checkpoint_folder, model, optimizer, ranks)
+    progress = resume(hb.checkpoint_folder, model, optimizer, ranks, scaler)
     loss_log = LossLog(hb.tensorboard_dir, progress.update, ranks)
-    saver = CheckpointWriter(config, model, optimizer, ranks, progress)
+    saver = CheckpointWriter(config, model, optimizer, ranks, progress, scaler)
     ddp_model: torch.nn.Module = model
     if ranks.world_size > 1:
         ddp_model = DistributedDataParallel(model, device_ids=[device] if device.type == "cuda" else None)
-    loader = make_loader(dataset, config, ranks, progress.samples_seen)
-    num_updates, interval, batch_size = int(hb.num_updates), checkpoint_interval(hb), int(tc.batch_size)
+    loader = make_loader(dataset, config, ranks, progress.samples_seen, device)
+    num_updates = planned_updates(config, ranks.world_size, progress)
+    interval, batch_size = checkpoint_interval(hb, num_updates), int(tc.batch_size)
     log_every, image_every = max(1, int(hb.log_interval)), int(tc.image_interval)
     resume_every = int(tc.resume_interval)
     meters = TrainMeters(model.config.num_waypoints, geometry)
@@ -422,20 +495,22 @@ def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
             losses = criterion(outputs, batch)
             if not all_finite(losses["loss"], ranks):
                 # The state before this update, for inspection / resume with other settings.
-                path = saver.save(update, progress.samples_seen)
+                path = saver.save(update, progress.samples_seen, progress.samples_total)
                 terms = {k: round(float(v.detach()), 4) for k, v in losses.items()}
                 raise NonFiniteLossError(
                     f"non-finite CM2 loss at update {update} (terms {terms}); state saved as {path}. "
                     "Lower cm2.train.lr or check the data."
                 )
             optimizer.zero_grad(set_to_none=True)
-            losses[
-                "loss"
-            ].backward()  # one backward pass through map + path predictors: L = l_wp L_wp + l_m L_m
+            # One backward pass through map + path predictors: L = l_wp L_wp + l_m L_m (scaled for fp16 only).
+            scaler.scale(losses["loss"]).backward()
             if tc.max_grad_norm > 0:
+                scaler.unscale_(optimizer)
                 torch.nn.utils.clip_grad_norm_(params, tc.max_grad_norm)
-            optimizer.step()
+            scaler.step(optimizer)
+            scaler.update()
             progress.samples_seen += batch_size
+            progress.samples_total += batch_size * ranks.world_size
             samples_since_t0 += batch_size * ranks.world_size
 
             record = loss_record(update, losses, ranks)
@@ -456,10 +531,18 @@ def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
                     writer.add_image("train/example", image, update, dataformats="HWC")
             bar.update(1)
             if (update + 1) % interval == 0 or update + 1 == num_updates:
-                saver.save(update + 1, progress.samples_seen)
+                saver.save(update + 1, progress.samples_seen, progress.samples_total)
             elif resume_every > 0 and (update + 1) % resume_every == 0:
-                saver.save_resume_point(update + 1, progress.samples_seen)
+                saver.save_resume_point(update + 1, progress.samples_seen, progress.samples_total)
     bar.close()
 
 
-__all__ = ["NonFiniteLossError", "Ranks", "make_loader", "to_device", "train_cm2", "train_segmenter"]
+__all__ = [
+    "NonFiniteLossError",
+    "Ranks",
+    "make_loader",
+    "planned_updates",
+    "to_device",
+    "train_cm2",
+    "train_segmenter",
+]

@@ -46,7 +46,7 @@ def _rel(path: str, out: Path) -> str:
 # ----------------------------------------------------------------------------------------------- sections
 def header_section(results: Results, budget: Any, dataset_stats: Optional[dict[str, Any]]) -> list[str]:
     """Title, provenance, the budget's notes, the dataset and what is comparable."""
-    now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     wall = sum(float(r.get("wall_s", 0.0)) for r in results.runs.values() if r.get("status") == "ok")
     L: list[str] = [f"# CM2 on the embedded benchmark — `{budget.name}` budget", ""]
     L += [

@@ -27,9 +27,9 @@ import shutil
 import sys
 import time
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any, Optional
 
 from experiments import baselines as bl
 from experiments import carry, cm2_runs
@@ -121,6 +121,20 @@ class Runner:
             return None
         return result
 
+    def _gone(self, name: str, result: dict[str, Any]) -> Optional[str]:
+        """The first missing file of a cached result whose files later stages read from the work folder and are
+        cheap to make again (the evaluation subset's episodes, the segmenter), else None: on a new machine the
+        result stays but its work folder is gone, so ``run`` makes them again."""
+        kind = self.variants[name].kind
+        found = self._in_workdir(name, result)
+        if kind == "subset":
+            files = [t.format(split=split) for t in found["data_path"].values() for split in found["splits"]]
+        elif kind == "segmenter":
+            files = [found["checkpoint"]]
+        else:
+            files = []
+        return next((f for f in files if not Path(f).exists()), None)
+
     def workdir(self, name: str) -> Path:
         return self.work / f"{name}-{self.full_hash(name)}"
 
@@ -129,7 +143,10 @@ class Runner:
         v = self.variants[name]
         if name not in self.force:
             hit = self.cached(name)
-            if hit is not None:
+            gone = None if hit is None else self._gone(name, hit)
+            if gone is not None:
+                logger.info(f"[gone] {name}: its files are not in the work folder ({gone}); made again")
+            elif hit is not None:
                 logger.info(f"[skip] {name}: cached ({self.result_path(name)})")
                 return hit
         for dep in v.depends:
@@ -273,7 +290,7 @@ class Runner:
         spec = STORE_SPECS[v.name.removeprefix("store_")]
         o = {
             **self._common(v.name),
-            **spec["overrides"],
+            **v.config["overrides"],  # variants.store_overrides: the spec's and the budget's projection rule
             "cm2.stage": "collect",
             "cm2.data.split": "train",
             "cm2.data.num_episodes": v.config["episodes"],
@@ -420,6 +437,8 @@ class Runner:
                 "sub": sub["config_hash"],
                 "split": split,
                 "n": self.budget.map_eval_episodes,
+                # Named only where set, so the other budgets' folders keep their names.
+                **({"projection": self.budget.cm2_projection} if self.budget.cm2_projection else {}),
             }
         )
         path = self.work / f"val_store_{split}-{key}"
@@ -433,6 +452,8 @@ class Runner:
             "cm2.segmenter.checkpoint": seg["checkpoint"],
             "habitat_baselines.tensorboard_dir": str(path / "tb"),
         }
+        if self.budget.cm2_projection is not None:  # the inputs CM2 was trained on
+            o["cm2.model.projection"] = self.budget.cm2_projection
         cm2_runs.run_stage("cm2", o, self.work / "logs" / f"val_store_{split}.log")  # no-op when complete
         return path / "store"
 

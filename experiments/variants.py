@@ -56,6 +56,9 @@ class Budget:
     # CM2-GT's samples: from a collected store (the budgets before ground-truth sampling, whose cached results
     # were trained that way) or made from the houses' ground truth while training (cm2.data.source, no store).
     gt_samples_from_store: bool = True
+    # cm2.model.projection of CM2's store and models (docs/fidelity.md, "projection rule"); None: the config's
+    # (the authors' rule for the faithful preset, the plugin's for cpu_small).
+    cm2_projection: Optional[str] = None
     # What a plain ``--budget <name>`` runs (None: every variant); the rest still runs with ``--only``.
     default_variants: Optional[tuple[str, ...]] = None
     notes: str = ""
@@ -63,7 +66,12 @@ class Budget:
     def to_dict(self) -> dict[str, Any]:
         skip = ("notes", "default_variants")
         # Absent from older results (their hashes stay as they were).
-        defaults = {"cm2_train_episodes": None, "gt_samples_from_store": True, "spread_store_episodes": False}
+        defaults = {
+            "cm2_train_episodes": None,
+            "gt_samples_from_store": True,
+            "spread_store_episodes": False,
+            "cm2_projection": None,
+        }
         d = {
             k: v
             for k, v in self.__dict__.items()
@@ -233,6 +241,7 @@ BUDGETS: dict[str, Budget] = {
         max_episode_steps=500,
         checkpoints=6,
         gt_samples_from_store=False,
+        cm2_projection="authors",  # CM2's inputs as the authors' code makes them (the store is collected once)
         default_variants=LARGE_DEFAULT,
         notes=(
             "CPU, 2 cores, bf16 autocast training, cpu_small preset: 152 train houses / 13,680 train episodes "
@@ -285,6 +294,7 @@ BUDGETS: dict[str, Budget] = {
         num_environments=8,
         checkpoints=10,
         model_preset="faithful",
+        cm2_projection="authors",  # the store is collected under the cm2 config, whose preset is cpu_small
         notes="GPU machine; the paper's sample counts and architecture (faithful preset).",
     ),
 }
@@ -360,6 +370,16 @@ def model_overrides(budget: Budget, model: str) -> dict[str, Any]:
     overrides = dict(MODEL_SPECS[model]["overrides"])
     if budget.model_preset != CONFIG_MODEL_PRESET:
         overrides["cm2.model.preset"] = budget.model_preset
+    if budget.cm2_projection is not None and MODEL_SPECS[model]["config_name"] == "cm2":
+        overrides["cm2.model.projection"] = budget.cm2_projection
+    return overrides
+
+
+def store_overrides(budget: Budget, store: str) -> dict[str, Any]:
+    """The overrides of ``store``'s collection: the spec's, plus the budget's projection rule for CM2's."""
+    overrides = dict(STORE_SPECS[store]["overrides"])
+    if budget.cm2_projection is not None and STORE_SPECS[store]["config_name"] == "cm2":
+        overrides["cm2.model.projection"] = budget.cm2_projection
     return overrides
 
 
@@ -564,7 +584,7 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
             continue  # CM2-GT trains on samples made from the ground truth
         cfg = {
             "config_name": spec["config_name"],
-            "overrides": spec["overrides"],
+            "overrides": store_overrides(budget, store),
             "split": "train",
             "episodes": store_episodes[store],
             "dataset": data,

@@ -1,7 +1,8 @@
 """Registers every Habitat piece of ``habitat_extensions`` (simulator, dataset, sensors, measures, configs).
 
-The top of the package: it imports both sub-packages, :mod:`habitat_extensions.embedded` (whose import also
-registers the embedded houses' pathfinders with the dataset checks) and :mod:`habitat_extensions.task`.
+The top of the package: it imports both sub-packages, :mod:`habitat_extensions.embedded` (its simulator, whose
+scenes module also registers the embedded houses' pathfinders with the dataset checks) and
+:mod:`habitat_extensions.task`.
 
 Importing a module runs its ``@registry.register_*`` decorators and ConfigStore entries; calling
 :func:`register_all` is idempotent. VectorEnv workers call it too (they do not inherit the parent's registry).

@@ -47,8 +47,8 @@ def resolve_text_model_path(name_or_path: str) -> str:
     raise TextModelNotFoundError(
         f"text model {name_or_path!r} is not available locally: tried it as a directory ({path.resolve()}) and "
         "in the Hugging Face cache (HF_HOME). Provide it with `huggingface-cli download "
-        f"{name_or_path}` on a machine with network access, or set text_encoder.name_or_path to a local "
-        f"directory, or use {EMBEDDED_TEXT_MODEL!r}."
+        f"{name_or_path}` on a machine with network access, or set cm2.model.text_encoder_name_or_path (the "
+        f"instruction tokenizer follows it) to a local directory, or use {EMBEDDED_TEXT_MODEL!r}."
     )
 
 

@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
-# The large budget (issue 17) on the embedded benchmark, resumable across sessions on one machine: the world,
-# checkpoints, stores and evaluation records live outside the work tree (CM2_LARGE_WORK, default
-# ~/.cache/cm2-habitat/large); the report goes to results/large/. Every stage resumes where it stopped (the
-# trainer from its resume point, evaluations per episode), so rerunning this after a kill carries on.
+# The large budget on the embedded benchmark, resumable: the world, checkpoints, stores and evaluation records
+# live outside the work tree (CM2_LARGE_WORK, default ~/.cache/cm2-habitat/large); the report goes to
+# results/large/. Every stage resumes where it stopped (the trainer from its resume point, evaluations per
+# episode), so rerunning this after a kill carries on.
 #   bash scripts/large_run.sh                      # everything (days on 2 CPU cores; see results/large/README.md)
 #   bash scripts/large_run.sh --only cm2_gt        # one row and what it needs
-#   bash scripts/large_run.sh --save-carry         # carry every training's state into results/large/carry now
-# On a new machine a training starts from the state carried in results/large/carry (experiments.carry); a running
-# training saves its state there every 30 min (--carry-every-min) and when it ends. Commit it before a session ends.
+#   bash scripts/large_run.sh --save-carry         # save every training's state into results/large/carry now
+# A training whose work folder is behind results/large/carry starts from the state kept there (experiments.carry,
+# docs/robustness.md); a running training saves its state there every 30 min (--carry-every-min) and when it ends.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK="${CM2_LARGE_WORK:-$HOME/.cache/cm2-habitat/large}"

@@ -66,8 +66,14 @@ def _layer(module: str) -> int:
     raise KeyError(f"{module} has no layer in tests/test_cm2_layers.py: add it to LAYERS")
 
 
-def _imports(tree: ast.Module, module: str, is_package: bool) -> list[tuple[str, bool]]:
-    """(imported project module, inside a function) of every import statement."""
+def _is_module(name: str) -> bool:
+    path = PACKAGE.parent.joinpath(*name.split("."))
+    return path.with_suffix(".py").is_file() or (path / "__init__.py").is_file()
+
+
+def module_imports(tree: ast.Module, module: str, is_package: bool) -> list[tuple[str, bool, int]]:
+    """(imported project module, inside a function, line) of every import statement, ``TYPE_CHECKING`` blocks
+    included; ``from pkg import name`` imports the module ``pkg.name`` where that is a module of the tree."""
     out = []
     package = module if is_package else module.rsplit(".", 1)[0]
 
@@ -80,9 +86,13 @@ def _imports(tree: ast.Module, module: str, is_package: bool) -> list[tuple[str,
                     base = package.split(".")[: len(package.split(".")) - child.level + 1]
                     name = ".".join([*base, name] if name else base)
                 if name.startswith(PROJECT):
-                    out.append((name, in_function))
+                    for alias in child.names:
+                        sub = f"{name}.{alias.name}"
+                        out.append((sub if _is_module(sub) else name, in_function, child.lineno))
             elif isinstance(child, ast.Import):
-                out.extend((a.name, in_function) for a in child.names if a.name.startswith(PROJECT))
+                out.extend(
+                    (a.name, in_function, child.lineno) for a in child.names if a.name.startswith(PROJECT)
+                )
             visit(child, nested)
 
     visit(tree, False)
@@ -92,7 +102,7 @@ def _imports(tree: ast.Module, module: str, is_package: bool) -> list[tuple[str,
 def layer_violations(source: str, module: str, is_package: bool = False) -> list[str]:
     problems = []
     own = _layer(module)
-    for name, in_function in _imports(ast.parse(source), module, is_package):
+    for name, in_function, _ in dict.fromkeys(module_imports(ast.parse(source), module, is_package)):
         if in_function:
             problems.append(f"{module}: imports {name} inside a function")
         if name.startswith("cm2_habitat"):

@@ -33,7 +33,10 @@ def test_every_rule_names_a_setting_of_the_schema() -> None:
         ("cm2.controller.gamma=-3", "cm2.controller.gamma must be in [0, 1], got -3.0"),
         ("cm2.controller.tau=-1", "cm2.controller.tau must be > 0, got -1.0"),
         ("cm2.model.map_size=100", "cm2.model.map_size must be a positive multiple of 16, got 100"),
-        ("cm2.train.precision=fp16", "cm2.train.precision must be one of ['auto', 'float32', 'bfloat16']"),
+        (
+            "cm2.train.precision=fp16",
+            "cm2.train.precision must be one of ['auto', 'float32', 'bfloat16', 'float16']",
+        ),
         (
             "cm2.model.num_heads=3",
             "cm2.model.feature_dim (128) must be a multiple of cm2.model.num_heads (3)",

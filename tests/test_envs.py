@@ -23,7 +23,7 @@ def restore_threads():
 
 def test_threads_fit_beside_the_workers(monkeypatch: pytest.MonkeyPatch, restore_threads: None) -> None:
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(4)))
     torch.set_num_threads(4)
     assert leave_cores_to_workers(1) == 3
     torch.set_num_threads(4)
@@ -36,7 +36,7 @@ def test_threads_fit_beside_the_workers(monkeypatch: pytest.MonkeyPatch, restore
 
 def test_omp_num_threads_wins(monkeypatch: pytest.MonkeyPatch, restore_threads: None) -> None:
     monkeypatch.setenv("OMP_NUM_THREADS", "4")
-    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(4)))
     torch.set_num_threads(4)
     assert leave_cores_to_workers(3) == 4
 
@@ -46,7 +46,7 @@ def test_the_policy_loop_takes_every_core(monkeypatch: pytest.MonkeyPatch, resto
     collection keeps leaving cores to its workers. OMP_NUM_THREADS still wins."""
     assert PolicyAgent.leaves_cores_to_workers is False and SampleCollector.leaves_cores_to_workers is True
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(2)))
     torch.set_num_threads(1)
     assert use_all_cores() == 2
     monkeypatch.setenv("OMP_NUM_THREADS", "1")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -520,3 +521,40 @@ def test_eval_output_reads_every_local_rank_and_only_the_stats_settings(tmp_path
     ]
     with pytest.raises(cm2_runs.StageError, match="no stats_ckpt"):
         cm2_runs.read_eval_output(tmp_path, "val_seen")
+
+
+def test_a_cached_subset_whose_files_are_gone_is_made_again(tmp_path: Path) -> None:
+    """On a new machine the results stay in the repository but the work folder is empty: the evaluation subset
+    (cheap, read by later stages from the work folder) is written again, a baseline's result is kept."""
+    from experiments.run import Runner
+
+    calls: list[str] = []
+
+    def runner() -> Runner:
+        r = Runner(BUDGETS["small"], tmp_path / "results", tmp_path / "work", data_root=tmp_path / "data")
+
+        def subset(v):
+            calls.append(v.name)
+            target = r.workdir(v.name) / "subset" / "val_unseen" / "val_unseen.json.gz"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(b"episodes")
+            return {
+                "splits": {"val_unseen": {}},
+                "data_path": {"subset": str(target).replace("val_unseen", "{split}")},
+            }
+
+        r.handlers["subset"] = subset
+        r.handlers["baseline"] = lambda v: calls.append(v.name) or {"splits": {}}
+        return r
+
+    first = runner()
+    first.run("eval_subset")
+    first.run("random")
+    runner().run("eval_subset")
+    assert calls == ["eval_subset", "random"]  # both cached, the files are there
+    shutil.rmtree(tmp_path / "work")
+    again = runner()
+    again.run("eval_subset")
+    again.run("random")
+    assert calls == ["eval_subset", "random", "eval_subset"]
+    assert (again.workdir("eval_subset") / "subset" / "val_unseen" / "val_unseen.json.gz").is_file()

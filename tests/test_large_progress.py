@@ -1,15 +1,14 @@
-"""scripts/large_progress.py: the record of a training run that outlives sessions."""
+"""experiments.large_progress (the record of a training run that outlives sessions) and the interim looks at
+its checkpoints (experiments.large_interim_eval, experiments.large_interim_summary)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("large_progress", ROOT / "scripts" / "large_progress.py")
-large_progress = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(large_progress)
+import pytest
+
+from experiments import large_interim_eval, large_interim_summary, large_progress
 
 
 def write_run(work: Path, updates: list[tuple[int, float]], checkpoints: tuple[str, ...]) -> Path:
@@ -76,13 +75,6 @@ def test_progress_figure_plots_running_medians_of_every_run(tmp_path: Path) -> N
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
 
 
-spec = importlib.util.spec_from_file_location(
-    "large_interim_summary", ROOT / "scripts" / "large_interim_summary.py"
-)
-large_interim_summary = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(large_interim_summary)
-
-
 def _interim(successes: int, control: int, random: int, **keys: int) -> dict:
     def row(k: int) -> dict:
         return {"episodes": 20, "successes": k, "SR_95ci": large_interim_summary.wilson(k, 20)}
@@ -92,7 +84,7 @@ def _interim(successes: int, control: int, random: int, **keys: int) -> dict:
 
 
 def test_interim_points_name_their_run_and_samples(tmp_path: Path) -> None:
-    # Run 1's files predate the run key; a later run's carry it and their own name.
+    # Run 1's files carry no run key; a later run's carry it and their own name.
     (tmp_path / "interim_cm2_gt_50k.json").write_text(json.dumps(_interim(2, 1, 0)))
     assert large_interim_summary.run_number(tmp_path) == 1
     (tmp_path / "progress_model_cm2_gt.json").write_text(json.dumps({"previous_runs": [{}]}))
@@ -110,3 +102,20 @@ def test_interim_points_name_their_run_and_samples(tmp_path: Path) -> None:
     png = Path(large_interim_summary.interim_figure(tmp_path)).read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     assert large_interim_summary.interim_figure(tmp_path / "nothing") is None
+
+
+def test_interim_eval_writes_where_the_summary_reads(tmp_path: Path) -> None:
+    large, interim = tmp_path / "large", tmp_path / "large" / "interim"
+    checkpoint = tmp_path / "checkpoints" / "ckpt.1.pth"
+    folder = large_interim_eval.eval_folder(checkpoint, "subset_shuffled", interim)
+    assert folder == interim / "eval_ckpt.1_subset_shuffled"  # the summary's eval_<checkpoint stem>_<kind>
+    command = large_interim_eval.eval_command(checkpoint, "subset", large, interim)
+    assert command[1:4] == ["-m", "habitat_baselines.run", "--config-name=cm2_gt"]
+    assert f"habitat.dataset.data_path='{interim}/subset/{{split}}/{{split}}.json.gz'" in command
+    assert f"habitat_baselines.eval_ckpt_path_dir={checkpoint}" in command
+    assert f"cm2.eval.output_dir={interim}/eval_ckpt.1_subset" in command
+    with pytest.raises(FileNotFoundError, match=r"no eval_subset-\* folder under .*work"):
+        large_interim_eval.eval_subset(large)
+    for name in ("eval_subset-b", "eval_subset-a"):
+        (large / "work" / name).mkdir(parents=True)
+    assert large_interim_eval.eval_subset(large) == large / "work" / "eval_subset-a"

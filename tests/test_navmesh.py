@@ -1,5 +1,5 @@
 """habitat-sim's navmesh read without habitat-sim, and its tryStep ported: checked against what habitat-sim
-answered on the same file (``tests/data/navmesh``, written by ``scripts/record_navmesh_fixture.py``; the live
+answered on the same file (``tests/data/navmesh``, written by ``python -m experiments.record_navmesh_fixture``; the live
 comparison is in ``test_habitat_sim_parity.py``)."""
 
 from __future__ import annotations

@@ -83,7 +83,10 @@ MP3D_SCALE_KEYS = {
     "cm2.model.text_encoder_name_or_path",  # bert-base-uncased, and its tokenizer for the instruction sensor
     "habitat.task.lab_sensors.instruction_tokens.tokenizer",
     "habitat_baselines.num_environments",
-    "habitat_baselines.num_updates",
+    "habitat_baselines.num_updates",  # -1: the length is cm2.train.num_samples, on any number of GPUs
+    "cm2.train.num_samples",
+    "cm2.train.num_workers",  # loader processes beside each GPU
+    "cm2.data.ground_truth_cache",  # a folder (the embedded configs: none)
     "cm2.segmenter.num_frames",  # the segmenter's pretraining: 10x the frames and updates, batch 16
     "cm2.segmenter.num_updates",
     "cm2.segmenter.batch_size",

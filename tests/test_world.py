@@ -169,7 +169,7 @@ def test_semantic_topdown_is_exact() -> None:
     assert st.origin_xz[0] == pytest.approx(-1.0 - WALL_THICKNESS / 2)
     # Doorways stay open in generated houses (lintels are ignored).
     g = generate_house(4)
-    gt = g.semantic_topdown()
+    gt = semantic_topdown(g)
     for d in g.doorways:
         r = int((d.center_xz[1] - gt.origin_xz[1]) / 0.05)
         c = int((d.center_xz[0] - gt.origin_xz[0]) / 0.05)

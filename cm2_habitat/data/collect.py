@@ -33,6 +33,7 @@ from cm2_habitat.observations import (
     keep_observations,
     main_process_segmenter,
     policy_observations,
+    projection_rule,
 )
 from cm2_habitat.sensors import add_segmenter_sensor
 from habitat_extensions.conventions import Action, MapGeometry
@@ -126,6 +127,7 @@ class SampleCollector(ReferencePathAgent):
             self.device,
             segmenter_downsample=int(self.config.cm2.segmenter.input_downsample),
             semantic_projection=self.variant == "cm2",
+            projection=projection_rule(self.config.cm2),
         )
         self.per_env = [{"samples": [], "episode": None} for _ in range(envs.num_envs)]
 
@@ -207,7 +209,7 @@ def _collect_training_data(config: Any) -> dict[str, Any]:
         stats = describe(dc.store_path)
         logger.info(f"sample store {dc.store_path} is complete: {stats}")
         return stats
-    device = torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+    device = collection_device(config)
     segmenter = main_process_segmenter(config.cm2, device)
     store.write_meta({"settings": settings})  # geometry, semantics source, episodes, sampling
     logger.info(f"collecting {len(todo)} episodes ({len(done)} already stored) into {dc.store_path}")
@@ -227,6 +229,13 @@ def _collect_training_data(config: Any) -> dict[str, Any]:
         f"store: {stats}"
     )
     return stats
+
+
+def collection_device(config: Any) -> torch.device:
+    """Where collection's main process runs the segmenter: GPU ``habitat_baselines.torch_gpu_id``, else the CPU."""
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(config.habitat_baselines.torch_gpu_id))
+    return torch.device("cpu")
 
 
 def collection_config(config: Any) -> Any:
@@ -314,5 +323,6 @@ __all__ = [
     "collect_frames",
     "collect_training_data",
     "collection_config",
+    "collection_device",
     "load_gt_actions",
 ]

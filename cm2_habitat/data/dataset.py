@@ -8,6 +8,8 @@ the start heatmap P^0.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -95,15 +97,17 @@ class CM2SampleDataset(Dataset):
         if not self.index:
             raise RuntimeError(f"sample store {path} has no completed episodes: run the collect stage first")
         self._store: SampleStore | None = None
+        self._store_pid = os.getpid()
         self._episodes: dict[str, dict[str, np.ndarray]] = {}
 
     def __len__(self) -> int:
         return len(self.index)
 
     def _open(self) -> SampleStore:
-        # Opened lazily so each DataLoader worker has its own LMDB handle.
-        if self._store is None:
-            self._store = SampleStore(self.path, readonly=True)
+        # Opened lazily, once per process: a DataLoader worker forked after this process read samples opens its
+        # own LMDB handle (the store module closes the inherited ones in a forked child).
+        if self._store is None or self._store_pid != os.getpid():
+            self._store, self._store_pid = SampleStore(self.path, readonly=True), os.getpid()
         return self._store
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:

@@ -18,6 +18,7 @@ every record is checked as it is read (zlib's checksum): damage is a :class:`Sto
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import struct
@@ -41,6 +42,18 @@ class StoreError(ValueError):
 
 # LMDB refuses to open one environment twice in a process: read-only handles are shared per (pid, path).
 _READONLY: dict[tuple[int, str], lmdb.Environment] = {}
+
+
+def _drop_inherited_handles() -> None:
+    """In a forked child (a DataLoader worker): LMDB handles must not cross a fork (LMDB's docs), and py-lmdb's
+    "already open in this process" guard, inherited too, would refuse the child its own handle. The parent's
+    read-only handles (no locks) are closed here, which unmaps them in this process only."""
+    for key in [k for k in _READONLY if k[0] != os.getpid()]:
+        with contextlib.suppress(lmdb.Error):
+            _READONLY.pop(key).close()
+
+
+os.register_at_fork(after_in_child=_drop_inherited_handles)
 
 
 def pack_arrays(arrays: Mapping[str, np.ndarray], level: int = 3) -> bytes:

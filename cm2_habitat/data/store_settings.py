@@ -11,10 +11,11 @@ from typing import Any
 
 from cm2_habitat.configs import geometry_record, map_geometry
 from cm2_habitat.data.store import SampleStore, check_store_settings
+from cm2_habitat.observations import projection_rule
 from habitat_extensions.utils import file_sha256
 
 # What training needs of a store's settings (the rest says how the samples were drawn).
-TRAINING_KEYS = ("geometry", "semantics")
+TRAINING_KEYS = ("geometry", "semantics", "projection")
 
 
 GROUND_TRUTH_SEMANTICS = "ground truth"
@@ -45,6 +46,7 @@ def store_settings(config: Any) -> dict[str, Any]:
         "variant": str(config.cm2.model.variant),
         "geometry": geometry_record(map_geometry(config.cm2)),
         "semantics": semantics_source(config),
+        "projection": projection_rule(config.cm2),
         "split": str(dc.split),
         "dataset_sha256": file_sha256(split_file) if os.path.isfile(split_file) else None,
         "path_source": str(dc.path_source),
@@ -55,7 +57,7 @@ def store_settings(config: Any) -> dict[str, Any]:
 
 
 # What a store that records settings but not these (collected before they existed) was collected with.
-SETTINGS_BEFORE_RECORDED = {"spread_over_scenes": False}
+SETTINGS_BEFORE_RECORDED = {"spread_over_scenes": False, "projection": "plugin"}
 
 
 def check_store_for_collection(recorded: dict[str, Any] | None, config: Any, path: str) -> dict[str, Any]:
@@ -74,6 +76,7 @@ def check_store_for_training(config: Any, path: str) -> None:
         recorded = store.meta().get("settings")
     if not recorded:
         return
+    recorded = {**SETTINGS_BEFORE_RECORDED, **recorded}
     expected = {k: v for k, v in store_settings(config).items() if k in TRAINING_KEYS}
     no_segmenter_file = (
         isinstance(expected["semantics"], dict) and expected["semantics"]["segmenter_sha256"] is None

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
@@ -13,7 +15,7 @@ from cm2_habitat.models.precision import cast_for_inference, resolve_precision
 def _fold_sequential(sequential: nn.Sequential) -> int:
     folded = 0
     names = list(sequential._modules)
-    for first, second in zip(names, names[1:]):
+    for first, second in itertools.pairwise(names):
         conv, norm = sequential._modules[first], sequential._modules[second]
         if isinstance(conv, nn.Conv2d) and isinstance(norm, nn.BatchNorm2d):
             sequential._modules[first] = fuse_conv_bn_eval(conv, norm)

@@ -1,4 +1,5 @@
-"""UNets on a torchvision ResNet18 encoder: the faithful preset's g^o, g^s and waypoint predictor f.
+"""UNets on a torchvision ResNet18 encoder: the faithful preset's g^o, g^s and waypoint predictor f, and the authors'
+RGB segmenter (all five levels).
 
 The layout follows the description of the authors' public networks (docs/fidelity.md): the ResNet18 stem and
 stages as the encoder (first convolution replaced for the input channels), a 1x1 conv on every skip, and a
@@ -17,8 +18,8 @@ from torch import nn
 from .unet import concat_at_bottleneck
 
 # Channels and strides of the ResNet18 stages used as encoder levels: stem (conv1+bn+relu, /2), layer1
-# (after the max-pool, /4), layer2 (/8), layer3 (/16).
-RESNET18_LEVEL_CHANNELS: tuple[int, ...] = (64, 64, 128, 256)
+# (after the max-pool, /4), layer2 (/8), layer3 (/16), layer4 (/32).
+RESNET18_LEVEL_CHANNELS: tuple[int, ...] = (64, 64, 128, 256, 512)
 FULL_RESOLUTION_CHANNELS = 64
 
 
@@ -59,7 +60,7 @@ class ConvBNReLU(nn.Sequential):
 
 class ResNetUNet(nn.Module):
     """A UNet whose encoder is the first ``depth`` levels of a ResNet18 (stem /2, layer1 /4, layer2 /8,
-    layer3 /16).
+    layer3 /16, layer4 /32).
 
     Every encoder level passes through a 1x1 ConvBNReLU (the deepest one after ``bottleneck_features`` are
     concatenated to it: CM2 puts H^o there); each decoder block upsamples (bilinear) the previous output to the
@@ -67,7 +68,7 @@ class ResNetUNet(nn.Module):
     last skip is a full-resolution branch of two 3x3 ConvBNReLU (64) on the raw input; a 1x1 conv gives
     ``out_channels``.
     depth 4 with decoder (256, 256, 128, 64) is the map predictor's, depth 3 with (128, 128, 64) the waypoint
-    predictor's.
+    predictor's, depth 5 with (512, 256, 256, 128, 64) the authors' RGB segmenter's.
 
     Shapes: x (B, in_channels, H, W), bottleneck_features (B, bottleneck_channels, h, w) (resized to H/2^depth
     when it differs) -> (B, out_channels, H, W); with ``return_features`` also the last decoder features
@@ -94,6 +95,7 @@ class ResNetUNet(nn.Module):
             nn.Sequential(resnet.maxpool, resnet.layer1),
             resnet.layer2,
             resnet.layer3,
+            resnet.layer4,
         ]
         self.encoder = nn.ModuleList(stages[:depth])
         level_channels = RESNET18_LEVEL_CHANNELS[:depth]

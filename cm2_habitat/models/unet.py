@@ -3,7 +3,7 @@ the map predictor, the RGB segmentation network and the waypoint predictor."""
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F

@@ -2,9 +2,13 @@
 # CM2 on Matterport3D with habitat-sim (Sim-v0), VLN-CE's data layout:
 #   data/datasets/R2R_VLNCE_v1-3_preprocessed/{split}/{split}.json.gz (+ {split}_gt.json.gz)
 #   data/scene_datasets/mp3d/<scene>/<scene>.glb
-#   python -m habitat_baselines.run --config-name=mp3d/cm2
+# In order (docs/gpus.md):
+#   python -m habitat_baselines.run --config-name=mp3d/rgb_segmentation           # segmenter (chi_hat), one GPU
+#   python -m habitat_baselines.run --config-name=mp3d/cm2 cm2.stage=collect      # the sample store, one GPU
+#   torchrun --nproc_per_node=<gpus> -m habitat_baselines.run --config-name=mp3d/cm2 cm2.stage=train
+# (the default stage, cm2, collects what is missing on rank 0 while the other ranks wait, then trains).
 # The embedded pipeline on habitat-sim (+backend=habitat_sim: Sim-v0, each scan's own .navmesh) with MP3D's data
-# paths and the paper's scale: faithful preset, BERT, 8 environments, ~700K samples
+# paths and the paper's scale: faithful preset, BERT, 8 environments, 700K samples on any number of GPUs
 # (tests/test_trainer_configs.py checks that nothing else differs).
 defaults:
   - /cm2
@@ -27,15 +31,23 @@ habitat_baselines:
   eval_ckpt_path_dir: data/cm2_mp3d/${cm2.model.variant}/checkpoints
   tensorboard_dir: data/cm2_mp3d/${cm2.model.variant}/tb
   video_dir: data/cm2_mp3d/${cm2.model.variant}/videos
-  num_updates: 90000  # ~700K samples seen once at batch 8
+  num_updates: -1  # the length is cm2.train.num_samples
 
 cm2:
   model:
     preset: faithful  # ResNet18 UNets, 4 x 8-head attention (docs/fidelity.md); cm2.model.imagenet_weights=<file>
     text_encoder_name_or_path: bert-base-uncased  # paper (d' = 768); needs a local copy (HF cache)
+  train:
+    # The paper's ~700K samples, over all ranks: 87,500 updates of batch 8 on one GPU, 10,938 on 8.
+    num_samples: 700000
+    # Loader processes per rank (pinned batches on a GPU): one CPU core makes ~40 samples/s of 192 x 192 maps
+    # (benchmarks/bench_loader.py), less than a GPU's update rate.
+    num_workers: 4
   data:
     store_path: data/cm2_mp3d/${cm2.model.variant}/train_lmdb
     lmdb_map_size_gb: 8.0
+    # CM2-GT's replayed reference poses: replayed once (rank 0 under torchrun), then read by every rank and restart.
+    ground_truth_cache: data/cm2_mp3d/ground_truth_cache
   segmenter:
     checkpoint: data/cm2_mp3d/segmenter.pth
     frames_path: data/cm2_mp3d/frames_lmdb

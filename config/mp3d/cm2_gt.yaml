@@ -7,3 +7,5 @@ defaults:
 cm2:
   model:
     variant: cm2_gt
+  train:
+    num_samples: 500000  # the paper's ~500K samples for CM2-GT (62,500 updates of batch 8 on one GPU)

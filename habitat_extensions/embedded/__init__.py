@@ -7,27 +7,11 @@
 - :mod:`.datasets`: the R2R-VLNCE dataset generator, its instruction templates and the command-line validator.
 
 Nothing in :mod:`habitat_extensions.task` imports this package: the task extensions run on habitat-sim as
-they are. The one link runs upward through a hook: importing this package registers the embedded houses'
-pathfinders with :func:`habitat_extensions.task.dataset_checks.register_pathfinder_provider`, so the checked
-dataset loader (``CM2R2RVLN-v1``) checks navigability on embedded scenes.
+they are. The one link runs upward through a hook: :mod:`.scenes` registers the embedded houses' pathfinders
+with :func:`habitat_extensions.task.dataset_checks.register_pathfinder_provider` when it is imported (the
+simulator, the generator and the validator import it), so the checked dataset loader (``CM2R2RVLN-v1``) checks
+navigability on embedded scenes. This ``__init__`` imports nothing: importing a submodule loads only what that
+submodule needs.
 """
 
-from __future__ import annotations
-
-from pathlib import Path
-from typing import Any, Optional
-
-from habitat_extensions.task.dataset_checks import register_pathfinder_provider
-
 SIM_NAME = "CM2Embedded-v0"  # the embedded simulator's name in habitat's registry (habitat.simulator.type)
-
-
-@register_pathfinder_provider
-def embedded_house_pathfinder(scene_path: str) -> Optional[Any]:
-    """The grid pathfinder of an embedded house (its ``.json`` beside the ``.glb``); None for other scenes."""
-    house_json = Path(scene_path).with_suffix(".json")
-    if not house_json.is_file():
-        return None
-    from habitat_extensions.embedded.datasets import _world  # the house modules load only when needed
-
-    return _world.make_pathfinder(_world.load_house_file(house_json))

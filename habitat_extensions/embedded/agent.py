@@ -4,8 +4,8 @@ handle, plus the quaternion helpers the simulator moves it with."""
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import attr
 import numpy as np
@@ -14,8 +14,10 @@ from habitat.core.simulator import AgentState
 
 from habitat_extensions.conventions import quaternion_from_coeffs, sensor_rotation_matrix
 
-if TYPE_CHECKING:
-    from habitat_extensions.embedded.simulator import EmbeddedSimulator
+# (agent position, agent rotation) -> {sensor uuid: (absolute position, absolute rotation)}; the simulator's.
+SensorPoses = Callable[
+    [np.ndarray, quaternion.quaternion], dict[str, tuple[np.ndarray, quaternion.quaternion]]
+]
 
 
 @attr.s(auto_attribs=True)
@@ -48,16 +50,17 @@ def euler_quaternion(xyz: Sequence[float]) -> quaternion.quaternion:
 
 
 class EmbeddedAgent:
-    """The agent handle of ``get_agent(i)``: ``state`` / ``get_state()`` / ``set_state()``."""
+    """The agent handle of ``get_agent(i)``: ``state`` / ``get_state()`` / ``set_state()``; its sensors' poses
+    come from ``sensor_poses`` (the simulator's, which knows the sensor configs)."""
 
-    def __init__(self, sim: EmbeddedSimulator) -> None:
-        self._sim = sim
+    def __init__(self, sensor_poses: SensorPoses) -> None:
+        self._sensor_poses = sensor_poses
         self.position = np.zeros(3, dtype=np.float32)
         self.rotation = quaternion.quaternion(1, 0, 0, 0)
 
     def get_state(self) -> EmbeddedAgentState:
         sensor_states = {}
-        for uuid, (pos, rot) in self._sim._sensor_poses(self.position, self.rotation).items():
+        for uuid, (pos, rot) in self._sensor_poses(self.position, self.rotation).items():
             sensor_states[uuid] = SixDOFPose(pos.astype(np.float32), rot)
         return EmbeddedAgentState(self.position.copy(), quaternion.quaternion(self.rotation), sensor_states)
 

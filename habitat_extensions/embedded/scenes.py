@@ -6,20 +6,30 @@ the repository root; a bare name ``<scene>`` is looked up as
 ``data/scene_datasets/cm2_embedded/<scene>/<scene>.glb``. The .json next to the .glb is what is loaded.
 A ``<scene>.navmesh`` beside them (habitat-sim's, e.g. copied from the habitat-sim export) is used as
 habitat-sim uses it: the agent moves on it; without one it moves on the grid's exact geometry.
+
+Importing this module registers :func:`embedded_house_pathfinder` with the dataset checks
+(:func:`habitat_extensions.task.dataset_checks.register_pathfinder_provider`).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 from habitat_extensions.conventions import MAX_CLIMB_M
 from habitat_extensions.embedded import SIM_NAME
 from habitat_extensions.embedded.semantic_scene import SemanticScene
 from habitat_extensions.embedded.worlds.mesh import house_mesh
 from habitat_extensions.embedded.worlds.model import House
-from habitat_extensions.embedded.worlds.navigation import GridPathfinder, NavGrid, SemanticTopdown
+from habitat_extensions.embedded.worlds.navigation import (
+    GridPathfinder,
+    NavGrid,
+    SemanticTopdown,
+    semantic_topdown,
+)
 from habitat_extensions.embedded.worlds.navmesh import DetourNavMesh
+from habitat_extensions.embedded.worlds.scene_files import load_house
+from habitat_extensions.task.dataset_checks import register_pathfinder_provider
 
 EMBEDDED_SCENES_SUBDIR = "data/scene_datasets/cm2_embedded"
 _REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -58,8 +68,17 @@ class LoadedScene:
     def topdown(self, cell_size: float, max_height: float) -> SemanticTopdown:
         key = (float(cell_size), float(max_height))
         if key not in self._topdown:
-            self._topdown[key] = self.house.semantic_topdown(cell_size=cell_size, max_height=max_height)
+            self._topdown[key] = semantic_topdown(self.house, cell_size=cell_size, max_height=max_height)
         return self._topdown[key]
+
+
+@register_pathfinder_provider
+def embedded_house_pathfinder(scene_path: str) -> Optional[Any]:
+    """The grid pathfinder of an embedded house (its ``.json`` beside the ``.glb``); None for other scenes."""
+    house_json = Path(scene_path).with_suffix(".json")
+    if not house_json.is_file():
+        return None
+    return GridPathfinder.from_house(load_house(house_json))
 
 
 def find_embedded_scene_file(scene: str) -> Path:

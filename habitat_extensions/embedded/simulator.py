@@ -41,7 +41,9 @@ from habitat_extensions.embedded.scenes import LoadedScene, find_embedded_scene_
 from habitat_extensions.embedded.semantic_scene import SemanticScene
 from habitat_extensions.embedded.worlds.model import House
 from habitat_extensions.embedded.worlds.navigation import GridPathfinder, SemanticTopdown
+from habitat_extensions.embedded.worlds.renderer import Renderer
 from habitat_extensions.embedded.worlds.scene_files import load_house
+from habitat_extensions.task.follower import GreedyFollower
 
 # A forward step collided when the move filter shortened it by more than this many metres. habitat-sim's agent
 # compares *squared* lengths, ``(filter_end - start).dot() + 1e-5 < (end - start).dot()`` (EPS in m^2, i.e. a
@@ -81,7 +83,7 @@ class EmbeddedSimulator(Simulator):
         self._scene: Optional[LoadedScene] = None
         self._renderer: Any = None
         self._renderer_scene: Optional[str] = None
-        self._agent = EmbeddedAgent(self)
+        self._agent = EmbeddedAgent(self._sensor_poses)
         self._initial_state: tuple[np.ndarray, quaternion.quaternion] = (
             np.zeros(3, np.float32),
             yaw_quaternion(0),
@@ -231,8 +233,6 @@ class EmbeddedSimulator(Simulator):
 
     def _ensure_renderer(self) -> Any:
         if self._renderer is None:
-            from habitat_extensions.embedded.worlds.renderer import Renderer
-
             self._renderer = Renderer()
         assert self._scene is not None
         key = str(self._scene.path)
@@ -391,8 +391,6 @@ class EmbeddedSimulator(Simulator):
         ``fix_thrashing`` a left/right oscillation of ``thrashing_threshold`` actions is broken (see
         :class:`GreedyFollower`).
         """
-        from habitat_extensions.task.follower import GreedyFollower
-
         self.get_agent(agent_id)
         return GreedyFollower(
             self,

@@ -4,8 +4,9 @@ navigability.
 Each problem names the file and the episode id. Scene files are resolved exactly as habitat's ``R2RVLN-v1``
 loader does (strip a leading ``data/scene_datasets/``, join ``scenes_dir``). Start, goal and reference nodes
 are checked for navigability where a registered *pathfinder provider* (:func:`register_pathfinder_provider`)
-returns a pathfinder for the scene: the embedded world registers one for its houses when it is imported
-(:mod:`habitat_extensions.registration` imports it), so this module never imports a simulator. A scene no
+returns a pathfinder for the scene: the embedded world registers one for its houses when
+:mod:`habitat_extensions.embedded.scenes` is imported (:mod:`habitat_extensions.registration` imports it), so this
+module never imports a simulator. A scene no
 provider knows (a real MP3D scene without habitat-sim) gets only its file checked. The ``_gt`` checks
 (:func:`check_gt_file`) need no scene at all.
 """

@@ -35,6 +35,7 @@ import numpy as np
 from habitat_extensions.conventions import MapGeometry, Occupancy, local_to_world, quaternion_from_coeffs
 from habitat_extensions.semantics import CM2_CLASS_ID, MPCAT40_ID, mpcat40_to_cm2
 from habitat_extensions.task.mapping import HeightBands
+from habitat_extensions.utils import atomic_write_bytes
 
 # Floor heights are rounded to this for cache keys: one key per storey (agents on a floor share its height).
 _FLOOR_KEY_RESOLUTION_M = 0.1
@@ -372,8 +373,6 @@ class SceneMapProvider:
                 return scene_map
         scene_map = build_scene_map(sim, floor_height, self.cell_size, self.bands)
         if path is not None:
-            from habitat_extensions.utils import atomic_write_bytes
-
             atomic_write_bytes(path, scene_map.to_bytes())
         self._remember(key, scene_map)
         return scene_map

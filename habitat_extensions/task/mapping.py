@@ -18,14 +18,15 @@ of one point, only the per-cell highest point class, a cheaper uint8 max-scatter
 ``min_obstacle_points`` points in the obstacle height band is *occupied*, else one with at least
 ``min_floor_points`` points in the floor band is *free*, else *void*. No free-space ray filling: like CM2's
 o_t, only cells where the floor itself is seen are free (ray filling would mark space under tables and
-behind thin obstacles as free and costs a ray walk per pixel).
+behind thin obstacles as free and costs a ray walk per pixel). That is the "plugin" rule; the "authors" rule
+(:data:`PROJECTION_RULES`) follows ggeorgak11/CM2's projection instead.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Optional, Union
 
@@ -123,6 +124,68 @@ class HeightBands:
     floor_min: float = -0.25
     obstacle_min: float = MAX_CLIMB_M
     obstacle_max: float = 1.5
+
+
+# The two projection rules of o_t and chi_hat (``GroundProjector`` + ``GlobalMap`` settings):
+# - "plugin": the whole depth range, free -0.25 to 0.2 m, obstacle 0.2 to 1.5 m above the floor, a hard class per
+#   cell (obstacle beats floor), occupancy accumulated in clamped log-odds, chi_hat the most probable class;
+# - "authors": ggeorgak11/CM2's ``datasets/util/map_utils.py`` (see :func:`authors_bands`): points 0.5-3 m of
+#   z-depth from the camera and below 1 m above it, occupied above 1 m below it, free below; per-cell point
+#   histograms over a uniform prior, o_t accumulated by a per-cell Bayesian product, chi_hat a per-cell
+#   histogram of the frame's class labels, uniform 1/C where no point fell.
+PROJECTION_RULES = ("plugin", "authors")
+# ``est_occ_from_depth`` / ``ground_projection``: 0.5 < z-depth < 3 m, camera-frame y < 1 m; occupied where
+# camera-frame y > ``--occupancy_height_thresh`` = -1.0 m (``train_options.py``), free below.
+AUTHORS_DEPTH_RANGE_M = (0.5, 3.0)
+AUTHORS_ABOVE_CAMERA_M = 1.0
+AUTHORS_OCCUPIED_BELOW_CAMERA_M = 1.0
+# What their per-cell histograms add to a class with points (and the prior of a class without any).
+AUTHORS_HISTOGRAM_EPS = 1e-5
+
+
+def check_projection_rule(rule: str, setting: str = "projection rule") -> str:
+    """``rule`` if it is one of :data:`PROJECTION_RULES`, else a ValueError naming ``setting``."""
+    if rule not in PROJECTION_RULES:
+        raise ValueError(f"{setting} must be one of {PROJECTION_RULES}, got {rule!r}")
+    return rule
+
+
+def authors_bands(camera: CameraIntrinsics) -> HeightBands:
+    """The authors' height thresholds for ``camera``, as heights above the floor: their thresholds are on the
+    camera-frame y (relative to the camera: 1.25 m above the floor in their habitat config, so points are kept
+    below 2.25 m and occupied above 0.25 m); everything below the occupancy threshold is free, however low."""
+    height = float(camera.position[1])
+    return HeightBands(
+        floor_min=-math.inf,
+        obstacle_min=height - AUTHORS_OCCUPIED_BELOW_CAMERA_M,
+        obstacle_max=height + AUTHORS_ABOVE_CAMERA_M,
+    )
+
+
+def authors_projector(
+    camera: CameraIntrinsics, geometry: MapGeometry = DEFAULT_MAP, device: Device = None
+) -> GroundProjector:
+    """A :class:`GroundProjector` with the authors' depth range and heights (the "authors" rule)."""
+    return GroundProjector(
+        camera, geometry, authors_bands(camera), depth_range=AUTHORS_DEPTH_RANGE_M, device=device
+    )
+
+
+def authors_occupancy_evidence(counts: torch.Tensor) -> torch.Tensor:
+    """Per-cell point counts (B, 2, S, S) [occupied, free] -> the frame's evidence (B, 2, S, S): the log-ratio of
+    each class's histogram value to the void class's, log(g_c / (1/3)).
+
+    The authors' frame grid g (``est_occ_from_depth``) starts at 1/3 in each of [void, occupied, free] and sets a
+    class with n > 0 points to n + 1e-5, then normalises; void keeps 1/3. A class without points adds 0."""
+    hit = counts > 0
+    return torch.where(hit, torch.log((counts + AUTHORS_HISTOGRAM_EPS) * 3.0), torch.zeros_like(counts))
+
+
+def authors_occupancy_probs(evidence: torch.Tensor) -> torch.Tensor:
+    """Accumulated evidence (B, 2, S, S) (sums of :func:`authors_occupancy_evidence`) -> [void, occupied, free]
+    probabilities (B, 3, S, S): the normalised product of the frames' grids (uniform where nothing was seen)."""
+    zeros = torch.zeros_like(evidence[:, :1])
+    return torch.softmax(torch.cat([zeros, evidence], dim=1), dim=1)
 
 
 # Point codes: a cell's o_t class is the max code of its points (obstacle beats floor beats nothing).
@@ -314,10 +377,16 @@ class GroundProjector:
         min_floor_points: int = 1,
         min_obstacle_points: int = 1,
         device: Device = None,
+        depth_range: Optional[tuple[float, float]] = None,
     ) -> None:
+        """depth_range: (near, far) metres of z-depth, both open, that points must lie in (within the camera's
+        own range); None: the camera's whole range."""
         self.camera = camera
         self.geometry = geometry
         self.bands = bands
+        self.depth_range = None if depth_range is None else (float(depth_range[0]), float(depth_range[1]))
+        if self.depth_range is not None and not 0.0 <= self.depth_range[0] < self.depth_range[1]:
+            raise ValueError(f"depth_range must be (near, far) with 0 <= near < far, got {depth_range}")
         self.min_floor_points = int(min_floor_points)
         self.min_obstacle_points = int(min_obstacle_points)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
@@ -338,6 +407,11 @@ class GroundProjector:
             _next_f32(max(camera.min_depth, 1e-3), 1),
             _next_f32(camera.max_depth * (1 - 1e-4), -1),
         )
+        if self.depth_range is not None:
+            self._depth_range = (
+                max(self._depth_range[0], _next_f32(self.depth_range[0], 1)),
+                min(self._depth_range[1], _next_f32(self.depth_range[1], -1)),
+            )
         self._height_range = (float(np.float32(bands.floor_min)), _next_f32(bands.obstacle_max, -1))
         self._work = _Workspace(self.device)
         n, step = self._col_gain.shape[0], _CPU_CHUNK_PIXELS if self.device.type == "cpu" else None
@@ -346,7 +420,13 @@ class GroundProjector:
 
     def to(self, device: Device) -> GroundProjector:
         return GroundProjector(
-            self.camera, self.geometry, self.bands, self.min_floor_points, self.min_obstacle_points, device
+            self.camera,
+            self.geometry,
+            self.bands,
+            self.min_floor_points,
+            self.min_obstacle_points,
+            device,
+            self.depth_range,
         )
 
     def _metres(self, depth: torch.Tensor, scratch: bool = False) -> torch.Tensor:
@@ -426,6 +506,57 @@ class GroundProjector:
                 points.cell, points.code, s, self.min_floor_points, self.min_obstacle_points
             )
         return OccupancyProjection(occupancy_ids_from_codes(codes))
+
+    def occupancy_counts(self, points: ProjectedPoints) -> torch.Tensor:
+        """Per-cell point counts (B, 2, S, S) float32: [occupied (obstacle band), free (floor band)]."""
+        batch, s = points.cell.shape[0], self.geometry.size
+        cells = (s + 2) ** 2
+        code = points.code.long()
+        # Obstacle points count in plane 0, floor points in plane 1, ignored points in a dump bin.
+        offset = (2 - code) * cells + torch.arange(batch, device=code.device)[:, None] * (2 * cells)
+        flat = torch.where(code > 0, points.cell + offset, 2 * batch * cells).flatten()
+        counts = torch.bincount(flat, minlength=2 * batch * cells + 1)[:-1].view(batch, 2, s + 2, s + 2)
+        return counts[:, :, 1:-1, 1:-1].float()
+
+    def label_histogram_cells(
+        self, labels: torch.Tensor, num_classes: int, points: ProjectedPoints
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The authors' chi_hat (``map_utils.label_pooling``) on the cells that points fell in: per-pixel class ids
+        (B, H, W) of the frame whose depth gave ``points`` -> per env, the cells' flat indices (U,) into the
+        (S, S) map and their class histograms (C, U) float32, (count_c + 1e-5) / n over the cell's n points (class
+        0 counted like any other). Every other cell holds the uniform 1 / C (:meth:`label_histograms`)."""
+        s, batch = self.geometry.size, points.cell.shape[0]
+        ids = labels.reshape(batch, -1).to(device=points.cell.device, dtype=torch.long)
+        if ids.shape[1] != points.cell.shape[1]:
+            raise ValueError(
+                f"labels have {ids.shape[1]} pixels per frame, the points {points.cell.shape[1]}"
+            )
+        if ids.numel() and (ids.min() < 0 or ids.max() >= num_classes):
+            raise ValueError(f"label ids must be in [0, {num_classes}), got [{ids.min()}, {ids.max()}]")
+        out = []
+        for env in range(batch):
+            kept = torch.nonzero(points.code[env]).squeeze(1)
+            seen, slot = self._cells_of(points.cell[env].index_select(0, kept), (s + 2) ** 2)
+            u = seen.numel()
+            flat = ids[env].index_select(0, kept) * u + slot
+            counts = torch.bincount(flat, minlength=num_classes * u).view(num_classes, u).float()
+            hist = (counts + AUTHORS_HISTOGRAM_EPS) / counts.sum(0, keepdim=True)
+            # Padded-grid cells -> map cells; the border collected the points outside the map.
+            row, col = seen // (s + 2) - 1, seen % (s + 2) - 1
+            inside = (row >= 0) & (row < s) & (col >= 0) & (col < s)
+            out.append(((row * s + col)[inside], hist[:, inside]))
+        return out
+
+    def label_histograms(
+        self, labels: torch.Tensor, num_classes: int, points: ProjectedPoints
+    ) -> torch.Tensor:
+        """:meth:`label_histogram_cells` as dense per-cell class histograms (B, C, S, S) float32, uniform 1 / C
+        where no point fell."""
+        s, batch = self.geometry.size, points.cell.shape[0]
+        hist = torch.full((batch, num_classes, s * s), 1.0 / num_classes, device=points.cell.device)
+        for env, (cells, values) in enumerate(self.label_histogram_cells(labels, num_classes, points)):
+            hist[env][:, cells] = values
+        return hist.view(batch, num_classes, s, s)
 
     def project_occupancy(self, depth: torch.Tensor) -> OccupancyProjection:
         """Depth (B, 1, H, W) -> o_t of this frame (:class:`OccupancyProjection`).
@@ -605,6 +736,13 @@ class GlobalMap:
     the mean class distribution. Memory: 4 * B * G^2 * (2 + num_classes) bytes (G = 768, B = 8: 38 MB for
     occupancy, +510 MB with 27 classes).
 
+    With ``rule="authors"`` occupancy is instead the authors' Bayesian product (``SemanticGrid.
+    update_proj_grid_bayes``): the two channels hold, per cell, the sums over frames of
+    :func:`authors_occupancy_evidence` (log-ratios of occupied and free to void), fed by :meth:`update_evidence`;
+    the crop's probabilities are their softmax with void at 0, the normalised product of the frames' grids.
+    In log space the product does not underflow: the authors' float32 product, renormalised each step, pins a
+    cell once a few dozen agreeing frames push a class below float32's range; here later evidence still moves it.
+
     Maps are anchored at the episode start: the agent starts at the centre cell facing up. A frame is
     registered by inverse-warping its egocentric grid (nearest neighbour, ``grid_sample``) onto a window of
     the global map around the agent that holds the egocentric square at any yaw; cells outside the global
@@ -624,9 +762,11 @@ class GlobalMap:
         num_classes: int = 0,
         egocentric: MapGeometry = DEFAULT_MAP,
         device: Device = None,
+        rule: str = "plugin",
     ) -> None:
         if egocentric.cell_size != cell_size:
             raise ValueError("the egocentric and global maps must share the cell size")
+        self.rule = check_projection_rule(rule, "GlobalMap rule")
         self.num_envs, self.size, self.cell_size = int(num_envs), int(size), float(cell_size)
         self.egocentric = egocentric
         self.l_hit, self.l_miss, self.clamp = _logit(p_hit), _logit(p_miss), float(clamp)
@@ -723,6 +863,8 @@ class GlobalMap:
         ``relative_pose`` sensor). semantic_probs: optional (B, C, S, S) egocentric class distributions
         (:attr:`SemanticProjection.probs`); cells whose void probability is 1 add nothing.
         """
+        if self.rule != "plugin":
+            raise ValueError("a GlobalMap with rule='authors' is fed by update_evidence, not occupancy ids")
         pose = torch.as_tensor(pose, dtype=torch.float32, device=self.device).reshape(-1, 3)
         ids = occupancy_ids.to(self.device)
         if ids.shape[-2:] != (self.egocentric.size, self.egocentric.size):
@@ -739,17 +881,7 @@ class GlobalMap:
             probs = semantic_probs.to(device=self.device, dtype=torch.float32)
             seen = probs[:, :1] < 1.0  # void-only cells (unobserved) carry no evidence
             seen_probs, evidence = probs * seen, w + seen[:, 0]
-        g = self.size
-        for env, (box, (top, left)) in enumerate(zip(self._touched(theta, evidence), corners)):
-            if box is None:
-                continue
-            # The box's window rows and cols on the map (cells outside the global map are dropped).
-            i0, i1, j0, j1 = box
-            i0, i1, j0, j1 = max(i0, -top), min(i1, g - top), max(j0, -left), min(j1, g - left)
-            if i1 <= i0 or j1 <= j0:
-                continue
-            grid = _grid_from_axes(cols[env : env + 1, :, j0:j1], rows[env : env + 1, :, i0:i1], self.device)
-            on_map = (slice(top + i0, top + i1), slice(left + j0, left + j1))
+        for env, grid, on_map in self._placements(theta, corners, cols, rows, evidence):
             sampled = F.grid_sample(w[env : env + 1, None], grid, **_NEAREST)[0, 0]
             observed, logodds = self.occupancy[env, 0][on_map], self.occupancy[env, 1][on_map]
             torch.maximum(observed, sampled.clamp(max=1.0), out=observed)  # both 0/1: the sum clamped at 1
@@ -759,6 +891,47 @@ class GlobalMap:
                 self.semantics[env][(slice(None), *on_map)] += F.grid_sample(
                     seen_probs[env : env + 1], grid, **_NEAREST
                 )[0]
+
+    def update_evidence(self, evidence: torch.Tensor, pose: torch.Tensor) -> None:
+        """Register one frame per environment under the authors' rule: evidence (B, 2, S, S) from
+        :func:`authors_occupancy_evidence` (0 where the frame saw nothing), pose (B, 3) episode poses. The frame
+        is warped like :meth:`update` (nearest neighbour; the authors warp bilinearly) and added."""
+        if self.rule != "authors":
+            raise ValueError("update_evidence needs a GlobalMap with rule='authors'")
+        pose = torch.as_tensor(pose, dtype=torch.float32, device=self.device).reshape(-1, 3)
+        evidence = evidence.to(device=self.device, dtype=torch.float32)
+        if evidence.shape[1:] != (2, self.egocentric.size, self.egocentric.size):
+            raise ValueError(
+                f"evidence must be (B, 2, {self.egocentric.size}, {self.egocentric.size}), got {tuple(evidence.shape)}"
+            )
+        theta, corners = self._window_theta(pose)
+        cols, rows = _affine_axes(theta, self.window)
+        seen = (evidence != 0).any(1).float()
+        for env, grid, on_map in self._placements(theta, corners, cols, rows, seen):
+            self.occupancy[env][(slice(None), *on_map)] += F.grid_sample(
+                evidence[env : env + 1], grid, **_NEAREST
+            )[0]
+
+    def _placements(
+        self,
+        theta: torch.Tensor,
+        corners: Any,
+        cols: torch.Tensor,
+        rows: torch.Tensor,
+        evidence: torch.Tensor,
+    ) -> Iterator[tuple[int, torch.Tensor, tuple[slice, slice]]]:
+        """Per environment whose frame has evidence on the map: (env, the sampling grid of the window's box
+        of evidence, that box's (rows, cols) on the map); cells outside the global map are dropped."""
+        g = self.size
+        for env, (box, (top, left)) in enumerate(zip(self._touched(theta, evidence), corners)):
+            if box is None:
+                continue
+            i0, i1, j0, j1 = box
+            i0, i1, j0, j1 = max(i0, -top), min(i1, g - top), max(j0, -left), min(j1, g - left)
+            if i1 <= i0 or j1 <= j0:
+                continue
+            grid = _grid_from_axes(cols[env : env + 1, :, j0:j1], rows[env : env + 1, :, i0:i1], self.device)
+            yield env, grid, (slice(top + i0, top + i1), slice(left + j0, left + j1))
 
     def _crop_grid(self, pose: torch.Tensor, size: int) -> torch.Tensor:
         """Sampling grid (B, size, size, 2) for grid_sample: egocentric cells of ``size`` at the poses.
@@ -784,12 +957,17 @@ class GlobalMap:
         """The occupancy map seen from the episode poses (B, 3), rotated to the agent heading, ``size`` cells.
 
         probs (B, 3, S, S): [void, occupied, free] = [1 - observed, observed * p, observed * (1 - p)], p the
-        posterior occupancy; ids: Occupancy ids (void where unobserved, occupied where p >= 0.5). Outside the
-        global map is void. ``mode``: grid_sample's "nearest" (crisp, exact at right angles) or "bilinear".
+        posterior occupancy; ids: Occupancy ids (void where unobserved, occupied where p >= 0.5). Under the
+        authors' rule probs is their posterior (uniform where nothing was seen), ids its most probable class
+        (void on a tie). Outside the global map is void. ``mode``: grid_sample's "nearest" (crisp, exact at
+        right angles) or "bilinear".
         """
         sampled = F.grid_sample(
             self.occupancy, self._crop_grid(pose, size), mode=mode, padding_mode="zeros", align_corners=False
         )
+        if self.rule == "authors":
+            probs = authors_occupancy_probs(sampled)
+            return OccupancyProjection(_first_argmax(probs)[0].to(torch.uint8), probs)
         observed, logodds = sampled[:, 0], sampled[:, 1]
         # OCCUPIED (1) where log-odds >= 0, FREE (2) below, VOID (0) where unobserved. Computed as 0/1 floats
         # (vectorised on the CPU, unlike bool comparisons); float -> int32 -> uint8 beats float -> uint8.
@@ -816,9 +994,11 @@ class GlobalMap:
 
 
 __all__ = [
+    "AUTHORS_DEPTH_RANGE_M",
     "POINT_FLOOR",
     "POINT_IGNORED",
     "POINT_OBSTACLE",
+    "PROJECTION_RULES",
     "CameraIntrinsics",
     "GlobalMap",
     "GroundProjector",
@@ -826,6 +1006,11 @@ __all__ = [
     "OccupancyProjection",
     "ProjectedPoints",
     "SemanticProjection",
+    "authors_bands",
+    "authors_occupancy_evidence",
+    "authors_occupancy_probs",
+    "authors_projector",
+    "check_projection_rule",
     "occupancy_ids_from_codes",
     "occupancy_one_hot",
 ]

@@ -28,6 +28,7 @@ from habitat_extensions.conventions import (
     world_to_local,
 )
 from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES, mpcat40_to_cm2
+from habitat_extensions.task.gt_maps import SceneMapProvider
 from habitat_extensions.task.mapping import (
     CameraIntrinsics,
     GroundProjector,
@@ -35,6 +36,7 @@ from habitat_extensions.task.mapping import (
 )
 from habitat_extensions.task.poses import pose_from_position_rotation, relative_pose
 from habitat_extensions.task.waypoints import sample_path_waypoints, waypoint_arc_lengths
+from habitat_extensions.text import load_tokenizer
 from habitat_extensions.utils import config_get
 
 _FLOAT_MAX = float(np.finfo(np.float32).max)
@@ -287,8 +289,6 @@ class _GTMapSensor(Sensor):
     _num_classes: int = 0
 
     def __init__(self, sim: Any, config: Any, *args: Any, **kwargs: Any) -> None:
-        from habitat_extensions.task.gt_maps import SceneMapProvider
-
         self._sim = sim
         self._geometry = _map_geometry(config)
         self._provider = SceneMapProvider(
@@ -386,8 +386,6 @@ def get_tokenizer(name_or_path: str) -> Any:
     """The tokenizer ``name_or_path`` (text.load_tokenizer), loaded once per process."""
     with _TOKENIZERS_LOCK:
         if name_or_path not in _TOKENIZERS:
-            from habitat_extensions.text import load_tokenizer
-
             _TOKENIZERS[name_or_path] = load_tokenizer(name_or_path)
         return _TOKENIZERS[name_or_path]
 

@@ -7,6 +7,19 @@ from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
+from habitat.config import read_write
+from habitat.config.default import get_config
+
+from habitat_extensions.embedded.habitat_sim_export import (
+    export_house,
+    habitat_sim_available,
+    habitat_sim_scenes_dir,
+)
+from habitat_extensions.embedded.simulator import EmbeddedSimulator
+from habitat_extensions.embedded.worlds.house import generate_house
+from habitat_extensions.embedded.worlds.scene_files import write_scene
+from habitat_extensions.io import DatasetError
+from habitat_extensions.task.follower import GreedyFollower
 
 
 def house_seed(seed: int, index: int) -> int:
@@ -15,8 +28,6 @@ def house_seed(seed: int, index: int) -> int:
 
 
 def make_house(params: Any, index: int, scene: str) -> Any:
-    from habitat_extensions.embedded.worlds.house import generate_house
-
     return generate_house(
         house_seed(params.seed, index), scene_id=scene, min_rooms=params.min_rooms, max_rooms=params.max_rooms
     )
@@ -25,9 +36,6 @@ def make_house(params: Any, index: int, scene: str) -> Any:
 def write_scene_files(house: Any, scenes_dir: Path) -> Path:
     """Write the house's scene files; refuse (DatasetError naming the file) to replace a scene of the same
     name whose description differs: another dataset under the same ``--out`` may use it."""
-    from habitat_extensions.embedded.worlds.scene_files import write_scene
-    from habitat_extensions.io import DatasetError
-
     existing = Path(scenes_dir) / house.scene_id / f"{house.scene_id}.json"
     if existing.is_file():
         wanted = json.loads(json.dumps(house.to_json()))
@@ -53,31 +61,15 @@ def write_scene_files(house: Any, scenes_dir: Path) -> Path:
 def write_habitat_sim_files(house: Any, scenes_dir: Path) -> Any:
     """The house in habitat-sim's MP3D files under ``scene_datasets_habitat_sim/`` (embedded.habitat_sim_export);
     the navmesh only where habitat_sim is importable."""
-    from habitat_extensions.embedded.habitat_sim_export import export_house, habitat_sim_scenes_dir
-
     return export_house(house, habitat_sim_scenes_dir(scenes_dir))
 
 
 def habitat_sim_files_missing(scene: str, scenes_dir: Path) -> bool:
     """True when the habitat-sim copy of ``scene`` is missing, or lacks the navmesh habitat_sim could add."""
-    from habitat_extensions.embedded.habitat_sim_export import habitat_sim_available, habitat_sim_scenes_dir
-
     folder = habitat_sim_scenes_dir(scenes_dir) / scene
     if not (folder / f"{scene}_semantic.ply").is_file():
         return True
     return habitat_sim_available() and not (folder / f"{scene}.navmesh").is_file()
-
-
-def load_house_file(path: Path) -> Any:
-    from habitat_extensions.embedded.worlds.scene_files import load_house
-
-    return load_house(path)
-
-
-def make_pathfinder(house: Any) -> Any:
-    from habitat_extensions.embedded.worlds.navigation import GridPathfinder
-
-    return GridPathfinder.from_house(house)
 
 
 _SIM_CONFIG: Optional[Any] = None  # the composed habitat.simulator config, once per process
@@ -88,11 +80,7 @@ def simulator_config(scene: str) -> Any:
     """habitat.simulator of ``config/vln_r2r_embedded.yaml`` (the config habitat.Env replays the gt with),
     with no sensors (the follower needs none, and nothing gets rendered) and ``scene`` set."""
     global _SIM_CONFIG
-    from habitat.config import read_write
-
     if _SIM_CONFIG is None:
-        from habitat.config.default import get_config
-
         yaml = Path(__file__).resolve().parents[3] / "config" / "vln_r2r_embedded.yaml"
         _SIM_CONFIG = get_config(str(yaml)).habitat.simulator
     cfg = _SIM_CONFIG.copy()
@@ -108,11 +96,9 @@ class FollowerAgent:
 
     def __init__(self, scene_path: Path) -> None:
         global _SIM
-        import habitat_extensions.embedded.simulator as embedded  # registers CM2Embedded-v0
-
         cfg = simulator_config(str(scene_path))
         if _SIM is None:
-            _SIM = embedded.EmbeddedSimulator(cfg)
+            _SIM = EmbeddedSimulator(cfg)
         else:
             _SIM.reconfigure(cfg)
         self.sim = _SIM
@@ -127,8 +113,6 @@ class FollowerAgent:
         return [float(v) for v in self.sim.get_agent_state().position]
 
     def next_action(self, goal: np.ndarray, radius: float) -> Optional[int]:
-        from habitat_extensions.task.follower import GreedyFollower
-
         follower = self._followers.get(radius)
         if follower is None:
             follower = self._followers[radius] = GreedyFollower(self.sim, goal_radius=radius)

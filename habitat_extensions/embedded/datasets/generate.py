@@ -50,7 +50,9 @@ from habitat_extensions.conventions import (
     Action,
     quaternion_coeffs_from_yaw,
 )
+from habitat_extensions.embedded.datasets import _world
 from habitat_extensions.embedded.datasets import instructions as instr
+from habitat_extensions.embedded.habitat_sim_export import HABITAT_SIM_SCENES_ROOT, habitat_sim_available
 from habitat_extensions.io import DatasetError, read_json_gz, write_json, write_json_gz
 from habitat_extensions.utils import FolderLockedError, folder_lock
 
@@ -273,8 +275,6 @@ def _as_list(p: Any) -> list[float]:
 
 def build_scene(index: int, role: str, params: GenerationParams, layout: Layout) -> dict[str, Any]:
     """Build one house and its paths (with instructions and follower ground truth); returns the shard."""
-    from habitat_extensions.embedded.datasets import _world
-
     scene = scene_name(index, params.seed)
     house = _world.make_house(params, index, scene)
     glb = _world.write_scene_files(house, layout.scenes_dir)
@@ -615,8 +615,6 @@ def _restore_scene_files(scenes: Sequence[str], params: GenerationParams, layout
 
     Houses are deterministic from (seed, index, scene name), so the rewritten files equal the lost ones.
     """
-    from habitat_extensions.embedded.datasets import _world
-
     for scene in scenes:
         if not (layout.scenes_dir / scene / f"{scene}.glb").is_file():
             house = _world.make_house(params, scene_index(scene), scene)
@@ -682,8 +680,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     layout = Layout(Path(args.out), args.name)
     print(f"dataset: {layout.dataset_dir} ({time.perf_counter() - t0:.1f} s)")
     print(f"  data_path: {layout.data_path_pattern()}\n  scenes_dir: {layout.scenes_root}")
-    from habitat_extensions.embedded.habitat_sim_export import HABITAT_SIM_SCENES_ROOT, habitat_sim_available
-
     navmesh = (
         "with recast navmeshes" if habitat_sim_available() else "no navmeshes: habitat_sim is not installed"
     )

@@ -7,8 +7,8 @@ Usage::
         --scenes-dir data/scene_datasets --split val_seen [--split val_unseen ...]
 
 The checks are :mod:`habitat_extensions.task.dataset_checks` (each problem names the file and the episode
-id) plus the embedded world's navigability checks: this module is part of :mod:`habitat_extensions.embedded`,
-whose import registers the house pathfinders. Start, goal and reference nodes are checked where the scene is
+id) plus the embedded world's navigability checks: this module imports :mod:`habitat_extensions.embedded.scenes`,
+which registers the house pathfinders. Start, goal and reference nodes are checked where the scene is
 an embedded house (its ``.json`` beside the ``.glb``); a real MP3D scene has no navmesh here (no habitat-sim),
 so only its file is checked. The ``_gt`` file is checked when present.
 """
@@ -21,6 +21,7 @@ import sys
 from collections.abc import Sequence
 from typing import Optional
 
+import habitat_extensions.embedded.scenes  # noqa: F401  (registers the embedded houses' pathfinders)
 from habitat_extensions.io import DatasetError, read_json_gz
 from habitat_extensions.task.dataset_checks import (
     Problem,

@@ -4,12 +4,5 @@ Submodules: :mod:`.house` (generation, over :mod:`.model`, :mod:`.layout`, :mod:
 :mod:`.connectivity`), :mod:`.mesh` and :mod:`.scene_files` (.glb/.json I/O), :mod:`.navigation` (navigability grid, geodesics,
 collision), :mod:`.renderer` (RGB / depth / instance-id rendering). The greedy shortest-path follower uses
 only the Simulator API, so it lives with the task extensions (:mod:`habitat_extensions.task.follower`).
+This ``__init__`` imports nothing: import the submodule that holds a name.
 """
-
-from __future__ import annotations
-
-from habitat_extensions.embedded.worlds.house import generate_house
-from habitat_extensions.embedded.worlds.model import Doorway, House, Room, SceneObject
-from habitat_extensions.embedded.worlds.scene_files import load_house, write_scene
-
-__all__ = ["Doorway", "House", "Room", "SceneObject", "generate_house", "load_house", "write_scene"]

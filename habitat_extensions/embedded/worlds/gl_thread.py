@@ -13,7 +13,8 @@ from __future__ import annotations
 import os
 import queue
 import threading
-from typing import Any, Callable, Optional
+from collections.abc import Callable
+from typing import Any, Optional
 
 
 class GLThread:

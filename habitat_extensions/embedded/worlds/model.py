@@ -4,11 +4,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Optional
 
 import numpy as np
 
-from habitat_extensions.embedded.worlds.navigation import semantic_topdown
 from habitat_extensions.semantics import MPCAT40_ID
 
 Vec2 = tuple[float, float]
@@ -135,10 +134,6 @@ class House:
         """Axis-aligned bounds of all geometry (min3, max3)."""
         b, _, _ = self.box_array()
         return b[:, :3].min(axis=0), b[:, 3:].max(axis=0)
-
-    def semantic_topdown(self, cell_size: float = 0.05, max_height: float = 2.0) -> Any:
-        """Exact top-down map of mpcat40 ids (see :func:`navigation.semantic_topdown`)."""
-        return semantic_topdown(self, cell_size=cell_size, max_height=max_height)
 
     def to_json(self) -> dict:
         return {

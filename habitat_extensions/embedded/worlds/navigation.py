@@ -16,17 +16,15 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any, NamedTuple, Optional, Union
+from typing import Any, NamedTuple, Optional, Union
 
 import numpy as np
 from scipy import ndimage
 
 from habitat_extensions.conventions import DEFAULT_MAP, MAX_CLIMB_M
+from habitat_extensions.embedded.worlds.model import House
+from habitat_extensions.embedded.worlds.navmesh import DetourNavMesh
 from habitat_extensions.semantics import MPCAT40_ID
-
-if TYPE_CHECKING:
-    from habitat_extensions.embedded.worlds.model import House
-    from habitat_extensions.embedded.worlds.navmesh import DetourNavMesh
 
 # habitat-lab's default AgentConfig (radius 0.1 m, height 1.5 m, as VLN-CE uses).
 DEFAULT_AGENT_RADIUS = 0.1
@@ -562,6 +560,12 @@ class GridPathfinder:
             return best
         field = self._field(gxz)
         return min(best, self._field_value(field, ax, az))
+
+    def geodesic_field(self, goal: PointLike) -> np.ndarray:
+        """Geodesic distance (metres) from the centre of every grid cell to ``goal``: an array of the grid's
+        shape, inf off the navigable cells (one fast-marching solve, cached like :meth:`geodesic_distance`'s)."""
+        g3 = np.asarray(goal, dtype=np.float64)
+        return self._field(np.array([self._snap_xz(g3[0], g3[2])]))
 
     def find_path(self, a: Any, b: Optional[PointLike] = None) -> Any:
         """Straight shortest path points [a, ..., b] (string-pulled); [] if unreachable.

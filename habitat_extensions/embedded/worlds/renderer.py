@@ -15,6 +15,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from habitat_extensions.dlopen_flags import preload_llvm_users
 from habitat_extensions.embedded.worlds.gl_thread import GLThread, gl_thread
 from habitat_extensions.semantics import MPCAT40_ID
 
@@ -93,8 +94,6 @@ void main() {
 
 
 def _create_context() -> Any:
-    from habitat_extensions.dlopen_flags import preload_llvm_users
-
     preload_llvm_users()  # triton after Mesa's RTLD_GLOBAL libLLVM crashes the process
     try:
         import moderngl

@@ -1,7 +1,7 @@
 """Record habitat-sim's navmesh of a small embedded house and habitat-sim's own motion on it, for the tests
 that check the navmesh port (``tests/test_navmesh.py``) where habitat-sim is not installed. Needs habitat_sim.
 
-    python scripts/record_navmesh_fixture.py          # writes tests/data/navmesh/{house.navmesh,habitat_sim.npz}
+    python -m experiments.record_navmesh_fixture          # writes tests/data/navmesh/{house.navmesh,habitat_sim.npz}
 """
 
 from __future__ import annotations

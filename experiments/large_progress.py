@@ -1,8 +1,8 @@
 """The large run's training progress as ``results/large/progress_<variant>.json`` (for a run that outlives
 sessions: the checkpoints stay outside the work tree, this record goes in the repository).
 
-    python scripts/large_progress.py [--variant model_cm2_gt] [--work ~/.cache/cm2-habitat/large/work]
-        [--session "eleventh: ..."] [--machine "..."] [--restarted "why the run began again at update 0"]
+    python -m experiments.large_progress [--variant model_cm2_gt] [--work ~/.cache/cm2-habitat/large/work]
+        [--session "NAME: ..."] [--machine "..."] [--restarted "why the run began again at update 0"]
 
 It keeps the losses every 100 updates (the last record of each update: a resumed run rewrites its tail), the
 checkpoint files, and one line per session: ``--session`` adds a line, or replaces the last one when it names the
@@ -17,13 +17,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from experiments.figures import learning_curves_png
 from habitat_extensions.utils import atomic_write_json

@@ -1,16 +1,16 @@
-"""The numbers of an interim look at a large-budget CM2-GT checkpoint (scripts/large_interim_eval.sh): per row
+"""The numbers of an interim look at a large-budget CM2-GT checkpoint (``python -m experiments.large_interim_eval``): per row
 (the checkpoint on the spread val_unseen subset, and on the same episodes with shuffled instructions) SR with
 its 95 % Wilson interval and the VLN-CE means; the large report's random and hand-crafted baselines on the very
 same episodes; and CM2-GT minus every other row with a 95 % interval (two independent proportions). Then the
 picture of every interim so far, ``results/large/figures/interim_sr.png``: SR with its interval against the
 training samples, per run, for CM2-GT and its no-language control, over the baselines' SR.
 
-    python scripts/large_interim_summary.py CHECKPOINT   # e.g. .../interim/ckpt.1.pth -> results/large/interim_cm2_gt_100k.json
-    python scripts/large_interim_summary.py --figure     # the picture only
+    python -m experiments.large_interim_summary CHECKPOINT   # e.g. .../interim/ckpt.1.pth -> results/large/interim_cm2_gt_100k.json
+    python -m experiments.large_interim_summary --figure     # the picture only
 
 The run is the training run's number in ``progress_model_cm2_gt.json`` (1 + its previous runs): the first run's
-files are ``interim_cm2_gt_<samples>k.json``, a later run's ``interim_cm2_gt_run<n>_<samples>k.json``. Files
-without a ``run`` key predate the restart of the eleventh session, so they are the first run's.
+files are ``interim_cm2_gt_<samples>k.json``, a later run's ``interim_cm2_gt_run<n>_<samples>k.json``. A file
+without a ``run`` key is the first run's.
 """
 
 from __future__ import annotations
@@ -24,11 +24,12 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
+from experiments import instruction_controls
+from experiments.baselines import DataPaths
 from experiments.cm2_runs import StageError, read_eval_output
 from experiments.figures import interim_sr_png
-from habitat_extensions.utils import atomic_write_json
+from experiments.paired_stats import wilson
+from habitat_extensions.utils import atomic_write_bytes, atomic_write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results" / "large"
@@ -38,11 +39,9 @@ MEANS = ("success", "oracle_success", "spl", "ndtw", "sdtw", "distance_to_goal",
 BUDGET_STEPS = 500
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval of k successes in n."""
-    p, d = k / n, 1 + z * z / n
-    centre, half = (p + z * z / (2 * n)) / d, z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, centre - half), min(1.0, centre + half)
+def split_file(large: Path = LARGE) -> Path:
+    """The large world's episodes, with ``{split}`` (the dataset the large run generates)."""
+    return Path(DataPaths(large / "data").data_path())
 
 
 def episode_metrics(folder: Path) -> dict[str, dict]:
@@ -50,7 +49,7 @@ def episode_metrics(folder: Path) -> dict[str, dict]:
     try:
         episodes = read_eval_output(folder, "val_unseen")["episodes"]
     except StageError as err:
-        raise FileNotFoundError(f"{err}: run scripts/large_interim_eval.sh first") from err
+        raise FileNotFoundError(f"{err}: run python -m experiments.large_interim_eval first") from err
     return {e["episode_id"]: e["metrics"] for e in episodes}
 
 
@@ -103,7 +102,7 @@ def interim_figure(results: Path = RESULTS) -> str | None:
 
 
 def main(checkpoint_path: Path) -> None:
-    name = checkpoint_path.stem  # the evaluation folders' names (scripts/large_interim_eval.sh)
+    name = checkpoint_path.stem  # the evaluation folders' names (experiments.large_interim_eval)
     checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
     update = int(checkpoint["extra_state"]["update"])
     samples = int(checkpoint["extra_state"].get("samples_seen", update * 8))
@@ -148,8 +147,60 @@ def main(checkpoint_path: Path) -> None:
     print(interim_figure())
 
 
+def controls_file(results: Path, run: int, samples: int) -> Path:
+    return interim_file(results, run, samples).with_name(
+        interim_file(results, run, samples).name.replace("interim_", "controls_")
+    )
+
+
+def controls(checkpoint_path: Path) -> Path:
+    """The instruction controls of ``checkpoint_path`` (``experiments.large_interim_eval --controls``): every
+    row's SR split by the named object's uniqueness and by house, each against the true instructions (paired),
+    with the object-search agent's rows; ``results/large/controls_cm2_gt_<samples>k.json`` and the per-episode
+    successes of every row beside it (``.jsonl``)."""
+    name = checkpoint_path.stem
+    checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+    update = int(checkpoint["extra_state"]["update"])
+    samples = int(checkpoint["extra_state"].get("samples_seen", update * 8))
+    kinds = ("subset", "subset_shuffled", *instruction_controls.KINDS)
+    successes = {
+        kind: {
+            e: bool(round(float(m["success"])))
+            for e, m in episode_metrics(INTERIM / f"eval_{name}_{kind}").items()
+        }
+        for kind in kinds
+    }
+    split = "val_unseen"
+    facts = [json.loads(line) for line in (INTERIM / f"facts_{split}.jsonl").read_text().splitlines()]
+    search = [
+        json.loads(line) for line in (INTERIM / f"object_search_{split}.jsonl").read_text().splitlines()
+    ]
+    for key, row_name in (
+        ("success_nearest", "object_search_nearest"),
+        ("success_random", "object_search_random"),
+    ):
+        successes[row_name] = {str(r["episode_id"]): bool(r[key]) for r in search}
+    summary = instruction_controls.summarize(successes, facts, reference="subset")
+    run = run_number()
+    target = controls_file(RESULTS, run, samples)
+    out = {
+        "run": run,
+        "samples": samples,
+        "what": f"instruction controls of the large CM2-GT run's {name} (update {update:,} = {samples:,} samples) "
+        "on the interim val_unseen episodes at the 500-step budget; rows as in experiments.instruction_controls",
+        **summary,
+    }
+    atomic_write_json(target, out, indent=1)
+    records = instruction_controls.success_records(successes)
+    atomic_write_bytes(target.with_suffix(".jsonl"), "".join(json.dumps(r) + "\n" for r in records).encode())
+    print(target)
+    return target
+
+
 if __name__ == "__main__":
     if sys.argv[1:] == ["--figure"]:
         print(interim_figure())
+    elif sys.argv[1:2] == ["--controls"]:
+        controls(Path(sys.argv[2]))
     else:
         main(Path(sys.argv[1]))

@@ -2,7 +2,7 @@
 ground-truth samples (cm2.data.source=ground_truth, the training distribution) with the episode's own
 instruction, with another episode's, and with none ([CLS] [SEP] only), on train and val_unseen.
 
-    python scripts/large_language_probe.py CHECKPOINT [--episodes 150] [--batches 100]
+    python -m experiments.large_language_probe CHECKPOINT [--episodes 150] [--batches 100]
     # e.g. .../checkpoints/ckpt.2.pth -> results/large/language_probe_cm2_gt_150k.json
 
 Samples: ``--batches`` x ``--batch-size`` drawn (seeded) from the samples of ``--episodes`` episodes per split,
@@ -22,8 +22,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import tqdm
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cm2_habitat.checkpoints import load_checkpoint_file, model_from_checkpoint
 from cm2_habitat.configs import check_sensor_geometry, loss_config

@@ -1,7 +1,7 @@
 """N val_unseen episodes of the large evaluation subset spread over its houses, and the same episodes with the
-shuffled instructions (the no-language control), with their GT files, for scripts/large_interim_eval.sh.
+shuffled instructions (the no-language control), with their GT files, for ``python -m experiments.large_interim_eval``.
 
-    python scripts/large_interim_subset.py EVAL_SUBSET_FOLDER OUT_FOLDER N
+    python -m experiments.large_interim_subset EVAL_SUBSET_FOLDER OUT_FOLDER N
 """
 
 from __future__ import annotations
@@ -10,8 +10,6 @@ import gzip
 import json
 import sys
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from experiments.cm2_runs import select_spread
 
