@@ -249,6 +249,59 @@ def load_weights(model: CM2, checkpoint: dict, path: str) -> None:
         ) from err
 
 
+def warm_start(model: CM2, path: str) -> dict[str, list[str]]:
+    """Initialise ``model`` from the checkpoint ``path`` of another run: every trainable tensor whose name and
+    shape match is copied in; the rest keep their initialisation (e.g. CM2's map predictor, warm-starting CM2's
+    path predictor from a trained CM2-GT). The frozen encoder and the map geometry must be the same. Returns the
+    top-level modules ``loaded`` and those left as they were (``kept``); a checkpoint that matches nothing is a
+    ValueError naming it."""
+    where = f"cm2.train.init_from {path!r}"
+    try:
+        checkpoint = load_checkpoint_file(path)
+    except FileNotFoundError as err:
+        raise FileNotFoundError(f"{where}: {err}") from err
+    record, built = checkpoint.get("text_encoder"), text_encoder_record(model)
+    if record is not None and (record["name"], record["sha256"]) != (built["name"], built["sha256"]):
+        raise ValueError(
+            f"{where} was trained with the frozen text encoder {record['name']!r}, this model has {built['name']!r}"
+        )
+    geometry = checkpoint_geometry(checkpoint)
+    ours = {"size": model.config.map_size, "cell_size": model.config.cell_size}
+    if (int(geometry["size"]), float(geometry["cell_size"])) != (ours["size"], ours["cell_size"]):
+        raise ValueError(f"{where} has the map geometry {geometry}, this model {ours}")
+    state = model.state_dict()
+    frozen = set(frozen_keys(model))
+    matching = {
+        k: v
+        for k, v in checkpoint["state_dict"].items()
+        if k in state and k not in frozen and tuple(v.shape) == tuple(state[k].shape)
+    }
+    if not matching:
+        raise ValueError(f"{where}: none of its tensors matches a tensor of this model by name and shape")
+    model.load_state_dict({**state, **matching})
+    loaded = sorted({k.split(".")[0] for k in matching})
+    kept = sorted({k.split(".")[0] for k in state if k not in frozen and k not in matching} - set(loaded))
+    return {"loaded": loaded, "kept": kept}
+
+
+def shippable_checkpoint(checkpoint: dict, dtype: torch.dtype = torch.bfloat16) -> dict:
+    """A checkpoint for distribution: the trainable weights with every floating tensor cast to ``dtype`` (integer
+    buffers kept), no optimizer state and no RNG state; the config, geometry, text-encoder record and the rest of
+    ``extra_state`` as they were. It loads like any checkpoint: :func:`load_weights` copies the weights into the
+    model's own dtype."""
+    state = {
+        k: (v.detach().to(dtype) if v.is_floating_point() else v.detach()).clone()
+        for k, v in checkpoint["state_dict"].items()
+    }
+    extra = {k: v for k, v in checkpoint["extra_state"].items() if k != "rng"}
+    skipped = {"state_dict", "extra_state", "optimizer", "content_sha256"}
+    return {
+        **{k: v for k, v in checkpoint.items() if k not in skipped},
+        "state_dict": state,
+        "extra_state": {**extra, "weights_dtype": str(dtype).removeprefix("torch.")},
+    }
+
+
 def model_from_checkpoint(path: str) -> CM2:
     """The eval-mode :class:`~cm2_habitat.models.CM2` of a checkpoint, built with the checkpoint's own
     ``cm2.model`` settings (for offline analysis: map metrics, figures)."""
@@ -271,7 +324,9 @@ __all__ = [
     "rng_state",
     "save_checkpoint",
     "set_rng_state",
+    "shippable_checkpoint",
     "text_encoder_record",
     "trainable_state_dict",
+    "warm_start",
     "weights_sha256",
 ]

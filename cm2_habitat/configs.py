@@ -157,6 +157,9 @@ class TrainConfig:
     # rounds differently, which on one-hot maps re-breaks max-pool ties: the first loss matches to float
     # rounding, the gradients are other (equally valid) subgradients (tests/test_training_speedups.py).
     channels_last: bool = False
+    # A checkpoint of another run to start from: its tensors that match this model by name and shape (CM2's
+    # path predictor from a trained CM2-GT); the rest are initialised as usual. Ignored when the run resumes.
+    init_from: str = ""
 
 
 @dataclass

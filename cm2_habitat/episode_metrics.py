@@ -73,4 +73,21 @@ def aggregate(
     return stats
 
 
-__all__ = ["EPISODE_KEYS", "NAV_METRICS", "aggregate", "episode_value", "finite_mean", "scalar_metrics"]
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of ``k`` successes in ``n`` trials."""
+    if n <= 0:
+        raise ValueError(f"wilson: no trials (n={n})")
+    p, d = k / n, 1 + z * z / n
+    centre, half = (p + z * z / (2 * n)) / d, z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+__all__ = [
+    "EPISODE_KEYS",
+    "NAV_METRICS",
+    "aggregate",
+    "episode_value",
+    "finite_mean",
+    "scalar_metrics",
+    "wilson",
+]

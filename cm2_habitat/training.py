@@ -40,6 +40,7 @@ from cm2_habitat.checkpoints import (
     set_rng_state,
     text_encoder_record,
     trainable_state_dict,
+    warm_start,
 )
 from cm2_habitat.configs import (
     check_geometry,
@@ -468,6 +469,12 @@ def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
         dataset = CM2SampleDataset(config.cm2.data.store_path, geometry, model.config.variant)
         check_store_for_training(config, config.cm2.data.store_path)
     progress = resume(hb.checkpoint_folder, model, optimizer, ranks, scaler)
+    if tc.init_from and progress.update == 0:  # a resumed run already has its own weights
+        parts = warm_start(model, str(tc.init_from))
+        logger.info(
+            f"warm start from {tc.init_from}: {', '.join(parts['loaded'])} loaded; "
+            f"{', '.join(parts['kept']) or 'nothing'} initialised afresh"
+        )
     loss_log = LossLog(hb.tensorboard_dir, progress.update, ranks)
     saver = CheckpointWriter(config, model, optimizer, ranks, progress, scaler)
     ddp_model: torch.nn.Module = model

@@ -14,7 +14,6 @@ import os
 import subprocess
 import sys
 import time
-from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Optional
@@ -24,6 +23,7 @@ import numpy as np
 from experiments.baselines import REPO, DataPaths
 from experiments.common import atomic_write_bytes
 from habitat_extensions.io import read_json_gz, write_json_gz
+from habitat_extensions.task.episode_subsets import select_spread
 
 
 class StageError(RuntimeError):
@@ -88,31 +88,6 @@ def run_stage(
 # ----------------------------------------------------------------------------------------------- datasets
 def _scene_of(episode: dict[str, Any]) -> str:
     return str(episode["scene_id"])
-
-
-def select_spread(episodes: Sequence[dict[str, Any]], n: int) -> list[dict[str, Any]]:
-    """``n`` episodes spread over scenes: one instruction per trajectory, round-robin over scenes (sorted ids).
-
-    ``n`` < 0: every episode. The pick depends only on the dataset, so baselines and CM2 see the same ids.
-    """
-    if n < 0:
-        return list(episodes)
-    by_scene: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    seen_traj: set[Any] = set()
-    for ep in sorted(episodes, key=lambda e: int(e["episode_id"])):
-        if ep["trajectory_id"] in seen_traj:
-            continue
-        seen_traj.add(ep["trajectory_id"])
-        by_scene[_scene_of(ep)].append(ep)
-    scenes = sorted(by_scene)
-    out: list[dict[str, Any]] = []
-    depth = 0
-    while len(out) < n and any(depth < len(v) for v in by_scene.values()):
-        for s in scenes:
-            if depth < len(by_scene[s]) and len(out) < n:
-                out.append(by_scene[s][depth])
-        depth += 1
-    return sorted(out, key=lambda e: int(e["episode_id"]))
 
 
 def shuffle_instructions(

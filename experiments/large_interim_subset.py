@@ -6,32 +6,23 @@ shuffled instructions (the no-language control), with their GT files, for ``pyth
 
 from __future__ import annotations
 
-import gzip
-import json
 import sys
 from pathlib import Path
 
-from experiments.cm2_runs import select_spread
+from habitat_extensions.io import read_json_gz
+from habitat_extensions.task.episode_subsets import select_spread, write_split_subset
 
 
 def main(subset: Path, out: Path, n: int, split: str = "val_unseen") -> None:
-    ids: set[str] = set()
+    source = subset / "subset" / split / f"{split}.json.gz"
+    chosen = select_spread(read_json_gz(source)["episodes"], n)
+    ids = [str(e["episode_id"]) for e in chosen]
     for kind in ("subset", "subset_shuffled"):  # the control keeps the subset's episodes
         folder = subset / kind / split
-        with gzip.open(folder / f"{split}.json.gz", "rt") as f:
-            data = json.load(f)
-        with gzip.open(folder / f"{split}_gt.json.gz", "rt") as f:
-            gt = json.load(f)
-        if kind == "subset":
-            ids = {str(e["episode_id"]) for e in select_spread(data["episodes"], n)}
-        episodes = [e for e in data["episodes"] if str(e["episode_id"]) in ids]
-        target = out / kind / split
-        target.mkdir(parents=True, exist_ok=True)
-        with gzip.open(target / f"{split}.json.gz", "wt") as f:
-            json.dump({**data, "episodes": episodes}, f)
-        with gzip.open(target / f"{split}_gt.json.gz", "wt") as f:
-            json.dump({k: v for k, v in gt.items() if k in ids}, f)
-        print(f"{kind} {split}: {len(episodes)} episodes in {len({e['scene_id'] for e in episodes})} houses")
+        write_split_subset(
+            folder / f"{split}.json.gz", ids, out / kind, split, gt_path=folder / f"{split}_gt.json.gz"
+        )
+        print(f"{kind} {split}: {len(ids)} episodes in {len({e['scene_id'] for e in chosen})} houses")
 
 
 if __name__ == "__main__":

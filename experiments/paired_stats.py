@@ -13,14 +13,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval of ``k`` successes in ``n`` trials."""
-    if n <= 0:
-        raise ValueError(f"wilson: no trials (n={n})")
-    p, d = k / n, 1 + z * z / n
-    centre, half = (p + z * z / (2 * n)) / d, z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, centre - half), min(1.0, centre + half)
+from cm2_habitat.episode_metrics import wilson
 
 
 def mcnemar_exact(a: Mapping[str, bool], b: Mapping[str, bool]) -> dict[str, float]:

@@ -348,6 +348,8 @@ class Runner:
             "habitat_baselines.tensorboard_dir": str(wd / "tb"),
             "habitat_baselines.log_interval": max(1, min(25, updates // 20)),
         }
+        if v.config.get("warm_start_from"):
+            o["cm2.train.init_from"] = self.dep(v.config["warm_start_from"])["checkpoint"]
         log = self.work / "logs" / f"{v.name}.log"
         if self.carry_root is None:
             wall = cm2_runs.run_stage(spec["config_name"], o, log)

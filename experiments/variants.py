@@ -59,6 +59,10 @@ class Budget:
     # cm2.model.projection of CM2's store and models (docs/fidelity.md, "projection rule"); None: the config's
     # (the authors' rule for the faithful preset, the plugin's for cpu_small).
     cm2_projection: Optional[str] = None
+    # CM2 and CM2-w/o-MapAttn start from the trained CM2-GT's weights where names and shapes match (text layer,
+    # map encoder, path attention, waypoint UNet: cm2.train.init_from), so their samples go to the map predictor
+    # and to the path predictor's adaptation to predicted maps (docs/fidelity.md, "CM2's schedule").
+    cm2_warm_start: bool = False
     # What a plain ``--budget <name>`` runs (None: every variant); the rest still runs with ``--only``.
     default_variants: Optional[tuple[str, ...]] = None
     notes: str = ""
@@ -71,6 +75,7 @@ class Budget:
             "gt_samples_from_store": True,
             "spread_store_episodes": False,
             "cm2_projection": None,
+            "cm2_warm_start": False,
         }
         d = {
             k: v
@@ -227,9 +232,11 @@ BUDGETS: dict[str, Budget] = {
         seg_frames=2000,
         seg_updates=1500,
         train_episodes=-1,
-        cm2_train_episodes=2000,  # ~110K camera samples collected, read ~1.4 times by each 150K-sample training
+        cm2_train_episodes=2000,  # ~110K camera samples collected; each 48K-sample training reads ~44 % of them
         spread_store_episodes=True,  # ~13 from each of the 152 train houses
-        cm2_updates=18_750,  # x 8 = 150K samples
+        # x 8 = 48K samples: ~6 h of CM2 training at 2.2 samples/s (fp32, 2 cores), after the warm start from
+        # CM2-GT (docs/fidelity.md, "CM2's schedule on the large budget")
+        cm2_updates=6_000,
         cm2_gt_updates=37_500,  # x 8 = 300K samples
         scaled_train_episodes=-1,  # already at scale: the scaled rows are not part of this budget
         cm2_gt_scaled_updates=37_500,
@@ -242,13 +249,15 @@ BUDGETS: dict[str, Budget] = {
         checkpoints=6,
         gt_samples_from_store=False,
         cm2_projection="authors",  # CM2's inputs as the authors' code makes them (the store is collected once)
+        cm2_warm_start=True,
         default_variants=LARGE_DEFAULT,
         notes=(
             "CPU, 2 cores, bf16 autocast training, cpu_small preset: 152 train houses / 13,680 train episodes "
             "(the default dataset's 30 houses plus 130 train-only houses; val_seen / val_unseen / test are the "
             "default dataset's files). CM2-GT trained on 300,000 samples (37,500 updates x 8; paper: ~500K) made "
             "from the ground truth at the replayed reference poses of every train episode; CM2 and "
-            "CM2-w/o-MapAttn on 150,000 each (paper: ~700K) from a store of 2,000 collected train episodes. "
+            "CM2-w/o-MapAttn start from that CM2-GT's weights and train on 48,000 samples each (paper: ~700K "
+            "from scratch) from a store of 2,000 collected train episodes. "
             "Every row on the whole val_seen (198) and val_unseen (360) splits with the 500-step budget."
         ),
     ),
@@ -612,6 +621,9 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
         deps = ((f"store_{spec['store']}",) if uses_store else ()) + (
             ("segmenter",) if spec["config_name"] == "cm2" else ()
         )
+        if budget.cm2_warm_start and spec["config_name"] == "cm2":
+            cfg["warm_start_from"] = "model_cm2_gt"
+            deps += ("model_cm2_gt",)
         out[f"model_{model}"] = Variant(f"model_{model}", "train", cfg, depends=deps)
     for name, spec in NAV_EVALS.items():
         cfg = {

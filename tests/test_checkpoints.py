@@ -84,6 +84,103 @@ def test_the_evaluation_key_follows_the_weights_not_the_optimizer_state(trained:
     assert weights_sha256(changed) != weights_sha256(latest)
 
 
+def test_a_shippable_checkpoint_is_bf16_weights_only_and_loads_into_an_fp32_model(
+    trained: Path, tmp_path: Path
+) -> None:
+    from cm2_habitat.checkpoints import save_checkpoint, shippable_checkpoint
+
+    latest = load_checkpoint_file(str(trained / "ckpt" / "ckpt.1.pth"))
+    shipped = shippable_checkpoint(latest)
+    assert "optimizer" not in shipped and "rng" not in shipped["extra_state"]
+    assert shipped["extra_state"]["weights_dtype"] == "bfloat16"
+    assert shipped["extra_state"]["update"] == latest["extra_state"]["update"] == 4
+    floats = [k for k, v in latest["state_dict"].items() if v.is_floating_point()]
+    assert floats and all(shipped["state_dict"][k].dtype == torch.bfloat16 for k in floats)
+    integers = [k for k, v in latest["state_dict"].items() if not v.is_floating_point()]
+    assert all(torch.equal(shipped["state_dict"][k], latest["state_dict"][k]) for k in integers)
+    path = tmp_path / "shipped.pth"
+    save_checkpoint(path, shipped)
+    assert path.stat().st_size < 0.6 * (trained / "ckpt" / "ckpt.0.pth").stat().st_size
+    model = model_from_checkpoint(str(path))  # hash checked, encoder record checked, weights copied into fp32
+    name = floats[0]
+    loaded = model.state_dict()[name]
+    assert loaded.dtype == torch.float32
+    assert torch.equal(loaded, latest["state_dict"][name].to(torch.bfloat16).float())
+    assert torch.allclose(loaded, latest["state_dict"][name], rtol=1e-2, atol=1e-6)
+
+
+def _path_predictor_only(trained: Path, out: Path) -> Path:
+    """ckpt.1 without the map predictor: what a CM2-GT checkpoint of the same model settings holds."""
+    from cm2_habitat.checkpoints import save_checkpoint
+
+    checkpoint = load_checkpoint_file(str(trained / "ckpt" / "ckpt.1.pth"))
+    state = {k: v for k, v in checkpoint["state_dict"].items() if not k.startswith("map_predictor.")}
+    save_checkpoint(out, {**checkpoint, "state_dict": state})
+    return out
+
+
+def test_a_warm_start_loads_the_path_predictor_and_leaves_the_map_predictor(
+    trained: Path, tmp_path: Path
+) -> None:
+    from cm2_habitat.checkpoints import warm_start
+    from cm2_habitat.configs import model_config
+    from cm2_habitat.models import CM2
+
+    source = _path_predictor_only(trained, tmp_path / "gt.pth")
+    torch.manual_seed(0)
+    model = CM2(model_config(make_config(tmp_path).cm2))
+    fresh = {k: v.clone() for k, v in model.state_dict().items()}
+    parts = warm_start(model, str(source))
+    assert parts["kept"] == ["map_predictor"]
+    assert {"semantic_encoder", "path_attention", "waypoint_predictor"} <= set(parts["loaded"])
+    saved = load_checkpoint_file(str(source))["state_dict"]
+    state = model.state_dict()
+    copied = [k for k in saved if k.startswith("waypoint_predictor.") and saved[k].is_floating_point()]
+    assert copied and all(torch.equal(state[k], saved[k]) for k in copied)
+    assert any(not torch.equal(fresh[k], saved[k]) for k in copied)  # the copy changed something
+    map_keys = [k for k in state if k.startswith("map_predictor.")]
+    assert map_keys and all(torch.equal(state[k], fresh[k]) for k in map_keys)
+
+
+def test_a_warm_start_that_matches_nothing_or_is_missing_is_an_error_naming_it(
+    trained: Path, tmp_path: Path
+) -> None:
+    from cm2_habitat.checkpoints import save_checkpoint, warm_start
+    from cm2_habitat.configs import model_config
+    from cm2_habitat.models import CM2
+
+    model = CM2(model_config(make_config(tmp_path).cm2))
+    with pytest.raises(FileNotFoundError, match=r"cm2\.train\.init_from '.*nope\.pth'"):
+        warm_start(model, str(tmp_path / "nope.pth"))
+    checkpoint = load_checkpoint_file(str(trained / "ckpt" / "ckpt.1.pth"))
+    renamed = {f"other.{k}": v for k, v in checkpoint["state_dict"].items()}
+    save_checkpoint(tmp_path / "other.pth", {**checkpoint, "state_dict": renamed})
+    with pytest.raises(ValueError, match=r"other\.pth'.*none of its tensors matches"):
+        warm_start(model, str(tmp_path / "other.pth"))
+
+
+def test_the_trainer_warm_starts_a_fresh_run_only(
+    trained: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import cm2_habitat.training as training
+
+    source = _path_predictor_only(trained, tmp_path / "gt.pth")
+    calls = []
+    real = training.warm_start
+
+    def spy(model, path):
+        calls.append(path)
+        return real(model, path)
+
+    monkeypatch.setattr(training, "warm_start", spy)
+    (tmp_path / "store").symlink_to(trained / "store")
+    init = f"cm2.train.init_from={source}"
+    CM2Trainer(make_config(tmp_path, "habitat_baselines.num_updates=2", init)).train()
+    CM2Trainer(make_config(tmp_path, "habitat_baselines.num_updates=4", init)).train()  # resumes at update 2
+    assert calls == [str(source)]
+    assert load_checkpoint_file(list_checkpoints(str(tmp_path / "ckpt"))[-1])["extra_state"]["update"] == 4
+
+
 def _write_old_style(checkpoint_path: Path, out: Path) -> None:
     """The layout before: the full state dict (frozen encoder included), no encoder record, no geometry."""
     new = load_checkpoint_file(str(checkpoint_path))

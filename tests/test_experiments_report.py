@@ -480,12 +480,17 @@ def test_large_budget_plan() -> None:
     assert large.dataset.total_scenes - round(0.12 * 30) * 2 >= 150  # train houses: 22 base + 130 extra
     assert large.dataset.extra_train_scenes == 130 and large.dataset.scenes == 30
     assert large.cm2_gt_updates * large.batch_size >= 300_000
-    assert large.cm2_updates * large.batch_size >= 150_000
+    # After the warm start from CM2-GT: ~6 h of CM2 training here (docs/fidelity.md).
+    assert large.cm2_updates * large.batch_size == 48_000
     assert (large.eval_episodes_per_split, large.max_episode_steps) == (-1, 500)
     v = plan(large)
     assert v["model_cm2_gt"].depends == () and v["model_cm2_gt"].config["data_source"] == "ground_truth"
     assert "store_cm2_gt" not in v
-    assert v["model_cm2"].depends == ("store_cm2", "segmenter") and "data_source" not in v["model_cm2"].config
+    # CM2 and its ablation start from the trained CM2-GT (cm2.train.init_from), so they follow it.
+    for model in ("model_cm2", "model_cm2_no_map_attn"):
+        assert v[model].depends == ("store_cm2", "segmenter", "model_cm2_gt"), model
+        assert v[model].config["warm_start_from"] == "model_cm2_gt" and "data_source" not in v[model].config
+    assert "warm_start_from" not in plan(BUDGETS["small"])["model_cm2"].config
     assert v["store_cm2"].config["episodes"] == large.cm2_train_episodes == 2000
     assert v["store_cm2"].config["spread_over_scenes"] is True  # from every house, not the first 26
     for name in large.default_variants or ():
@@ -498,6 +503,15 @@ def test_large_budget_plan() -> None:
     assert "spread_store_episodes" not in BUDGETS["medium"].to_dict()
     assert "spread_over_scenes" not in medium["store_cm2"].config
     assert "extra_train_scenes" not in BUDGETS["medium"].dataset.to_dict()
+
+
+def test_the_large_cm2_gt_run_keeps_its_work_folder() -> None:
+    """The carried training state of the large CM2-GT run is restored by its work folder's name: a change to
+    its variant's config (or anything it depends on) would start it over."""
+    from experiments.run import Runner
+
+    runner = Runner(BUDGETS["large"], Path("/nonexistent/r"), Path("/nonexistent/w"))
+    assert runner.workdir("model_cm2_gt").name == "model_cm2_gt-101c9eafb16d4910"
 
 
 def test_eval_output_reads_every_local_rank_and_only_the_stats_settings(tmp_path: Path) -> None:

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from cm2_habitat.config_checks import check_cm2_config
-from cm2_habitat.main_job import BUDGETS
+from cm2_habitat.main_job import BUDGETS, shipped_runs
 from cm2_habitat.registration import compose_config
 
 REPO = Path(__file__).resolve().parent.parent
@@ -76,13 +76,23 @@ def documented_commands(path: Path) -> list[tuple[str, list[str]]]:
 
 
 def main_job_commands() -> list[tuple[str, list[str]]]:
-    """What ``cm2_habitat.main_job`` runs for each budget (the checkpoint path is filled in at run time)."""
+    """What ``cm2_habitat.main_job`` runs for each ``--train`` budget (the checkpoint path is filled in at run
+    time), and the two evaluations of a shipped model."""
     commands = []
     for budget in BUDGETS.values():
         commands.append(("rgb_segmentation", budget["segmenter"]))
         commands.append(("cm2", budget["train"]))
         evaluate = ["habitat_baselines.evaluate=True", "habitat_baselines.eval_ckpt_path_dir=data/ckpt.1.pth"]
         commands.append(("cm2", evaluate + budget["eval"]))
+    world, subsets, out = (
+        Path("data/default_world"),
+        Path("data/shipped_eval/subsets"),
+        Path("data/shipped_eval/x"),
+    )
+    for overrides in shipped_runs(
+        world, subsets, Path("models/cm2_gt/cm2_gt.pth"), out, out / "predictions.json"
+    ):
+        commands.append(("cm2_gt", overrides))
     return commands
 
 
@@ -121,7 +131,7 @@ def test_documented_command_composes(name: str, overrides: list[str]) -> None:
         node = cfg
         for part in key.split("."):
             node = node[part]
-        assert str(node).replace(" ", "").strip('"') == value.strip('"'), override
+        assert str(node).replace(" ", "").strip("\"'") == value.strip("\"'"), override
 
 
 def output_paths(cfg) -> set[str]:

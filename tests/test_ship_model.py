@@ -1,0 +1,96 @@
+"""A trained checkpoint made into a shipped model: the bf16 file, model.json and the model card's rows."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from tiny_config import tiny_training_config
+
+from cm2_habitat.checkpoints import load_checkpoint_file, model_from_checkpoint
+from cm2_habitat.data.synthetic import write_synthetic_store
+from cm2_habitat.registration import register_all
+from cm2_habitat.trainer import CM2Trainer
+from experiments import ship_model
+from habitat_extensions.io import write_json_gz
+
+register_all()
+
+INTERIM = {
+    "what": "interim: ckpt.0 on 4 episodes",
+    "rows": {
+        "eval_ckpt.0_subset": {
+            "episodes": 4, "success": 0.5, "SR_95ci": [0.15, 0.85], "oracle_success": 0.75, "spl": 0.4,
+            "ndtw": 0.6, "distance_to_goal": 3.5, "path_length": 9.0,
+        },
+    },
+}  # fmt: skip
+CONTROLS = {
+    "what": "controls of ckpt.0",
+    "rows": {
+        "subset": {"episodes": 4, "success": 0.5, "SR_95ci": [0.15, 0.85], "by_named_object": {}},
+        "stop_only": {
+            "episodes": 4, "success": 0.25, "SR_95ci": [0.05, 0.7],
+            "by_named_object": {"unique": {"successes": 1, "episodes": 2}, "several": {"successes": 0, "episodes": 2}},
+            "vs_reference": {
+                "mcnemar": {"a_only": 2, "b_only": 1, "p": 0.0004},
+                "difference_by_path": {"ci95": [-0.25, 0.75]},
+            },
+        },
+    },
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run = tmp_path_factory.mktemp("run")
+    write_synthetic_store(str(run / "store"), episodes=2, steps=4, map_size=64)
+    config = tiny_training_config(
+        run, "habitat_baselines.num_updates=2", "habitat_baselines.checkpoint_interval=2",
+        "cm2.segmenter.use_gt_semantics=True",
+    )  # fmt: skip
+    CM2Trainer(config).train()
+    return run / "ckpt" / "ckpt.0.pth"
+
+
+def test_a_shipped_model_holds_bf16_weights_its_world_and_its_card(checkpoint: Path, tmp_path: Path) -> None:
+    world = tmp_path / "world"
+    for rel in ship_model.SPLIT_FILES:
+        write_json_gz(world / ship_model.DATASET / rel, {"file": rel})
+    (tmp_path / "interim.json").write_text(json.dumps(INTERIM))
+    (tmp_path / "controls.json").write_text(json.dumps(CONTROLS))
+    folder = ship_model.ship(
+        checkpoint,
+        "cm2",
+        tmp_path / "interim.json",
+        world,
+        "2 min",
+        tmp_path / "models",
+        tmp_path / "controls.json",
+    )
+    record = json.loads((folder / "model.json").read_text())
+    assert (record["file"], record["config_name"], record["update"], record["samples"]) == (
+        "cm2.pth",
+        "cm2",
+        2,
+        4,
+    )
+    assert sorted(record["world"]["split_sha256"]) == sorted(ship_model.SPLIT_FILES)
+    shipped = load_checkpoint_file(str(folder / "cm2.pth"))
+    assert {v.dtype for v in shipped["state_dict"].values() if v.is_floating_point()} == {torch.bfloat16}
+    assert "optimizer" not in shipped
+    model_from_checkpoint(str(folder / "cm2.pth"))  # it loads
+    card = (folder / "MODEL_CARD.md").read_text()
+    assert "| instructions as given | 4 | 50.0 (15.0-85.0) | 75.0 | 40.0 | 60.0 | 3.50 | 9.00 |" in card
+    assert (
+        "| the stop clause alone | 4 | 25.0 (5.0-70.0) | 1 / 2 (50.0) | 0 / 2 (0.0) | 2 / 1 | < 0.001 | -25.0 to +75.0 |"
+        in card
+    )
+    assert "| wall time | 2 min |" in card
+
+
+def test_a_world_without_its_split_files_is_an_error_naming_them(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match=r"no val_unseen/val_unseen\.json\.gz"):
+        ship_model.split_hashes(tmp_path)
