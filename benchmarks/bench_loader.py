@@ -1,7 +1,8 @@
 """Benchmark of training data loading: samples/s out of the trainer's DataLoader (``make_loader``: batches of a
-sample store, with 0..n worker processes, pinned when a GPU is there) against the samples/s of the model's
-update (forward, loss, backward, Adam) on the same batches, and the memory that update takes. The loader must
-outrun the update, or the device waits for data.
+sample store, with 0..n worker processes, pinned when a GPU is there; the maps compact, uint8, beside what
+the same batch takes as floats) against the samples/s of the model's update (widening the maps, forward, loss,
+backward, Adam) on the same batches, and the memory that update takes. The loader must outrun the update, or the
+device waits for data.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_loader.py [--map-size 192] [--batch-size 8] [--batches 12]
         [--workers 0 1 2] [--updates 2] [--preset cpu_small] [--out benchmarks/results/loader.json]
@@ -27,6 +28,7 @@ from cm2_habitat.configs import check_sensor_geometry, loss_config, model_config
 from cm2_habitat.data.dataset import CM2SampleDataset
 from cm2_habitat.data.synthetic import write_synthetic_store
 from cm2_habitat.models import CM2, CM2Loss
+from cm2_habitat.models.inputs import class_ids, dense_occupancy, dense_semantic_projection
 from cm2_habitat.models.precision import autocast, grad_scaler, resolve_precision
 from cm2_habitat.registration import compose_config, register_all
 from cm2_habitat.training import Ranks, make_loader, to_device
@@ -61,7 +63,16 @@ def loader_rate(cfg: Any, device: torch.device, batches: int) -> dict[str, float
     wall = time.perf_counter() - t0
     size = int(cfg.cm2.train.batch_size)
     batch_mb = sum(v.nbytes for v in batch.values()) / 2**20
-    return {"samples_per_s": batches * size / wall, "batch_mb": batch_mb}
+    # The same batch with its maps widened to the floats (and int64 targets) the model computes with.
+    occupancy = dense_occupancy(batch["occupancy_input"])
+    widened = {
+        "occupancy_input": occupancy,
+        "semantic_projection": dense_semantic_projection(batch["semantic_projection"], occupancy.dim()),
+        "occupancy_target": class_ids(batch["occupancy_target"]),
+        "semantic_target": class_ids(batch["semantic_target"]),
+    }
+    dense_mb = batch_mb + sum(widened[k].nbytes - batch[k].nbytes for k in widened) / 2**20
+    return {"samples_per_s": batches * size / wall, "batch_mb": batch_mb, "dense_batch_mb": dense_mb}
 
 
 def _peak_bytes(device: torch.device) -> int:
@@ -140,9 +151,12 @@ def main() -> int:
         "model_update_memory_mib": memory_mib,
     }
     print(f"device {result['device']}, map {args.map_size}, batch {args.batch_size}, preset {args.preset}")
-    print(f"{'source':<26}{'samples/s':>12}{'batch MB':>10}")
+    print(f"{'source':<26}{'samples/s':>12}{'batch MB':>10}{'as floats MB':>14}")
     for w, r in rows.items():
-        print(f"{f'loader, {w} workers':<26}{r['samples_per_s']:>12.1f}{r['batch_mb']:>10.1f}")
+        print(
+            f"{f'loader, {w} workers':<26}{r['samples_per_s']:>12.1f}{r['batch_mb']:>10.1f}"
+            f"{r['dense_batch_mb']:>14.1f}"
+        )
     print(f"{'model update':<26}{model:>12.1f}   memory {memory_mib:.0f} MiB (model, Adam state, updates)")
     atomic_write_json(args.out, result, sort_keys=True)
     print(f"wrote {args.out}")

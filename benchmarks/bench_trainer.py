@@ -133,7 +133,7 @@ class TrainArm:
 
     def update(self) -> None:
         from cm2_habitat.models.precision import autocast
-        from cm2_habitat.training import Ranks, loss_record, to_device
+        from cm2_habitat.training import to_device
 
         batch = to_device(next(self.batches), self.device, self.channels_last)
         with autocast(self.dtype, self.device):
@@ -143,7 +143,7 @@ class TrainArm:
         self.optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         self.optimizer.step()
-        self.losses.append(loss_record(len(self.losses), losses, Ranks())["loss"])
+        self.losses.append(float(losses["loss"]))
         self.meters.update(outputs, batch)
 
     def samples_per_s(self, updates: int) -> float:

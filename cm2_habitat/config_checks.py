@@ -108,6 +108,7 @@ RANGES: dict[str, Rule] = {
     "train.weight_decay": NON_NEGATIVE,
     "train.image_interval": NON_NEGATIVE,
     "train.resume_interval": NON_NEGATIVE,
+    "train.loss_read_interval": NON_NEGATIVE,
     "train.ddp_backend": _one_of("auto", "nccl", "gloo"),
     "train.precision": _one_of(*PRECISIONS),
     "controller.tau": POSITIVE,

@@ -152,6 +152,11 @@ class TrainConfig:
     # killed run loses at most this many updates however far apart the numbered checkpoints are. It is replaced
     # at every resume point and removed by the next numbered checkpoint. 0: numbered checkpoints only.
     resume_interval: int = 500
+    # Updates between host reads of the loss terms (the finite check, losses.jsonl, TensorBoard), besides every
+    # log line, checkpoint and resume point: a read waits for the device. 0: every update on the CPU (where it
+    # costs nothing, and a non-finite loss stops the run before it steps), habitat_baselines.log_interval on a
+    # GPU.
+    loss_read_interval: int = 0
     # CM2's weights and map batches in the channels_last memory format (cuDNN's / oneDNN's convolution layout).
     # Off by default: no measurable gain on the 2-core CPU (benchmarks/bench_trainer.py), and the same math
     # rounds differently, which on one-hot maps re-breaks max-pool ties: the first loss matches to float

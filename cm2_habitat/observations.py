@@ -21,7 +21,7 @@ from habitat.config import read_write
 
 from cm2_habitat.models import RGBSegmentationUNet
 from cm2_habitat.models.inference import prepare_for_inference
-from cm2_habitat.models.map_encoder import one_hot_maps
+from cm2_habitat.models.inputs import class_ids, dense_occupancy, dense_semantic_projection
 from cm2_habitat.models.targets import start_heatmap
 from habitat_extensions.conventions import MapGeometry, world_to_local
 from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES
@@ -337,6 +337,18 @@ class ObservationMapper:
         return {"occupancy_input": occupancy, "semantic_projection": chi}
 
 
+def start_heatmaps(pose: np.ndarray | torch.Tensor, geometry: MapGeometry) -> torch.Tensor:
+    """P^0 for relative poses (..., 3) (the agent's pose in the episode-start frame): (..., 1, u, v) float, on
+    the poses' device."""
+    device = pose.device if isinstance(pose, torch.Tensor) else torch.device("cpu")
+    shape = tuple(pose.shape[:-1])
+    if isinstance(pose, torch.Tensor):
+        pose = pose.detach().cpu()
+    poses = np.asarray(pose, dtype=np.float64).reshape(-1, 3)
+    heatmaps = [start_heatmap(world_to_local(np.zeros(2), p[:2], float(p[2])), geometry) for p in poses]
+    return torch.stack(heatmaps).reshape(*shape, *heatmaps[0].shape).to(device)
+
+
 def model_inputs(
     maps: Mapping[str, torch.Tensor], pose: torch.Tensor, geometry: MapGeometry, variant: str
 ) -> dict[str, torch.Tensor]:
@@ -344,29 +356,25 @@ def model_inputs(
 
     maps: "occupancy_input" (..., 3, S, S) quantized probabilities and "semantic_projection" chi_hat for
     ``cm2``, (..., S, S) class ids (one-hot here) or (..., 27, S, S) quantized class histograms (the authors'
-    rule; de-quantized here), told apart by the batch dims of ``pose``; "gt_semantic" (..., S, S) ground-truth
-    class ids for ``cm2_gt``. pose: (..., 3) the agent's pose in the episode-start frame. Returns "occupancy_input" (..., 3, S, S) and "semantic_projection"
-    (..., 27, S, S) (cm2) or "semantic_map_gt" (..., S, S) int64 class ids (cm2_gt), and "start_heatmap"
-    (..., 1, u, v).
+    rule; de-quantized here) (:mod:`cm2_habitat.models.inputs`); "gt_semantic" (..., S, S) ground-truth class
+    ids for ``cm2_gt``. pose: (..., 3) the agent's pose in the episode-start frame. Returns "occupancy_input"
+    (..., 3, S, S) and "semantic_projection" (..., 27, S, S) (cm2) or "semantic_map_gt" (..., S, S) int64 class
+    ids (cm2_gt), and "start_heatmap" (..., 1, u, v).
     """
     out: dict[str, torch.Tensor] = {}
     if variant == "cm2":
-        out["occupancy_input"] = maps["occupancy_input"].float() / 255.0
-        chi = maps["semantic_projection"]
-        if chi.dim() == pose.dim() + 2:  # (..., 27, S, S) histograms
-            out["semantic_projection"] = chi.float() / 255.0
-        else:
-            out["semantic_projection"] = one_hot_maps(chi, NUM_CM2_CLASSES)
+        out["occupancy_input"] = dense_occupancy(maps["occupancy_input"])
+        out["semantic_projection"] = dense_semantic_projection(
+            maps["semantic_projection"], out["occupancy_input"].dim()
+        )
     else:
         if maps.get("gt_semantic") is None:
             raise KeyError(
                 f"cm2_gt needs the ground-truth semantic map (the {GT_SEMANTIC_MAP!r} observation)"
             )
         # Class ids: the model's map encoder convolves their one-hot maps without building them.
-        out["semantic_map_gt"] = maps["gt_semantic"].long()
-    poses = pose.detach().cpu().double().numpy().reshape(-1, 3)
-    heatmaps = [start_heatmap(world_to_local(np.zeros(2), p[:2], float(p[2])), geometry) for p in poses]
-    out["start_heatmap"] = torch.stack(heatmaps).reshape(*pose.shape[:-1], *heatmaps[0].shape).to(pose.device)
+        out["semantic_map_gt"] = class_ids(maps["gt_semantic"])
+    out["start_heatmap"] = start_heatmaps(pose, geometry)
     return out
 
 
@@ -400,4 +408,5 @@ __all__ = [
     "segment_logits",
     "segmented_chi_hat",
     "segmenter_runs_in_env_workers",
+    "start_heatmaps",
 ]

@@ -1,9 +1,11 @@
 """Training loops: the RGB segmenter's pretraining and CM2's joint map + path training.
 
-:func:`train_cm2` reads top to bottom: build, resume, then one update per loop turn (forward, finite check,
-backward, step, log, checkpoint). The pieces with state of their own are small classes: :class:`CheckpointWriter`
-(checkpoint ids and the optimizer state that only the latest checkpoint keeps), :class:`TrainMeters` (map and
-waypoint metrics between two log lines) and :class:`LossLog` (``losses.jsonl``, truncated on resume).
+:func:`train_cm2` reads top to bottom: build, resume, then one update per loop turn (forward, the loss terms read
+on the host when due with their finite check, backward, step, log, checkpoint). The pieces with state of their
+own are small classes: :class:`CheckpointWriter` (checkpoint ids and the optimizer state that only the latest
+checkpoint keeps), :class:`TrainMeters` (map and waypoint metrics between two log lines, on the device),
+:class:`LossReader` (the loss terms between two host reads) and :class:`LossLog` (``losses.jsonl``, truncated on
+resume).
 """
 
 from __future__ import annotations
@@ -321,7 +323,7 @@ class TrainMeters:
     @torch.no_grad()
     def update(self, outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> None:
         decoded = decode_waypoints(outputs["waypoint_heatmaps"].detach(), self.geometry)
-        self.pcw.update(decoded.heatmap_rc.cpu(), batch["waypoint_rc"].cpu(), batch["waypoint_visible"].cpu())
+        self.pcw.update(decoded.heatmap_rc, batch["waypoint_rc"], batch["waypoint_visible"])
         if "occupancy_logits" in outputs:
             self.occupancy.update(outputs["occupancy_logits"].detach(), batch["occupancy_target"])
             self.semantic.update(outputs["semantic_logits"].detach(), batch["semantic_target"])
@@ -370,13 +372,20 @@ def make_loader(
     )
 
 
+HOST_KEYS = ("instruction_ids", "instruction_mask")  # the text encoder's cache looks them up on the host
+
+
 def to_device(
     batch: dict[str, torch.Tensor], device: torch.device, channels_last: bool
 ) -> dict[str, torch.Tensor]:
-    """A collated batch on ``device``; its maps (4-D) channels_last when the model is."""
+    """A collated batch on ``device`` (compact: the model widens its uint8 maps there), but for the instruction
+    ids and mask, which stay on the host (the text encoder moves them); its maps (4-D) channels_last when the
+    model is."""
     fmt = torch.channels_last if channels_last else torch.contiguous_format
     return {
-        k: v.to(device, non_blocking=True, memory_format=fmt)
+        k: v
+        if k in HOST_KEYS
+        else v.to(device, non_blocking=True, memory_format=fmt)
         if v.dim() == 4
         else v.to(device, non_blocking=True)
         for k, v in batch.items()
@@ -414,22 +423,48 @@ def checkpoint_interval(hb: Any, num_updates: int | None = None) -> int:
     return interval
 
 
-def all_finite(loss: torch.Tensor, ranks: Ranks) -> bool:
-    """Whether the loss is finite on every rank (a collective under DDP)."""
-    finite = torch.isfinite(loss).float()
-    if ranks.world_size > 1:
-        torch.distributed.all_reduce(finite, op=torch.distributed.ReduceOp.MIN)
-    return finite.item() >= 1
+class LossReader:
+    """The updates' loss terms, kept on the device and read on the host (averaged over ranks: one collective)
+    every few updates, so that the updates between two reads queue without waiting for the device.
+
+    ``add(update, losses)`` after each forward; ``read(ranks)`` -> the records {"update", term: value} of every
+    update added since the last read (a collective under DDP: every rank reads at the same updates)."""
+
+    def __init__(self) -> None:
+        self._updates: list[int] = []
+        self._values: list[torch.Tensor] = []
+        self._names: list[str] = []
+
+    def add(self, update: int, losses: dict[str, torch.Tensor]) -> None:
+        self._names = list(losses)
+        self._updates.append(update)
+        self._values.append(torch.stack([v.detach().float() for v in losses.values()]))
+
+    @torch.no_grad()
+    def read(self, ranks: Ranks) -> list[dict[str, float]]:
+        values = torch.stack(self._values)
+        if ranks.world_size > 1:
+            torch.distributed.all_reduce(values)
+            values /= ranks.world_size
+        records = [
+            {"update": update, **dict(zip(self._names, row))}
+            for update, row in zip(self._updates, values.tolist())
+        ]
+        self._updates, self._values = [], []
+        return records
 
 
-@torch.no_grad()
-def loss_record(update: int, losses: dict[str, torch.Tensor], ranks: Ranks) -> dict[str, float]:
-    """The update's loss terms, averaged over ranks."""
-    values = torch.stack([v.detach().float() for v in losses.values()])
-    if ranks.world_size > 1:
-        torch.distributed.all_reduce(values)
-        values /= ranks.world_size
-    return {"update": update, **{k: float(v) for k, v in zip(losses, values.tolist())}}
+def loss_read_interval(config: Any, device: torch.device) -> int:
+    """Updates between host reads of the losses (``cm2.train.loss_read_interval``; 0: 1 on the CPU,
+    ``habitat_baselines.log_interval`` elsewhere)."""
+    every = int(config.cm2.train.loss_read_interval)
+    if every > 0:
+        return every
+    return 1 if device.type == "cpu" else max(1, int(config.habitat_baselines.log_interval))
+
+
+def _non_finite(record: dict[str, float]) -> bool:
+    return not all(math.isfinite(v) for k, v in record.items() if k != "update")
 
 
 def train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
@@ -479,13 +514,16 @@ def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
     saver = CheckpointWriter(config, model, optimizer, ranks, progress, scaler)
     ddp_model: torch.nn.Module = model
     if ranks.world_size > 1:
-        ddp_model = DistributedDataParallel(model, device_ids=[device] if device.type == "cuda" else None)
+        # device_ids=None: the batch is already on the device, and DDP would move the host-kept ids too.
+        ddp_model = DistributedDataParallel(model, device_ids=None)
     loader = make_loader(dataset, config, ranks, progress.samples_seen, device)
     num_updates = planned_updates(config, ranks.world_size, progress)
     interval, batch_size = checkpoint_interval(hb, num_updates), int(tc.batch_size)
     log_every, image_every = max(1, int(hb.log_interval)), int(tc.image_interval)
     resume_every = int(tc.resume_interval)
     meters = TrainMeters(model.config.num_waypoints, geometry)
+
+    reader, read_every = LossReader(), loss_read_interval(config, device)
 
     model.train()
     t0, samples_since_t0 = time.time(), 0
@@ -500,14 +538,29 @@ def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
                 outputs = ddp_model(batch)
             outputs = {k: v.float() for k, v in outputs.items()}  # losses and metrics in fp32
             losses = criterion(outputs, batch)
-            if not all_finite(losses["loss"], ranks):
-                # The state before this update, for inspection / resume with other settings.
-                path = saver.save(update, progress.samples_seen, progress.samples_total)
-                terms = {k: round(float(v.detach()), 4) for k, v in losses.items()}
-                raise NonFiniteLossError(
-                    f"non-finite CM2 loss at update {update} (terms {terms}); state saved as {path}. "
-                    "Lower cm2.train.lr or check the data."
-                )
+            reader.add(update, losses)
+            checkpoint_due = (update + 1) % interval == 0 or update + 1 == num_updates
+            resume_due = resume_every > 0 and (update + 1) % resume_every == 0
+            log_due = (update + 1) % log_every == 0 or update + 1 == num_updates
+            records: list[dict[str, float]] = []
+            if (update + 1) % read_every == 0 or checkpoint_due or resume_due or log_due:
+                # Before the step: a non-finite loss of this very update has stepped nothing yet.
+                records = reader.read(ranks)
+                bad = next((r for r in records if _non_finite(r)), None)
+                if bad is not None:
+                    terms = {k: round(v, 4) for k, v in bad.items() if k != "update"}
+                    if bad["update"] == update:  # the state before this update, for inspection / resume
+                        path = saver.save(update, progress.samples_seen, progress.samples_total)
+                        saved = f"state saved as {path}"
+                    else:  # later updates have stepped on it: the folder's last checkpoint is the good state
+                        saved = (
+                            f"updates {bad['update']} to {update - 1} stepped on it, so resume from the last "
+                            "checkpoint"
+                        )
+                    raise NonFiniteLossError(
+                        f"non-finite CM2 loss at update {bad['update']} (terms {terms}); {saved}. "
+                        "Lower cm2.train.lr or check the data."
+                    )
             optimizer.zero_grad(set_to_none=True)
             # One backward pass through map + path predictors: L = l_wp L_wp + l_m L_m (scaled for fp16 only).
             scaler.scale(losses["loss"]).backward()
@@ -520,26 +573,26 @@ def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
             progress.samples_total += batch_size * ranks.world_size
             samples_since_t0 += batch_size * ranks.world_size
 
-            record = loss_record(update, losses, ranks)
             meters.update(outputs, batch)
             if ranks.rank == 0:
-                loss_log.append(record)
-                for k, v in record.items():
-                    if k != "update":
-                        writer.add_scalar(f"train/{k}", v, update)
-                if (update + 1) % log_every == 0 or update + 1 == num_updates:
+                for record in records:
+                    loss_log.append(record)
+                    for k, v in record.items():
+                        if k != "update":
+                            writer.add_scalar(f"train/{k}", v, record["update"])
+                if log_due:
                     metrics = meters.compute_and_reset("occupancy_logits" in outputs)
                     metrics["samples_per_s"] = samples_since_t0 / max(time.time() - t0, 1e-9)
                     for k, v in metrics.items():
                         writer.add_scalar(f"train/{k}", v, update)
-                    bar.set_postfix(loss=f"{record['loss']:.3f}", pcw=f"{metrics['pcw']:.2f}")
+                    bar.set_postfix(loss=f"{records[-1]['loss']:.3f}", pcw=f"{metrics['pcw']:.2f}")
                 if image_every > 0 and update % image_every == 0:
                     image = training_example_image(batch, outputs, geometry)
                     writer.add_image("train/example", image, update, dataformats="HWC")
             bar.update(1)
-            if (update + 1) % interval == 0 or update + 1 == num_updates:
+            if checkpoint_due:
                 saver.save(update + 1, progress.samples_seen, progress.samples_total)
-            elif resume_every > 0 and (update + 1) % resume_every == 0:
+            elif resume_due:
                 saver.save_resume_point(update + 1, progress.samples_seen, progress.samples_total)
     bar.close()
 

@@ -89,9 +89,11 @@ class MapGeometry:
         return row, col
 
     def cell_to_local(self, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Continuous (row, col) map coordinates -> agent-local (x, z) metres (inverse of local_to_cell)."""
-        x = (np.asarray(col) - self.size / 2) * self.cell_size
-        z = (np.asarray(row) - self.size / 2) * self.cell_size
+        """Continuous (row, col) map coordinates -> agent-local (x, z) metres (inverse of local_to_cell); arrays
+        and tensors (on their own device) alike."""
+        row, col = (v if hasattr(v, "shape") else np.asarray(v) for v in (row, col))
+        x = (col - self.size / 2) * self.cell_size
+        z = (row - self.size / 2) * self.cell_size
         return x, z
 
 

@@ -13,6 +13,7 @@ import torch
 from cm2_habitat.data.dataset import CM2SampleDataset, ResumableBatchSampler, collate
 from cm2_habitat.data.store import SampleStore, pack_arrays, unpack_arrays
 from cm2_habitat.data.synthetic import write_synthetic_store
+from cm2_habitat.models.inputs import class_ids, dense_occupancy, dense_semantic_projection
 from cm2_habitat.observations import model_inputs
 from habitat_extensions.conventions import MapGeometry
 
@@ -82,10 +83,16 @@ def test_dataset_tensors(tmp_path) -> None:
     ds = CM2SampleDataset(path, geometry)
     assert len(ds) == 6
     item = ds[0]
-    assert item["occupancy_input"].shape == (3, 64, 64) and item["occupancy_input"].max() <= 1.0
-    assert torch.allclose(item["occupancy_input"].sum(0), torch.ones(64, 64), atol=1e-2)
-    assert item["semantic_projection"].shape == (27, 64, 64)
-    assert torch.equal(item["semantic_projection"].sum(0), torch.ones(64, 64))
+    # Compact: uint8 maps and targets, widened on the device by the model (cm2_habitat.models.inputs).
+    assert item["occupancy_input"].shape == (3, 64, 64) and item["occupancy_input"].dtype == torch.uint8
+    occupancy = dense_occupancy(item["occupancy_input"])
+    assert occupancy.max() <= 1.0 and torch.allclose(occupancy.sum(0), torch.ones(64, 64), atol=1e-2)
+    assert item["semantic_projection"].shape == (64, 64) and item["semantic_projection"].dtype == torch.uint8
+    chi_hat = dense_semantic_projection(item["semantic_projection"], occupancy.dim())
+    assert chi_hat.shape == (27, 64, 64) and torch.equal(chi_hat.sum(0), torch.ones(64, 64))
+    assert torch.equal(chi_hat.argmax(0), item["semantic_projection"].long())
+    for target in ("occupancy_target", "semantic_target"):
+        assert item[target].shape == (64, 64) and item[target].dtype == torch.uint8
     assert item["waypoint_heatmaps"].shape == (10, 8, 8) and item["start_heatmap"].shape == (1, 8, 8)
     # The start heatmap of the first step (relative pose 0) peaks at the centre cells.
     peak = divmod(int(item["start_heatmap"][0].argmax()), 8)
@@ -131,9 +138,19 @@ def test_training_inputs_are_the_policys_transform_of_the_stored_maps(tmp_path, 
     pose = torch.from_numpy(np.stack([s["relative_pose"] for s in samples]))
     served = model_inputs(maps, pose, geometry, variant)
     trained = collate([dataset[i] for i in range(len(dataset))])
-    keys = {"cm2": ["occupancy_input", "semantic_projection"], "cm2_gt": ["semantic_map_gt"]}[variant]
-    for key in [*keys, "start_heatmap"]:
-        assert torch.equal(served[key], trained[key]), key
+    if variant == "cm2":
+        widened = {"occupancy_input": dense_occupancy(trained["occupancy_input"])}
+        widened["semantic_projection"] = dense_semantic_projection(trained["semantic_projection"], 4)
+    else:
+        widened = {"semantic_map_gt": class_ids(trained["semantic_map_gt"])}
+    widened["start_heatmap"] = trained["start_heatmap"]
+    assert set(widened) | {"start_heatmap"} == set(served)
+    for key, value in widened.items():
+        assert torch.equal(served[key], value), key
+    # The batch travels compact: the CM2 maps at a 20th of their float bytes.
+    compact = sum(trained[k].nbytes for k in widened if k != "start_heatmap")
+    dense = sum(served[k].nbytes for k in widened if k != "start_heatmap")
+    assert dense >= {"cm2": 20, "cm2_gt": 8}[variant] * compact
     assert served["start_heatmap"].shape == (6, 1, 8, 8) and served["start_heatmap"].amax() > 0.5
     with pytest.raises(KeyError, match="gt_semantic_map"):
         model_inputs({**maps, "gt_semantic": None}, pose, geometry, "cm2_gt")

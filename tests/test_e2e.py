@@ -40,7 +40,13 @@ def run(cwd: Path, *overrides: str, config: str = "cm2", timeout: int = 600) -> 
     keys = {o.split("=", 1)[0] for o in overrides}
     tiny = [o for o in TINY if o.split("=", 1)[0] not in keys]
     cmd = [sys.executable, "-m", "habitat_baselines.run", f"--config-name={config}", *tiny, *overrides]
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+    return run_offline(cmd, cwd, timeout)
+
+
+def run_offline(cmd: list[str], cwd: Path, timeout: int, **env: str) -> subprocess.CompletedProcess:
+    """``cmd`` from ``cwd`` with the Hugging Face hub offline (and ``env`` added); its failure fails the test
+    with the output's tail."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", **env}
     proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
     assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
     return proc

@@ -184,7 +184,7 @@ def test_local_ranks_end_when_their_parent_is_killed(tmp_path: Path) -> None:
         pids = [int(p.read_text()) for p in sorted(tmp_path.glob("rank*.pid"))]
         parent.send_signal(signal.SIGKILL)
         parent.wait()
-        deadline = time.time() + 30
+        deadline = time.time() + 90  # a rank still starting up on a loaded machine ends later
         while any(_alive(pid) for pid in pids) and time.time() < deadline:
             time.sleep(0.2)
         assert not any(_alive(pid) for pid in pids)  # torch's spawn: SIGINT when the parent dies

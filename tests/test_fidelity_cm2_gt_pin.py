@@ -91,12 +91,13 @@ def test_cm2_gt_training_samples_are_pinned(world: Path, monkeypatch: pytest.Mon
                 "instruction_mask",
             ]
         )
-        assert sample["semantic_map_gt"].dtype == torch.int64  # class ids, one-hot convolved in the encoder
-        assert torch.bincount(sample["semantic_map_gt"].flatten(), minlength=27).tolist() == classes
+        # Class ids, compact (uint8, widened on the device); their one-hot maps are convolved in the encoder.
+        assert sample["semantic_map_gt"].dtype == torch.uint8
+        assert torch.bincount(sample["semantic_map_gt"].flatten().long(), minlength=27).tolist() == classes
         assert torch.equal(sample["semantic_target"], sample["semantic_map_gt"])
         assert float(sample["start_heatmap"].sum()) == pytest.approx(start[0], abs=1e-5)
         assert int(sample["start_heatmap"].argmax()) == start[1]
-        assert torch.bincount(sample["occupancy_target"].flatten(), minlength=3).tolist() == occupancy
+        assert torch.bincount(sample["occupancy_target"].flatten().long(), minlength=3).tolist() == occupancy
         rc = sample["waypoint_rc"]
         assert rc[0].tolist() == pytest.approx(first, abs=1e-5) and rc[-1].tolist() == pytest.approx(
             last, abs=1e-5

@@ -150,3 +150,19 @@ def test_the_cli_puts_navmeshes_beside_the_scenes_on_request(tmp_path: Path, mon
     assert glb.with_suffix(".navmesh").read_bytes() == recorded
     assert "1 navmeshes copied beside their scenes" in capsys.readouterr().out
     assert LoadedScene(glb, house, 0.1, 1.5).pathfinder.navmesh is not None
+
+
+@pytest.mark.skipif(not HAS_HABITAT_SIM, reason="habitat_sim is not installed: no navmesh to build")
+def test_a_floor_pocket_walled_in_by_furniture_is_no_navmesh_island(tmp_path: Path) -> None:
+    """House 1 of a seed-7171 world walls in two pockets of floor (0.22 and 0.18 m^2) with furniture; recast
+    made each an island. The navmesh keeps the one island of the embedded grid, and its area."""
+    import habitat_sim
+
+    from habitat_extensions.embedded.datasets.generate import GenerationParams
+    from habitat_extensions.embedded.habitat_sim_export import compute_navmesh
+
+    house = _world.make_house(GenerationParams(seed=7171), 1, "cm2e_s7171_0001")
+    pathfinder = habitat_sim.PathFinder()
+    pathfinder.load_nav_mesh(str(compute_navmesh(house, tmp_path / "house.navmesh")))
+    assert pathfinder.num_islands == 1
+    assert pathfinder.island_area(0) == pytest.approx(32.883, abs=0.01)

@@ -90,6 +90,7 @@ MP3D_SCALE_KEYS = {
     "cm2.segmenter.num_frames",  # the segmenter's pretraining: 10x the frames and updates, batch 16
     "cm2.segmenter.num_updates",
     "cm2.segmenter.batch_size",
+    "cm2.segmenter.architecture",  # the authors' ResNet18 UNet (the embedded configs: the plain UNet)
     "cm2.data.lmdb_map_size_gb",
 }
 
@@ -108,3 +109,4 @@ def test_mp3d_configs_are_the_habitat_sim_backend_with_other_data(embedded: str,
     assert differ - paths <= MP3D_SCALE_KEYS, sorted(differ - paths - MP3D_SCALE_KEYS)
     assert {"cm2.model.preset", "habitat.dataset.data_path", "habitat.dataset.scenes_dir"} <= differ
     assert a["habitat.simulator.type"] == b["habitat.simulator.type"] == "Sim-v0"
+    assert (a["cm2.segmenter.architecture"], b["cm2.segmenter.architecture"]) == ("plain", "resnet18")

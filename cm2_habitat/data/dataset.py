@@ -1,8 +1,8 @@
 """Training batches from a :class:`~cm2_habitat.data.store.SampleStore`, with a resumable, rank-aware order.
 
-A stored sample holds uint8 maps; here they become the model's inputs and the losses' targets:
-occupancy_input (3, S, S) = u8 / 255; chi_hat ids -> one-hot (27, S, S); GT maps -> int64 targets (and one-hot
-for cm2_gt); waypoints (k, 4) [row, col, visible, traversed] -> Gaussian heatmaps (k, 24, 24); relative pose ->
+A stored sample holds uint8 maps, and its batches keep them so (compact: ~220 KB a CM2 sample at 192 x 192
+instead of ~5 MB of floats); the model and the losses widen them on the device (:mod:`cm2_habitat.models.inputs`).
+Here waypoints (k, 4) [row, col, visible, traversed] become Gaussian heatmaps (k, 24, 24) and the relative pose
 the start heatmap P^0.
 """
 
@@ -17,7 +17,7 @@ from torch.utils.data import Dataset, Sampler
 
 from cm2_habitat.configs import check_geometry
 from cm2_habitat.models.targets import gaussian_heatmaps
-from cm2_habitat.observations import model_inputs
+from cm2_habitat.observations import start_heatmaps
 from habitat_extensions.conventions import MapGeometry
 
 from .store import SampleStore, store_geometry
@@ -48,15 +48,18 @@ def gt_sample_arrays(
 def sample_to_tensors(
     sample: dict[str, np.ndarray], episode: dict[str, np.ndarray], geometry: MapGeometry, variant: str = "cm2"
 ) -> dict[str, torch.Tensor]:
-    """One stored sample (+ its episode arrays) -> model inputs (the policy's transform,
-    :func:`~cm2_habitat.observations.model_inputs`) and loss targets (unbatched)."""
-    maps = {"gt_semantic": torch.from_numpy(sample["gt_semantic"])}
+    """One stored sample (+ its episode arrays) -> the model's inputs and the loss targets (unbatched), the maps
+    compact: "occupancy_input" (3, S, S) and "semantic_projection" (S, S) ids or (27, S, S) histograms uint8
+    (cm2), "semantic_map_gt" (S, S) uint8 (cm2_gt), "occupancy_target" / "semantic_target" (S, S) uint8."""
+    out: dict[str, torch.Tensor] = {}
     if variant == "cm2":
-        maps["occupancy_input"] = torch.from_numpy(sample["occupancy_input"])
-        maps["semantic_projection"] = torch.from_numpy(sample["semantic_projection"])
-    out = model_inputs(maps, torch.from_numpy(sample["relative_pose"]), geometry, variant)
-    out["occupancy_target"] = torch.from_numpy(sample["gt_occupancy"].astype(np.int64))
-    out["semantic_target"] = torch.from_numpy(sample["gt_semantic"].astype(np.int64))
+        out["occupancy_input"] = torch.from_numpy(sample["occupancy_input"])
+        out["semantic_projection"] = torch.from_numpy(sample["semantic_projection"])
+    else:
+        out["semantic_map_gt"] = torch.from_numpy(sample["gt_semantic"])
+    out["start_heatmap"] = start_heatmaps(sample["relative_pose"], geometry)
+    out["occupancy_target"] = torch.from_numpy(sample["gt_occupancy"])
+    out["semantic_target"] = torch.from_numpy(sample["gt_semantic"])
     wp = torch.from_numpy(sample["waypoints"].astype(np.float32))
     out["waypoint_heatmaps"] = gaussian_heatmaps(
         wp[:, :2] / geometry.heatmap_downsample, geometry.heatmap_size

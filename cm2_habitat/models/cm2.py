@@ -12,6 +12,7 @@ from habitat_extensions.conventions import DEFAULT_MAP, NUM_WAYPOINTS, MapGeomet
 from habitat_extensions.semantics import NUM_CM2_CLASSES
 
 from .attention import CrossModalAttention
+from .inputs import class_ids, dense_occupancy, dense_semantic_projection
 from .map_encoder import MAP_ENCODER_STRIDE, MAP_ENCODER_TRUNCATIONS, MapEncoder
 from .map_predictor import DEFAULT_MAP_UNET_WIDTHS, UNET_KINDS, MapPredictor
 from .text_encoder import InstructionEncoder
@@ -171,7 +172,8 @@ class CM2(nn.Module):
 
     batch:
         "occupancy_input" (B, 3, H, W) float, "semantic_projection" (B, 27, H, W) float (cm2 only);
-        "semantic_map_gt" (B, H, W) int64 class ids, or their (B, 27, H, W) float one-hot (cm2_gt only);
+        "semantic_map_gt" (B, H, W) class ids, or their (B, 27, H, W) float one-hot (cm2_gt only); the maps
+        may also come compact (uint8, :mod:`cm2_habitat.models.inputs`), as the training batches do;
         "instruction_ids" (B, M) int64 and "instruction_mask" (B, M) (1 = real token), or instead of the ids
         "instruction_features" (B, M, d) from :meth:`encode_instruction` (encode once per episode);
         "start_heatmap" (B, 1, u, v) float (unless use_start_heatmap=False); u = v = H / 8.
@@ -237,15 +239,13 @@ class CM2(nn.Module):
             )
         outputs: dict[str, torch.Tensor] = {}
         if self.config.variant == "cm2":
-            outputs.update(
-                self.map_predictor(
-                    batch["occupancy_input"], batch["semantic_projection"], text_features, text_mask
-                )
-            )
+            occupancy = dense_occupancy(batch["occupancy_input"])
+            chi_hat = dense_semantic_projection(batch["semantic_projection"], occupancy.dim())
+            outputs.update(self.map_predictor(occupancy, chi_hat, text_features, text_mask))
             # The path predictor reads the predicted map as class probabilities (like cm2_gt's one-hot GT).
             semantic_map = outputs["semantic_logits"].softmax(dim=1)
         else:
-            semantic_map = batch["semantic_map_gt"]
+            semantic_map = class_ids(batch["semantic_map_gt"])
         tokens, grid = self.semantic_encoder(semantic_map)
         attended, outputs["path_attention"] = self.path_attention(tokens, grid, text_features, text_mask)
         outputs["waypoint_heatmaps"], outputs["traversed_logits"] = self.waypoint_predictor(

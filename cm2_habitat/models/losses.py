@@ -42,7 +42,7 @@ class CM2LossConfig:
 class CM2Loss(nn.Module):
     """Computes the CM2 losses from model outputs and targets.
 
-    targets: "occupancy_target" (B, H, W) int64, "semantic_target" (B, H, W) int64 (cm2 only),
+    targets: "occupancy_target" (B, H, W), "semantic_target" (B, H, W) (cm2 only) class ids (int64 or uint8),
     "waypoint_heatmaps" (B, k, u, v), "waypoint_visible" (B, k) float b_i,
     "waypoint_traversed" (B, k) float xi_i.
     Returns scalar tensors "loss", "loss_occupancy", "loss_semantic", "loss_waypoint", "loss_traversed";
@@ -77,14 +77,19 @@ class CM2Loss(nn.Module):
     def _cross_entropy(
         self, logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(per-pixel mean, per-map sum averaged over the batch) of the (weighted) cross-entropy."""
+        """(per-pixel mean, per-map sum averaged over the batch) of the (weighted) cross-entropy; ``target``
+        class ids of any integer dtype (compact uint8 batches included)."""
+        target = target.long()
         per_pixel = F.cross_entropy(
             logits, target, weight=weight, ignore_index=self.config.ignore_index, reduction="none"
         )
         valid = target != self.config.ignore_index
-        # The weighted mean divides by the weights of the counted pixels (F.cross_entropy's "mean").
+        # The weighted mean divides by the weights of the counted pixels (F.cross_entropy's "mean"); masked,
+        # not indexed, so that no shape depends on the data (a host sync on a GPU).
         denominator = (
-            weight[target.masked_fill(~valid, 0)][valid].sum() if weight is not None else valid.sum()
+            weight[target.masked_fill(~valid, 0)].masked_fill(~valid, 0).sum()
+            if weight is not None
+            else valid.sum()
         )
         total = per_pixel.sum()
         return total / denominator.clamp(min=1e-12), total / target.shape[0]

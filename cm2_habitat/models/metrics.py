@@ -28,17 +28,27 @@ class ConfusionMatrix:
 
     @torch.no_grad()
     def update(self, prediction: torch.Tensor, target: torch.Tensor) -> None:
+        """Counted on the tensors' device, without a host sync: pixels outside the classes (or ignored) go to
+        one extra bin that is dropped."""
         if prediction.dim() == target.dim() + 1:
             prediction = prediction.argmax(dim=1)
-        prediction, target = prediction.reshape(-1).cpu().long(), target.reshape(-1).cpu().long()
+        prediction, target = prediction.reshape(-1).long(), target.reshape(-1).long()
         keep = (target >= 0) & (target < self.num_classes)
         if self.ignore_index is not None:
             keep &= target != self.ignore_index
-        index = target[keep] * self.num_classes + prediction[keep]
-        self.matrix += torch.bincount(index, minlength=self.num_classes**2).reshape(self.num_classes, -1)
+        bins = self.num_classes**2
+        index = torch.where(keep, target * self.num_classes + prediction, bins)
+        if self.matrix.device != index.device:
+            self.matrix = self.matrix.to(index.device)
+        if index.device.type == "cpu":
+            counts = torch.bincount(index, minlength=bins + 1)
+        else:  # bincount on a GPU reads the largest index on the host
+            counts = torch.zeros(bins + 1, dtype=torch.int64, device=index.device)
+            counts.index_add_(0, index, torch.ones_like(index))
+        self.matrix += counts[:bins].reshape(self.num_classes, -1)
 
     def compute(self) -> dict[str, torch.Tensor]:
-        matrix = self.matrix.double()
+        matrix = self.matrix.cpu().double()
         true_positive = matrix.diag()
         false_positive = matrix.sum(dim=0) - true_positive
         false_negative = matrix.sum(dim=1) - true_positive
@@ -104,9 +114,9 @@ def decode_waypoints(
         position[..., 0] += torch.where(interior_row, row_offset, torch.zeros_like(row_offset))
         position[..., 1] += torch.where(interior_col, col_offset, torch.zeros_like(col_offset))
     map_rc = position * geometry.heatmap_downsample
-    map_rc_np = map_rc.detach().cpu().double().numpy()
-    x, z = geometry.cell_to_local(map_rc_np[..., 0], map_rc_np[..., 1])
-    local_xz = torch.as_tensor(np.stack([x, z], axis=-1), dtype=heatmaps.dtype, device=heatmaps.device)
+    # In float64 on the heatmaps' device (no host sync), like the geometry's own numpy arithmetic.
+    x, z = geometry.cell_to_local(map_rc[..., 0].double(), map_rc[..., 1].double())
+    local_xz = torch.stack([x, z], dim=-1).to(heatmaps.dtype)
     return DecodedWaypoints(heatmap_rc=position, map_rc=map_rc, local_xz=local_xz, confidence=confidence)
 
 
@@ -134,15 +144,19 @@ class PCWMeter:
     def update(
         self, predicted_rc: torch.Tensor, target_rc: torch.Tensor, mask: torch.Tensor | None = None
     ) -> None:
-        correct = waypoints_correct(predicted_rc, target_rc, self.geometry).double().cpu()
-        weight = torch.ones_like(correct) if mask is None else mask.double().cpu()
+        """Accumulated on the inputs' device (no host sync until :meth:`compute`)."""
+        correct = waypoints_correct(predicted_rc, target_rc.to(predicted_rc.device), self.geometry).double()
+        weight = torch.ones_like(correct) if mask is None else mask.to(correct.device).double()
+        if self.correct.device != correct.device:
+            self.correct, self.total = self.correct.to(correct.device), self.total.to(correct.device)
         self.correct += (correct * weight).sum(dim=0)
         self.total += weight.sum(dim=0)
 
     def compute(self) -> dict[str, torch.Tensor]:
+        correct, total = self.correct.cpu(), self.total.cpu()
         return {
-            "pcw": self.correct.sum() / self.total.sum().clamp_min(1),
-            "pcw_per_waypoint": self.correct / self.total.clamp_min(1),
+            "pcw": correct.sum() / total.sum().clamp_min(1),
+            "pcw_per_waypoint": correct / total.clamp_min(1),
         }
 
 

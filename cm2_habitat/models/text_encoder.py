@@ -152,12 +152,15 @@ class InstructionEncoder(nn.Module):
     def forward(
         self, token_ids: torch.Tensor, attention_mask: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        mask = attention_mask.bool()
-        if not self.cache_frozen:
+        # Ids and mask may come on the host (the training batches keep them there, so that the cache's lookups
+        # read no device memory); the features and the mask are on the encoder's device.
+        device = self.projection.weight.device
+        frozen = self.frozen_features(token_ids, attention_mask) if self.cache_frozen else None
+        token_ids = token_ids.to(device, non_blocking=True)
+        mask = attention_mask.to(device, non_blocking=True).bool()
+        if frozen is None:
             hidden = self.transformer(input_ids=token_ids, attention_mask=mask.long()).last_hidden_state
-            return self.projection(hidden), mask
-        frozen = self.frozen_features(token_ids, mask)
-        if self.trainable_layers == 0:
+        elif self.trainable_layers == 0:
             hidden = frozen
         else:
             # The model's own forward builds the attention mask its blocks expect; the embeddings' output is
@@ -174,11 +177,12 @@ class InstructionEncoder(nn.Module):
         they are a function of the instruction, not of its batch-mates or the batch's padding length (a resumed
         run, whose first batches meet an empty cache, computes the same numbers as the run it resumes).
         """
-        context = self._cache_context(token_ids)
+        device = self.projection.weight.device
+        context = self._cache_context(device)
+        # The lookups work on host copies (none is made for host tensors: no device sync in training).
+        token_ids, mask = token_ids.cpu(), mask.cpu().bool()
         lengths = mask.sum(dim=1).tolist()
-        if not bool(
-            torch.all(mask == (torch.arange(mask.shape[1], device=mask.device) < mask.sum(1, keepdim=True)))
-        ):
+        if not bool(torch.all(mask == (torch.arange(mask.shape[1]) < mask.sum(1, keepdim=True)))):
             raise ValueError("instruction masks must be right-padded (ones, then zeros)")
         rows: list[torch.Tensor | None] = []
         for ids, n in zip(token_ids, lengths):
@@ -186,16 +190,15 @@ class InstructionEncoder(nn.Module):
                 rows.append(None)
                 continue
             tokens = ids[:n]
-            key = (context, tokens.cpu().numpy().tobytes())
+            key = (context, tokens.numpy().tobytes())
             row = self.frozen_cache.get(key)
             if row is None:
-                row = self._run_frozen(tokens[None], torch.ones_like(tokens[None], dtype=torch.bool))[0]
+                tokens = tokens[None].to(device)
+                row = self._run_frozen(tokens, torch.ones_like(tokens, dtype=torch.bool))[0]
                 self.frozen_cache.put(key, row)
             rows.append(row)
         dtype = next((r.dtype for r in rows if r is not None), self.projection.weight.dtype)
-        out = torch.zeros(
-            len(rows), token_ids.shape[1], self.hidden_size, dtype=dtype, device=token_ids.device
-        )
+        out = torch.zeros(len(rows), token_ids.shape[1], self.hidden_size, dtype=dtype, device=device)
         for i, row in enumerate(rows):
             if row is not None:
                 out[i, : row.shape[0]] = row
@@ -207,10 +210,11 @@ class InstructionEncoder(nn.Module):
         with self._skipping(trainable):
             return self.transformer(input_ids=token_ids, attention_mask=mask.long()).last_hidden_state
 
-    def _cache_context(self, token_ids: torch.Tensor) -> Hashable:
+    def _cache_context(self, device: torch.device) -> Hashable:
         """What the frozen features depend on besides the tokens: the frozen weights (by storage and version
-        counter, so a ``load_state_dict`` or ``.to()`` invalidates), autocast and inference mode."""
-        device_type = token_ids.device.type
+        counter, so a ``load_state_dict`` or ``.to()`` invalidates), their device, autocast and inference
+        mode."""
+        device_type = device.type
         autocast = torch.is_autocast_enabled(device_type)
         weights = tuple(
             (p.data_ptr(), p._version, p.dtype) for p in self.transformer.parameters() if not p.requires_grad
@@ -219,7 +223,7 @@ class InstructionEncoder(nn.Module):
             self.name_or_path,
             self.num_frozen_layers,
             hash(weights),
-            str(token_ids.device),
+            str(device),
             autocast and torch.get_autocast_dtype(device_type),
             torch.is_inference_mode_enabled(),
         )

@@ -40,8 +40,8 @@ cm2:
   train:
     # The paper's ~700K samples, over all ranks: 87,500 updates of batch 8 on one GPU, 10,938 on 8.
     num_samples: 700000
-    # Loader processes per rank (pinned batches on a GPU): one CPU core makes ~40 samples/s of 192 x 192 maps
-    # (benchmarks/bench_loader.py), less than a GPU's update rate.
+    # Loader processes per rank (compact uint8 batches, pinned on a GPU): one CPU core makes ~700 samples/s of
+    # 192 x 192 maps (benchmarks/bench_loader.py); a GPU's update may be faster.
     num_workers: 4
   data:
     store_path: data/cm2_mp3d/${cm2.model.variant}/train_lmdb
@@ -49,6 +49,9 @@ cm2:
     # CM2-GT's replayed reference poses: replayed once (rank 0 under torchrun), then read by every rank and restart.
     ground_truth_cache: data/cm2_mp3d/ground_truth_cache
   segmenter:
+    # The authors' ResNet18 UNet (docs/fidelity.md, "The segmenter"); cm2.segmenter.pretrained=<torchvision
+    # resnet18 .pth> starts it from ImageNet as they do.
+    architecture: resnet18
     checkpoint: data/cm2_mp3d/segmenter.pth
     frames_path: data/cm2_mp3d/frames_lmdb
     num_frames: 20000

@@ -19,8 +19,9 @@ The navmesh is recast's on a mesh built from the house's boxes by the embedded n
 (``navigation.NavGrid.from_house``): the floors' tops, and every obstacle box (reaching into the band between
 floor + max_climb and floor + agent height) as a closed box whose top faces down, so recast never walks on
 furniture, and nothing else (ceilings, rugs and door sills are left out). Boxes are capped two voxels below the
-agent's height, so no floor inside one has the clearance to stand on: the navmesh has one island, as the
-embedded grid keeps one component. Without habitat_sim the navmesh is
+agent's height, so no floor inside one has the clearance to stand on, and recast drops walkable areas under
+1 m^2 (pockets of floor walled in by furniture): the navmesh has one island, as the embedded grid keeps one
+component. Without habitat_sim the navmesh is
 not written (:func:`export_house` says so in its result); ``python -m habitat_extensions.embedded.habitat_sim_export``
 adds it later.
 
@@ -34,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import math
 import sys
 import tempfile
 from collections.abc import Sequence
@@ -64,6 +66,10 @@ HOUSE_HEADER = "ASCII 1.1"
 NAVMESH_CELL_SIZE = 0.005
 NAVMESH_CELL_HEIGHT = 0.05
 NAVMESH_EDGE_MAX_ERROR = 0.5
+# Recast drops every connected walkable area smaller than region_min_size^2 voxels: pockets of floor walled in
+# by furniture (0.04-0.22 m^2 seen) would otherwise be islands that the embedded grid, which keeps one
+# component, does not have. Every house's reachable floor is tens of m^2.
+NAVMESH_MIN_ISLAND_M2 = 1.0
 
 # MP3D region label codes (habitat-sim's Mp3dSemanticScene kRegionCategoryMap) for the embedded room types.
 REGION_CODES = {
@@ -271,7 +277,8 @@ def navmesh_settings(
     agent_height: float = DEFAULT_AGENT_HEIGHT,
     max_climb: float = MAX_CLIMB_M,
 ) -> Any:
-    """habitat-sim ``NavMeshSettings``: habitat-lab's agent (radius, height, max climb) on 0.5 cm voxels."""
+    """habitat-sim ``NavMeshSettings``: habitat-lab's agent (radius, height, max climb) on 0.5 cm voxels, walkable
+    areas under :data:`NAVMESH_MIN_ISLAND_M2` dropped (one island)."""
     import habitat_sim
 
     settings = habitat_sim.NavMeshSettings()
@@ -282,6 +289,7 @@ def navmesh_settings(
     settings.cell_size = NAVMESH_CELL_SIZE
     settings.cell_height = NAVMESH_CELL_HEIGHT
     settings.edge_max_error = NAVMESH_EDGE_MAX_ERROR
+    settings.region_min_size = math.ceil(math.sqrt(NAVMESH_MIN_ISLAND_M2) / NAVMESH_CELL_SIZE)
     settings.include_static_objects = False
     return settings
 
