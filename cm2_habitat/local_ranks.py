@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 from collections.abc import Callable
 from datetime import timedelta
 from typing import Any
@@ -73,6 +74,9 @@ def _rank_main(
     port: int,
     threads: int,
 ) -> None:
+    # torch's spawn ends a rank with SIGINT when the parent dies; a parent started under nohup or in a background
+    # job ignores SIGINT, and the rank would inherit that and outlive it.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     # torchrun's variables, for code that reads them (the trainer's device choice, the distributed helpers).
     os.environ.update({"LOCAL_RANK": str(local_rank), "RANK": str(local_rank), "WORLD_SIZE": str(processes)})
     # envs.use_all_cores / leave_cores_to_workers defer to OMP_NUM_THREADS: this rank's share of the cores.
