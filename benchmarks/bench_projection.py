@@ -95,6 +95,7 @@ def measure(rule: str, episodes: list[list[dict[str, Any]]], camera: Any) -> dic
     from cm2_habitat.observations import ObservationMapper, authors_chi_hat, quantize
     from habitat_extensions.conventions import DEFAULT_MAP, Occupancy
     from habitat_extensions.semantics import CM2_CLASS_ID, NUM_CM2_CLASSES
+    from habitat_extensions.task.mapping import observed_cells
 
     mapper = ObservationMapper(
         1, camera, DEFAULT_MAP, None, None, torch.device("cpu"), semantic_projection=False, projection=rule
@@ -127,8 +128,7 @@ def measure(rule: str, episodes: list[list[dict[str, Any]]], camera: Any) -> dic
                 cells = chi[0] > 0
             chi_cells.append(float(cells.float().mean()))
             chi_bytes.append(len(zlib.compress(chi[0].numpy().tobytes(), 3)))
-            spread = occupancy.amax(0) - occupancy.amin(0)
-            has_evidence = spread > 0.5 / 255.0 if rule == "authors" else occupancy[0] < 0.5
+            has_evidence = observed_cells(occupancy, rule)
             observed.append(float(has_evidence.float().mean()))
             if t == 0:
                 first.append(observed[-1])

@@ -125,6 +125,12 @@ class DataConfig:
     # training loads them instead of replaying every episode again ("": replay each time). Keyed by everything
     # they depend on (data files, scenes, simulator and sensor settings, the code): anything else replays anew.
     ground_truth_cache: str = ""
+    # source=ground_truth: how far a replayed reference action may land from its recorded location, and what an
+    # episode beyond it does: error (the run stops, naming it) | skip (left out of the training data, counted in
+    # the log). VLN-CE's R2R actions were recorded with habitat-sim 0.1.x, whose sliding a newer one may not
+    # reproduce to the centimetre: config/mp3d/ skips such episodes.
+    replay_tolerance_m: float = 0.01
+    off_path_episodes: str = "error"
     episodes_per_commit: int = 4
     lmdb_map_size_gb: float = 1.0  # grows on demand in steps of this size
     compression_level: int = 3

@@ -106,8 +106,11 @@ def train_segmenter(config: Any, device: torch.device) -> None:
     scaler = grad_scaler(train_dtype, device)
     generator = torch.Generator().manual_seed(int(config.cm2.seed))
     log_every = max(1, config.habitat_baselines.log_interval)
+    read_every, num_updates = loss_read_interval(config, device), int(seg.num_updates)
+    # The first update with a non-finite loss, kept on the device and read every read_every updates (-1: none).
+    first_bad = torch.tensor(-1, device=device)
     with open_writer(config, Ranks()) as writer:
-        for update in tqdm.trange(int(seg.num_updates), desc="segmenter", dynamic_ncols=True):
+        for update in tqdm.trange(num_updates, desc="segmenter", dynamic_ncols=True):
             idx = torch.randint(len(dataset), (int(seg.batch_size),), generator=generator).tolist()
             images, labels = dataset.batch(idx)
             labels = labels.to(device)
@@ -115,8 +118,14 @@ def train_segmenter(config: Any, device: torch.device) -> None:
                 logits = net(images.to(device))
             logits = logits.float()
             loss = torch.nn.functional.cross_entropy(logits, labels)
-            if not torch.isfinite(loss):
-                raise NonFiniteLossError(f"segmenter loss is {loss.item()} at update {update}")
+            bad_now = ~torch.isfinite(loss) & (first_bad < 0)
+            first_bad = torch.where(bad_now, torch.tensor(update, device=device), first_bad)
+            if (update + 1) % read_every == 0 or update + 1 == num_updates or update % log_every == 0:
+                if int(first_bad) >= 0:
+                    raise NonFiniteLossError(
+                        f"segmenter loss is not finite at update {int(first_bad)} (now {loss.item()}); "
+                        f"nothing was saved to {seg.checkpoint}"
+                    )
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.step(optimizer)
@@ -481,13 +490,19 @@ def train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
         _train_cm2(config, device, ranks)
 
 
+def use_deterministic_algorithms(device: torch.device) -> None:
+    """torch's deterministic algorithms (``cm2.train.deterministic``); on CUDA with cuBLAS's fixed workspace,
+    without which cuBLAS is not deterministic and torch raises at the first matrix product (CUDA's docs)."""
+    if device.type == "cuda":
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True)
+
+
 def _train_cm2(config: Any, device: torch.device, ranks: Ranks) -> None:
     hb, tc = config.habitat_baselines, config.cm2.train
     seed_everything(int(config.cm2.seed) + ranks.rank)
     if tc.deterministic:
-        if device.type == "cuda":  # cuBLAS is deterministic only with a fixed workspace (CUDA's docs)
-            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-        torch.use_deterministic_algorithms(True)
+        use_deterministic_algorithms(device)
     model = CM2(model_config(config.cm2)).to(device)
     if tc.channels_last:
         model = model.to(memory_format=torch.channels_last)

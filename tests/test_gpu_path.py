@@ -5,6 +5,8 @@ and the messages that name the settings to change."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -290,7 +292,57 @@ def test_missing_text_model_names_the_setting_that_exists(tmp_path, monkeypatch)
         resolve_text_model_path("no-such-org/no-such-model")
 
 
+@pytest.mark.parametrize(
+    ("asked", "cached"),
+    [
+        ("bert-base-uncased", "google-bert/bert-base-uncased"),
+        ("google-bert/bert-base-uncased", "bert-base-uncased"),
+    ],
+)
+def test_bert_is_found_under_either_of_the_hubs_names(tmp_path, monkeypatch, asked: str, cached: str) -> None:
+    """A Hugging Face cache filled by ``huggingface-cli download google-bert/bert-base-uncased`` (the hub's name
+    today) serves the configs' ``bert-base-uncased``, and the other way round."""
+    import huggingface_hub.constants
+
+    snapshot = tmp_path / f"models--{cached.replace('/', '--')}" / "snapshots" / "abc123"
+    snapshot.mkdir(parents=True)
+    (snapshot / "config.json").write_text("{}")
+    (snapshot.parents[1] / "refs").mkdir()
+    (snapshot.parents[1] / "refs" / "main").write_text("abc123")
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path))
+    assert resolve_text_model_path(cached) == cached
+    assert resolve_text_model_path(asked) == cached
+    with pytest.raises(TextModelNotFoundError, match="not available locally"):
+        resolve_text_model_path("bert-large-cased")
+
+
 # ---- data loading ---------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(("device", "pinned"), [("cuda", True), ("cpu", False)])
+def test_the_mp3d_loader_pins_its_batches_for_a_gpu_with_four_workers(
+    tmp_path, device: str, pinned: bool
+) -> None:
+    from cm2_habitat.data.dataset import CM2SampleDataset
+    from cm2_habitat.data.synthetic import write_synthetic_store
+    from cm2_habitat.training import make_loader
+
+    write_synthetic_store(str(tmp_path / "store"), episodes=1, steps=4, map_size=64)
+    cfg = compose_config("mp3d/cm2", ("cm2.model.map_size=64", f"cm2.data.store_path={tmp_path / 'store'}"))
+    dataset = CM2SampleDataset(str(tmp_path / "store"), check_sensor_geometry(cfg), "cm2")
+    loader = make_loader(dataset, cfg, Ranks(), 0, device)
+    assert loader.pin_memory is pinned and loader.num_workers == 4 and loader.persistent_workers
+
+
+@pytest.mark.parametrize(("device", "workspace"), [("cuda", ":4096:8"), ("cpu", None)])
+def test_deterministic_training_fixes_cublas_s_workspace_on_cuda(monkeypatch, device: str, workspace) -> None:
+    from cm2_habitat import training
+
+    monkeypatch.delenv("CUBLAS_WORKSPACE_CONFIG", raising=False)
+    calls = []
+    monkeypatch.setattr(torch, "use_deterministic_algorithms", lambda mode: calls.append(mode))
+    training.use_deterministic_algorithms(torch.device(device))
+    assert calls == [True] and os.environ.get("CUBLAS_WORKSPACE_CONFIG") == workspace
+
+
 @pytest.mark.parametrize("read_here_first", [False, True])
 def test_loader_workers_give_the_batches_of_the_main_process(tmp_path, read_here_first: bool) -> None:
     """DataLoader workers fork after the trainer has opened the store (the dataset's index), or read samples from

@@ -142,9 +142,10 @@ def test_ground_truth_source_refuses_what_it_cannot_make(in_work: Path) -> None:
         replay_reference_poses(gt_config(in_work, "cm2.data.path_source=follower"))
 
 
-def test_a_replay_that_leaves_the_recorded_path_is_refused(in_work: Path, tmp_path: Path) -> None:
+def test_a_replay_that_leaves_the_recorded_path_is_refused_or_left_out(in_work: Path, tmp_path: Path) -> None:
     """The replay checks each pose against the recorded location: a dataset recorded with another motion (here:
-    one recorded location moved by 0.2 m) is refused by name, not turned into off-path samples."""
+    one recorded location moved by 0.2 m) is refused by name, not turned into off-path samples; with
+    off_path_episodes=skip that episode alone is left out, and a tolerance above 0.2 m keeps it."""
     import gzip
     import shutil
 
@@ -164,15 +165,24 @@ def test_a_replay_that_leaves_the_recorded_path_is_refused(in_work: Path, tmp_pa
     with gzip.open(copy, "wt") as f:
         json.dump(records, f)
     pattern = str(data / Path(config.habitat.dataset.data_path).relative_to(source.parents[3]))
-    bad = gt_config(
-        in_work,
+    bad_data = (
         f"habitat.dataset.data_path='{pattern}'",
         f"habitat.dataset.scenes_dir={data / 'scene_datasets'}",
     )
+    bad = gt_config(in_work, *bad_data)
     with pytest.raises(
         ValueError, match=rf"episode {key}'s reference actions do not replay .*\(step {t}: 0\.200 m off"
     ):
         replay_reference_poses(bad)
+    skipped = replay_reference_poses(gt_config(in_work, *bad_data, "cm2.data.off_path_episodes=skip"))
+    everything = replay_reference_poses(config)
+    assert sorted(set(skipped.keys)) == sorted(set(everything.keys) - {key}) and key not in skipped.episodes
+    kept = [i for i, k in enumerate(everything.keys) if k != key]
+    assert np.array_equal(skipped.world_pose, everything.world_pose[kept])
+    tolerant = replay_reference_poses(gt_config(in_work, *bad_data, "cm2.data.replay_tolerance_m=0.25"))
+    assert tolerant.keys == everything.keys and np.array_equal(tolerant.world_pose, everything.world_pose)
+    with pytest.raises(ValueError, match=r"off_path_episodes must be one of \('error', 'skip'\), got 'drop'"):
+        replay_reference_poses(gt_config(in_work, *bad_data, "cm2.data.off_path_episodes=drop"))
 
 
 def assert_same_poses(a: ReplayedPoses, b: ReplayedPoses) -> None:

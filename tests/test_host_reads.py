@@ -1,6 +1,7 @@
 """Training without a host read per update: the loss terms read every few updates are the losses read every
 update, a non-finite loss between two reads still stops the run and names its update, the step's own code
-reads nothing on the host between reads, and the instruction ids stay on the host for the text encoder."""
+reads nothing on the host between reads, and the instruction ids stay on the host for the text encoder; the
+segmenter's pretraining reads its loss as rarely."""
 
 from __future__ import annotations
 
@@ -90,6 +91,53 @@ def test_a_non_finite_loss_between_reads_names_its_update_and_saves_nothing(
         _run(tmp_path, store, "cm2.train.loss_read_interval=4", "habitat_baselines.log_interval=4")
     assert calls["n"] == 4  # found at the read after update 3, before update 3 stepped
     assert list_checkpoints(str(tmp_path / "ckpt")) == []  # no state past the non-finite update is kept
+
+
+def test_a_non_finite_segmenter_loss_between_reads_names_its_update_and_saves_nothing(
+    tmp_path: Path, monkeypatch
+) -> None:
+    import numpy as np
+
+    from cm2_habitat.data.store import SampleStore
+    from cm2_habitat.registration import compose_config
+    from cm2_habitat.training import train_segmenter
+
+    rng = np.random.default_rng(0)
+    frames = [
+        {
+            "rgb": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+            "label": rng.integers(0, 27, (32, 32), dtype=np.uint8),
+        }
+        for _ in range(4)
+    ]
+    with SampleStore(tmp_path / "frames") as frame_store:
+        frame_store.write_episodes([("e0", {}, frames, {})])
+    config = compose_config(
+        "rgb_segmentation",
+        [
+            f"cm2.segmenter.frames_path={tmp_path / 'frames'}",
+            f"cm2.segmenter.checkpoint={tmp_path / 'segmenter.pth'}",
+            "cm2.segmenter.num_updates=8",
+            "cm2.segmenter.batch_size=2",
+            "cm2.train.loss_read_interval=4",
+            "habitat_baselines.log_interval=100",
+            f"habitat_baselines.tensorboard_dir={tmp_path / 'tb'}",
+        ],
+    )
+    original, calls = torch.nn.functional.cross_entropy, {"n": 0}
+
+    def cross_entropy(*args, **kwargs):
+        calls["n"] += 1
+        loss = original(*args, **kwargs)
+        return loss * float("nan") if calls["n"] == 2 else loss  # update 1, read with updates 0..3
+
+    monkeypatch.setattr(torch.nn.functional, "cross_entropy", cross_entropy)
+    with pytest.raises(
+        NonFiniteLossError, match=r"segmenter loss is not finite at update 1 .*nothing was saved"
+    ):
+        train_segmenter(config, torch.device("cpu"))
+    assert calls["n"] == 4  # found at the read of update 3 (update 0 is a log line, read too)
+    assert not (tmp_path / "segmenter.pth").exists()
 
 
 def test_the_step_reads_nothing_on_the_host_between_loss_reads(

@@ -168,6 +168,19 @@ def test_the_mp3d_steps_name_what_they_write() -> None:
         assert path in output_paths(compose_checked(*command)), (path, command)
 
 
+def test_the_readmes_mp3d_steps_are_the_rehearsed_commands() -> None:
+    """Every command of the README's MP3D steps is one of docs/gpus.md's, which tests/test_mp3d_rehearsal.py runs
+    in order on habitat-sim: the README shows nothing the rehearsal leaves out."""
+    text = README.read_text()
+    section = text[text.index("## Reproducing CM2 on R2R-CE") :]
+    section = section[: section.index("\n## ", 1)]
+    steps = [argv for block in code_blocks(section, "bash") for argv in shell_commands(block)]
+    rehearsed = {tuple(a) for block in code_blocks((REPO / "docs" / "gpus.md").read_text(), "bash")
+                 for a in shell_commands(block)}  # fmt: skip
+    assert len(steps) >= 8
+    assert [shlex.join(a) for a in steps if tuple(a) not in rehearsed] == []
+
+
 def test_a_wrong_key_or_value_does_not_compose() -> None:
     # The control: what the tests above would catch.
     with pytest.raises(Exception, match="lrr"):

@@ -245,6 +245,16 @@ def test_provider_caches_on_disk_atomically(tmp_path):
     assert len(list(tmp_path.glob("*.npz"))) == 3 and not list(tmp_path.glob(".*tmp*"))
 
 
+def test_a_staircase_walked_up_and_down_builds_each_floor_key_once():
+    """Stairs give a floor key every 0.1 m of height: 31 keys over 3 m, all kept in memory (no cache_dir)."""
+    sim = FakeHabitatSim()
+    provider = SceneMapProvider(None, CELL)
+    heights = [round(0.1 * i, 1) for i in range(31)]
+    for height in heights + heights[::-1]:
+        provider.get(sim, "data/scene_datasets/mp3d/abc/abc.glb", height)
+    assert sim.topdown_calls == 31
+
+
 @pytest.mark.parametrize("garbage", [b"not a zip file", b"PK\x03\x04truncated", None])
 def test_corrupt_cache_file_is_rebuilt_with_a_warning(tmp_path, caplog, garbage):
     sim = FakeHabitatSim()

@@ -171,6 +171,43 @@ def test_ddp_two_cpu_processes_over_gloo(tmp_path: Path, store: Path) -> None:
     assert [r["update"] for r in logged_losses(tmp_path)] == [0, 1, 2]
 
 
+def _run_ranks(d: Path, ranks: int, *overrides: str) -> None:
+    """One CM2 training in ``d`` as ``habitat_baselines.run`` alone or under ``torchrun`` with ``ranks`` gloo ranks."""
+    launcher = [sys.executable]
+    if ranks > 1:
+        launcher += [
+            "-m",
+            "torch.distributed.run",
+            f"--nproc_per_node={ranks}",
+            f"--master_port={find_free_port()}",
+        ]
+    cmd = [*launcher, *_train_cmd(d, "cm2.train.ddp_backend=gloo", *overrides)[1:]]
+    env = {**os.environ, "MAIN_PORT": str(find_free_port()), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, cwd=d, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-5000:]
+
+
+@pytest.mark.slow  # ~1 min: four tiny trainings
+@pytest.mark.parametrize(("first", "then"), [(2, 1), (1, 2)])
+def test_a_training_resumes_on_another_number_of_ranks(
+    tmp_path: Path, store: Path, first: int, then: int
+) -> None:
+    """A checkpoint written by ``first`` gloo ranks resumes under ``then`` ranks (torchrun's world size changed
+    between two pieces of a run): the RNG states are found per rank, and the samples count on from the checkpoint."""
+    _with_store(tmp_path, store)
+    _run_ranks(tmp_path, first, "habitat_baselines.num_updates=2", "habitat_baselines.checkpoint_interval=2")
+    saved = load_checkpoint_file(list_checkpoints(str(tmp_path / "ckpt"))[-1])["extra_state"]
+    assert (
+        saved["world_size"] == first and saved["samples_total"] == 2 * 2 * first
+    )  # 2 updates of batch 2 a rank
+    _run_ranks(tmp_path, then, "habitat_baselines.num_updates=4", "habitat_baselines.checkpoint_interval=2")
+    resumed = load_checkpoint_file(list_checkpoints(str(tmp_path / "ckpt"))[-1])["extra_state"]
+    assert resumed["update"] == 4 and resumed["world_size"] == then
+    assert len(resumed["rng"]) == then if then > 1 else isinstance(resumed["rng"], dict)
+    assert resumed["samples_total"] == saved["samples_total"] + 2 * 2 * then
+    assert [r["update"] for r in logged_losses(tmp_path)] == [0, 1, 2, 3]
+
+
 def _train_cmd(d: Path, *overrides: str) -> list[str]:
     return [
         sys.executable,

@@ -87,6 +87,7 @@ MP3D_SCALE_KEYS = {
     "cm2.train.num_samples",
     "cm2.train.num_workers",  # loader processes beside each GPU
     "cm2.data.ground_truth_cache",  # a folder (the embedded configs: none)
+    "cm2.data.off_path_episodes",  # skip: VLN-CE's actions were recorded with habitat-sim 0.1.x
     "cm2.segmenter.num_frames",  # the segmenter's pretraining: 10x the frames and updates, batch 16
     "cm2.segmenter.num_updates",
     "cm2.segmenter.batch_size",

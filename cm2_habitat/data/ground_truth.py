@@ -24,7 +24,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 import torch
@@ -76,23 +76,37 @@ def load_gt_actions(config: Any, split: str) -> dict[str, list[int]]:
     return {k: [int(a) for a in v["actions"]] for k, v in load_gt_records(config, split).items()}
 
 
-# How far a replayed reference action may land from its recorded location (float32 positions; a dataset
-# recorded with another motion model parts by decimetres).
+# How far a replayed reference action may land from its recorded location by default (float32 positions; a
+# dataset recorded with another motion model parts by decimetres): cm2.data.replay_tolerance_m.
 REPLAY_TOLERANCE_M = 0.01
+# What a replay that leaves its recorded path does (cm2.data.off_path_episodes): stop the run naming the
+# episode, or leave the episode out of the training data and count it.
+OFF_PATH_POLICIES = ("error", "skip")
 
 
-def check_replayed_location(path: Path, key: str, t: int, position: Any, locations: list) -> None:
-    """Refuse a replay that leaves the recorded reference path: its actions were recorded with another motion."""
+def off_path_distance(t: int, position: Any, locations: list, tolerance_m: float) -> Optional[float]:
+    """How far step ``t``'s replayed ``position`` is from its recorded location, when beyond ``tolerance_m``
+    (None: on the path, or past the recorded locations)."""
     if t >= len(locations):
-        return
+        return None
     off = float(
         np.linalg.norm(np.asarray(position, dtype=np.float64) - np.asarray(locations[t], dtype=np.float64))
     )
-    if off > REPLAY_TOLERANCE_M:
+    return off if off > tolerance_m else None
+
+
+def check_replayed_location(
+    path: Path, key: str, t: int, position: Any, locations: list, tolerance_m: float = REPLAY_TOLERANCE_M
+) -> None:
+    """Refuse a replay that leaves the recorded reference path: its actions were recorded with another motion."""
+    off = off_path_distance(t, position, locations, tolerance_m)
+    if off is not None:
         raise ValueError(
             f"{path}: episode {key}'s reference actions do not replay to its recorded locations in this "
-            f"simulator (step {t}: {off:.3f} m off, tolerance {REPLAY_TOLERANCE_M} m). The dataset was recorded "
-            "with another motion model (e.g. its scenes were rewritten in another house format); regenerate it"
+            f"simulator (step {t}: {off:.3f} m off, tolerance {tolerance_m} m). The dataset was recorded "
+            "with another motion model (e.g. its scenes were rewritten in another house format, or its actions "
+            "recorded with another habitat-sim): regenerate it, raise cm2.data.replay_tolerance_m, or leave "
+            "such episodes out with cm2.data.off_path_episodes=skip"
         )
 
 
@@ -181,6 +195,9 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
     gt_path = gt_file_path(config, dc.split)
     every, max_steps = int(dc.every_n_steps), int(dc.max_steps_per_episode)
     max_episode_steps = int(cfg.habitat.environment.max_episode_steps)
+    tolerance, off_path = float(dc.replay_tolerance_m), str(dc.off_path_episodes)
+    if off_path not in OFF_PATH_POLICIES:
+        raise ValueError(f"cm2.data.off_path_episodes must be one of {OFF_PATH_POLICIES}, got {off_path!r}")
     sim_cfg = _cameraless_sim_config(cfg)
     # Scene by scene (each loads once), the records sorted into the store's order afterwards.
     order = sorted(
@@ -194,6 +211,7 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
     maps: dict[int, int] = {}
     scene_maps: list[SceneMap] = []
     collisions = 0
+    left_out: dict[str, float] = {}  # episode -> how far its replay left the path (off_path_episodes=skip)
     try:
         sensors = _lab_sensors(cfg, sim)
         for i in tqdm.tqdm(
@@ -213,7 +231,12 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
                     collisions += bool(getattr(sim, "previous_step_collided", False))
                     if action != Action.STOP:
                         position = sim.get_agent_state().position
-                        check_replayed_location(gt_path, key, t, position, gt[key].get("locations", []))
+                        locations = gt[key].get("locations", [])
+                        if off_path == "error":
+                            check_replayed_location(gt_path, key, t, position, locations, tolerance)
+                        elif (off := off_path_distance(t, position, locations, tolerance)) is not None:
+                            left_out[key] = off
+                            break
                     waypoints = sensors["waypoints"].get_observation({}, episode, action={"action": action})
                 else:
                     waypoints = sensors["waypoints"].get_observation({}, episode)
@@ -225,9 +248,20 @@ def replay_reference_poses(config: Any) -> ReplayedPoses:
                     scene_maps.append(scene_map)
                 relative = sensors["relative_pose"].get_observation({}, episode)
                 kept.append((m, pose, waypoints, relative))
-            records[key] = kept
+            if key in left_out:
+                del instructions[key]
+            else:
+                records[key] = kept
     finally:
         sim.close()
+    if left_out:
+        logger.warning(
+            f"left out {len(left_out)} of {len(episodes)} episodes whose reference actions leave their recorded "
+            f"path by more than {tolerance} m in this simulator (cm2.data.off_path_episodes=skip; up to "
+            f"{max(left_out.values()):.2f} m): {', '.join(sorted(left_out)[:20])}{' ...' if len(left_out) > 20 else ''}"
+        )
+    if not records:
+        raise ValueError(f"{gt_path}: no episode of {dc.split} replays along its recorded path")
     keys, steps, rows = [], [], []
     for key in sorted(records):
         for t, row in enumerate(records[key]):
@@ -295,6 +329,8 @@ def replay_cache_key(config: Any) -> str:
         "path_source",
         "every_n_steps",
         "max_steps_per_episode",
+        "replay_tolerance_m",
+        "off_path_episodes",
     )
     settings = {
         "format": REPLAY_CACHE_FORMAT,
@@ -443,6 +479,7 @@ class GroundTruthSampleDataset(Dataset):
 
 
 __all__ = [
+    "OFF_PATH_POLICIES",
     "GroundTruthSampleDataset",
     "ReplayedPoses",
     "cached_reference_poses",
@@ -451,6 +488,7 @@ __all__ = [
     "last_step",
     "load_gt_actions",
     "load_gt_records",
+    "off_path_distance",
     "read_replay_cache",
     "reference_action",
     "replay_cache_key",

@@ -48,6 +48,9 @@ cm2:
     lmdb_map_size_gb: 8.0
     # CM2-GT's replayed reference poses: replayed once (rank 0 under torchrun), then read by every rank and restart.
     ground_truth_cache: data/cm2_mp3d/ground_truth_cache
+    # VLN-CE's reference actions were recorded with habitat-sim 0.1.x: an episode whose replay leaves its recorded
+    # path by more than 1 cm here is left out of CM2-GT's samples (and counted in the log) instead of stopping the run.
+    off_path_episodes: skip
   segmenter:
     # The authors' ResNet18 UNet (docs/fidelity.md, "The segmenter"); cm2.segmenter.pretrained=<torchvision
     # resnet18 .pth> starts it from ImageNet as they do.

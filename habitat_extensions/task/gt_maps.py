@@ -331,7 +331,13 @@ _CACHE_READ_ERRORS = (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFil
 
 
 class SceneMapProvider:
-    """Scene maps by (scene id, cell size, floor): memory, then ``cache_dir``, then built (and written)."""
+    """Scene maps by (scene id, cell size, floor): memory, then ``cache_dir``, then built (and written).
+
+    Floors are keyed per 0.1 m of the agent's floor height, so an agent on a staircase meets a new key every
+    0.1 m (each built once, then read from ``cache_dir``); memory keeps enough of them for a 3 m storey to be
+    walked up and down again without reading any back."""
+
+    memory_maps = 32  # 31 keys of a 3 m staircase, at roughly 1-3 MB each for an MP3D floor at 5 cm
 
     def __init__(
         self, cache_dir: Optional[str], cell_size: float, bands: Optional[HeightBands] = None
@@ -378,7 +384,7 @@ class SceneMapProvider:
         return scene_map
 
     def _remember(self, key: tuple[str, float], scene_map: SceneMap) -> None:
-        if len(self._memory) >= 8:  # a worker visits few scenes; bound the memory anyway
+        if len(self._memory) >= self.memory_maps:  # the oldest goes: a worker visits few scenes and storeys
             self._memory.pop(next(iter(self._memory)))
         self._memory[key] = scene_map
 

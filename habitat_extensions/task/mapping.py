@@ -188,6 +188,16 @@ def authors_occupancy_probs(evidence: torch.Tensor) -> torch.Tensor:
     return torch.softmax(torch.cat([zeros, evidence], dim=1), dim=1)
 
 
+def observed_cells(occupancy: torch.Tensor, rule: str) -> torch.Tensor:
+    """The cells of o_t (..., 3, S, S) [void, occupied, free] (float, or uint8 x 255 as stored) with evidence,
+    (..., S, S) bool: under ``plugin`` those not void, under ``authors`` those off the uniform prior (the three
+    probabilities no longer equal, to the stored uint8's resolution)."""
+    probs = occupancy.float() / 255.0 if not occupancy.is_floating_point() else occupancy
+    if check_projection_rule(rule) == "authors":
+        return (probs.amax(-3) - probs.amin(-3)) > 0.5 / 255.0
+    return probs[..., 0, :, :] < 0.5
+
+
 # Point codes: a cell's o_t class is the max code of its points (obstacle beats floor beats nothing).
 POINT_IGNORED, POINT_FLOOR, POINT_OBSTACLE = 0, 1, 2
 
@@ -1011,6 +1021,7 @@ __all__ = [
     "authors_occupancy_probs",
     "authors_projector",
     "check_projection_rule",
+    "observed_cells",
     "occupancy_ids_from_codes",
     "occupancy_one_hot",
 ]
