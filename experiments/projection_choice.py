@@ -8,7 +8,8 @@ It reads the large world and the large budget's segmenter (``work/segmenter-*``,
 ``interim/projection_choice/<rule>/``: a store of ``--train-episodes`` train episodes spread over the houses and
 one of ``--val-episodes`` val_unseen episodes spread over theirs (the same episodes under both rules, the
 segmenter's chi_hat), then one ``cpu_small`` CM2 training of ``--updates`` updates (batch 8, the same seed) with
-``--checkpoints`` checkpoints. Every checkpoint is scored on that rule's val_unseen store: semantic IoU / F1 over
+``--checkpoints`` checkpoints (run again with more ``--updates`` and checkpoints at the same interval, it trains on
+from the last one). Every checkpoint is scored on that rule's val_unseen store: semantic IoU / F1 over
 the 27 classes and the occupancy IoU (``experiments.cm2_runs.map_metrics``), with the observed-cell fraction of
 the inputs. The table goes to ``results/large/projection_choice.json`` (written atomically) and to stdout. A
 stage that is complete is not run again, so a stopped run resumes. Run it on a core of its own
@@ -127,8 +128,9 @@ def main(argv: list[str] | None = None) -> int:
                     large, rule, split, episodes, folder / f"store_{split}", segmenter
                 )
         ckpts = folder / "checkpoints"
-        if "train" not in walls:
-            walls["train"] = train(
+        done = checkpoint_updates(ckpts)
+        if not done or done[-1][0] < args.updates:  # a longer training resumes from the last checkpoint
+            walls["train"] = walls.get("train", 0.0) + train(
                 large, rule, folder / "store_train", segmenter, args.updates, args.checkpoints, ckpts
             )
         scores = []
