@@ -411,7 +411,9 @@ class Runner:
         model = v.config["model"]
         kind = "subset_shuffled" if v.config["shuffle"] else "subset"
         splits: dict[str, Any] = {}
-        for split in v.splits:
+        # val_unseen first: the split the expectations and a shipped model's card read, so a run cut off
+        # between the splits has it (each split resumes per episode).
+        for split in sorted(v.splits, key=lambda s: s != "val_unseen"):
             out_dir = self.workdir(v.name) / split
             o = self._eval_overrides(model, split, out_dir, kind, v.config["tau"], v.config.get("gamma"))
             wall = cm2_runs.run_stage(

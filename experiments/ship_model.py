@@ -3,6 +3,11 @@
     python -m experiments.ship_model CHECKPOINT --name cm2_gt --metrics results/large/interim_cm2_gt_run3_150k.json \\
         [--controls results/large/controls_cm2_gt_run3_150k.json] [--world ~/.cache/cm2-habitat/large/data] \\
         [--wall "about 5 h on 2 CPU cores"]
+    python -m experiments.ship_model CHECKPOINT --name cm2_gt \\
+        --metrics results/large/runs/large/cm2_gt.json results/large/runs/large/cm2_gt_no_language.json
+
+``--metrics`` takes an interim file (``experiments.large_interim_summary``) or the experiment runner's results of
+navigation rows on the whole splits (``results/large/runs/large/<row>.json``), one card row per file and split.
 
 It writes, atomically:
 
@@ -19,12 +24,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from cm2_habitat.checkpoints import load_checkpoint_file, save_checkpoint, shippable_checkpoint
+from experiments import large_interim_summary
 from experiments.common import atomic_write_json
 from habitat_extensions.utils import atomic_write_text, file_sha256
 
@@ -55,7 +62,10 @@ def split_hashes(world: Path) -> dict[str, str]:
 
 
 def metric_rows(metrics: dict[str, Any]) -> list[dict[str, Any]]:
-    """The rows of an interim file (``experiments.large_interim_summary``) in the card's terms."""
+    """The rows of an interim file (``experiments.large_interim_summary``) or of a runner's navigation result
+    (:func:`split_rows`) in the card's terms."""
+    if "splits" in metrics:
+        return split_rows(metrics)
     rows = []
     for key, row in metrics["rows"].items():
         kind = key.split("_", 2)[-1]  # eval_<ckpt>_<kind>
@@ -73,6 +83,53 @@ def metric_rows(metrics: dict[str, Any]) -> list[dict[str, Any]]:
             }
         )
     return rows
+
+
+def split_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per split of the experiment runner's result of a navigation row (val_unseen first), from its
+    per-episode records: SR with its 95 % Wilson interval and the VLN-CE means."""
+    if result.get("status") != "ok":
+        raise ValueError(
+            f"the runner's result {result.get('name')!r} is not finished (status {result.get('status')!r})"
+        )
+    rows = []
+    for split in sorted(result["splits"], key=lambda s: s != "val_unseen"):
+        episodes = result["splits"][split]["episodes"]
+        if not episodes:
+            raise ValueError(f"the runner's result {result['name']!r} has no episode records for {split}")
+        r = large_interim_summary.row({e["episode_id"]: e["metrics"] for e in episodes})
+        rows.append(
+            {
+                "row": f"{result['label']}, {split}",
+                "episodes": r["episodes"],
+                "SR": r["success"],
+                "SR_95ci": list(r["SR_95ci"]),
+                "OS": r["oracle_success"],
+                "SPL": r["spl"],
+                "nDTW": r["ndtw"],
+                "NE": r["distance_to_goal"],
+                "TL": r["path_length"],
+            }
+        )
+    return rows
+
+
+def metrics_what(metrics: dict[str, Any]) -> str:
+    """What a metrics file measures, in the card's words."""
+    if "splits" not in metrics:
+        return metrics["what"]
+    splits = " and ".join(sorted(metrics["splits"], key=lambda s: s != "val_unseen"))
+    return f"the large run's rows on the whole {splits} splits at the 500-step budget"
+
+
+def check_checkpoint_id(metrics: dict[str, Any], checkpoint_id: int, source: Path) -> None:
+    """A runner's result evaluates one checkpoint id (its stats files say which): it must be the shipped one."""
+    for split, entry in metrics.get("splits", {}).items():
+        evaluated = entry.get("stats", {}).get("checkpoint_id")
+        if evaluated is not None and int(evaluated) != checkpoint_id:
+            raise ValueError(
+                f"{source}: its {split} rows evaluate ckpt.{evaluated}, not the shipped ckpt.{checkpoint_id}"
+            )
 
 
 def control_rows(controls: dict[str, Any]) -> list[dict[str, Any]]:
@@ -192,7 +249,8 @@ def card_text(record: dict[str, Any]) -> str:
         )
     lines += [
         "",
-        f"Source: `{record['metrics']['file']}`. Success = STOP within 3 m of the goal, at most 500 steps.",
+        f"Source: {', '.join(f'`{f}`' for f in record['metrics']['files'])}. Success = STOP within 3 m of the "
+        "goal, at most 500 steps.",
         *controls_text(record),
         "",
         "## Commands",
@@ -214,7 +272,7 @@ def _relative(path: Path) -> str:
 def ship(
     checkpoint_path: Path,
     name: str,
-    metrics_path: Path,
+    metrics_paths: Sequence[Path],
     world: Path,
     wall: str,
     out_root: Path,
@@ -228,7 +286,9 @@ def ship(
     weights = folder / f"{name}.pth"
     save_checkpoint(weights, shipped)
     extra, config = checkpoint["extra_state"], checkpoint["config"]
-    metrics = json.loads(metrics_path.read_text())
+    metrics = [json.loads(path.read_text()) for path in metrics_paths]
+    for path, m in zip(metrics_paths, metrics):
+        check_checkpoint_id(m, int(checkpoint["extra_state"].get("checkpoint_id", 0)), path)
     record = {
         "name": name,
         "title": TITLES.get(name, name),
@@ -259,11 +319,12 @@ def ship(
             "command": f"bash scripts/large_run.sh --only {name}",
         },
         "metrics": {
-            "what": metrics["what"],
-            "file": _relative(metrics_path),
-            "rows": metric_rows(metrics),
+            "what": "; ".join(dict.fromkeys(metrics_what(m) for m in metrics)),
+            "files": [_relative(path) for path in metrics_paths],
+            "rows": [row for m in metrics for row in metric_rows(m)],
         },
-        "shipped_by": f"python -m experiments.ship_model <checkpoint> --name {name} --metrics {metrics_path.name}",
+        "shipped_by": f"python -m experiments.ship_model <checkpoint> --name {name} --metrics "
+        + " ".join(path.name for path in metrics_paths),
     }
     if controls_path is not None:
         controls = json.loads(controls_path.read_text())
@@ -281,7 +342,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", type=Path)
     p.add_argument("--name", required=True, choices=sorted(TITLES))
-    p.add_argument("--metrics", type=Path, required=True, help="the interim or report file of its numbers")
+    p.add_argument(
+        "--metrics",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="its numbers: an interim file, or the runner's results of its navigation rows",
+    )
     p.add_argument("--controls", type=Path, help="the instruction controls of the same checkpoint")
     p.add_argument("--world", type=Path, default=Path("~/.cache/cm2-habitat/large/data").expanduser())
     p.add_argument("--wall", default="not recorded", help="the training's wall time, in words")
@@ -289,7 +356,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     controls = args.controls.resolve() if args.controls else None
     folder = ship(
-        args.checkpoint, args.name, args.metrics.resolve(), args.world, args.wall, args.out, controls
+        args.checkpoint,
+        args.name,
+        [m.resolve() for m in args.metrics],
+        args.world,
+        args.wall,
+        args.out,
+        controls,
     )
     print(f"shipped {folder}: {', '.join(sorted(f.name for f in folder.iterdir()))}")
     return 0

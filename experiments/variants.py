@@ -142,7 +142,7 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
     "map_cm2_gt_scaled_unseen",
 )
 
-# The large budget's default run: CM2-GT (300K samples) and CM2 / CM2-w/o-MapAttn (150K each) with their
+# The large budget's default run: CM2-GT (300K samples) and CM2 / CM2-w/o-MapAttn (48K each, warm-started) with their
 # no-language controls and tau rows, Table 3, against the baselines, every row on the whole val_seen (198) and
 # val_unseen (360) splits at the protocol's 500 steps.
 LARGE_DEFAULT: tuple[str, ...] = (

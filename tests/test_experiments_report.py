@@ -514,6 +514,35 @@ def test_the_large_cm2_gt_run_keeps_its_work_folder() -> None:
     assert runner.workdir("model_cm2_gt").name == "model_cm2_gt-101c9eafb16d4910"
 
 
+def test_a_navigation_row_evaluates_val_unseen_first(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run cut off between the splits of a row has val_unseen, the split the checks and the model cards read."""
+    from experiments.run import Runner
+
+    runner = Runner(BUDGETS["large"], tmp_path / "out", tmp_path / "work", data_root=tmp_path / "data")
+    deps = {
+        "eval_subset": {
+            "data_path": {"subset": "d/{split}.json.gz"},
+            "gt_path": {"subset": "g/{split}.json.gz"},
+        },
+        "model_cm2_gt": {"checkpoint": str(tmp_path / "ckpt.5.pth")},
+    }
+    monkeypatch.setattr(runner, "dep", lambda name: deps[name])
+    order: list[str] = []
+
+    def stage(config_name: str, overrides: dict, log: Path) -> float:
+        order.append(overrides["habitat_baselines.eval.split"])
+        return 1.0
+
+    monkeypatch.setattr(cm2_runs, "run_stage", stage)
+    monkeypatch.setattr(
+        cm2_runs, "read_eval_output", lambda out, split: {"episodes": [], "stats": {"PCW": 0.5}}
+    )
+    result = runner._nav_eval(runner.variants["cm2_gt"])
+    assert order == ["val_unseen", "val_seen"]
+    assert list(result["splits"]) == ["val_unseen", "val_seen"]
+    assert runner._nav_eval(runner.variants["cm2_gt_tau1.5"])["splits"].keys() == {"val_seen"}
+
+
 def test_eval_output_reads_every_local_rank_and_only_the_stats_settings(tmp_path: Path) -> None:
     # A 2-rank evaluation (cm2.eval.processes): its records are in the ranks' files, none in the main one;
     # a record of other settings (an earlier run in the same folder) is left out.

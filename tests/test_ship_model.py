@@ -43,6 +43,32 @@ CONTROLS = {
 }  # fmt: skip
 
 
+def episode(i: int, success: float, ndtw: float) -> dict:
+    metrics = {
+        "success": success, "oracle_success": 1.0, "spl": 0.8 * success, "ndtw": ndtw, "sdtw": ndtw * success,
+        "distance_to_goal": 1.0 if success else 6.0, "path_length": 10.0, "steps_taken": 100.0,
+    }  # fmt: skip
+    return {"episode_id": str(i), "metrics": metrics}
+
+
+def runner_result(label: str, checkpoint_id: int, seen: int, unseen: int) -> dict:
+    """The experiment runner's result of a navigation row: val_seen's episodes all fail, val_unseen's succeed
+    ``unseen`` of 4 times."""
+    return {
+        "name": "cm2", "label": label, "status": "ok",
+        "splits": {
+            "val_seen": {
+                "episodes": [episode(i, 0.0, 0.5) for i in range(seen)],
+                "stats": {"checkpoint_id": checkpoint_id},
+            },
+            "val_unseen": {
+                "episodes": [episode(i, float(i < unseen), 0.7) for i in range(4)],
+                "stats": {"checkpoint_id": checkpoint_id},
+            },
+        },
+    }  # fmt: skip
+
+
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     run = tmp_path_factory.mktemp("run")
@@ -64,7 +90,7 @@ def test_a_shipped_model_holds_bf16_weights_its_world_and_its_card(checkpoint: P
     folder = ship_model.ship(
         checkpoint,
         "cm2",
-        tmp_path / "interim.json",
+        [tmp_path / "interim.json"],
         world,
         "2 min",
         tmp_path / "models",
@@ -94,3 +120,30 @@ def test_a_shipped_model_holds_bf16_weights_its_world_and_its_card(checkpoint: P
 def test_a_world_without_its_split_files_is_an_error_naming_them(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match=r"no val_unseen/val_unseen\.json\.gz"):
         ship_model.split_hashes(tmp_path)
+
+
+def test_a_model_card_takes_the_runners_whole_split_rows(checkpoint: Path, tmp_path: Path) -> None:
+    world = tmp_path / "world"
+    for rel in ship_model.SPLIT_FILES:
+        write_json_gz(world / ship_model.DATASET / rel, {"file": rel})
+    rows = tmp_path / "cm2.json"
+    rows.write_text(json.dumps(runner_result("CM2", 0, seen=2, unseen=3)))
+    control = tmp_path / "cm2_no_language.json"
+    control.write_text(json.dumps(runner_result("CM2, shuffled instructions", 0, seen=2, unseen=1)))
+    folder = ship_model.ship(checkpoint, "cm2", [rows, control], world, "2 min", tmp_path / "models")
+    record = json.loads((folder / "model.json").read_text())
+    assert [(r["row"], r["episodes"], r["SR"]) for r in record["metrics"]["rows"]] == [
+        ("CM2, val_unseen", 4, 0.75),
+        ("CM2, val_seen", 2, 0.0),
+        ("CM2, shuffled instructions, val_unseen", 4, 0.25),
+        ("CM2, shuffled instructions, val_seen", 2, 0.0),
+    ]
+    card = (folder / "MODEL_CARD.md").read_text()
+    # SR 3 / 4 with its Wilson interval; SPL 0.8 x 0.75, NE (3 x 1 + 6) / 4.
+    assert "| CM2, val_unseen | 4 | 75.0 (30.1-95.4) | 100.0 | 60.0 | 70.0 | 2.25 | 10.00 |" in card
+    assert "on the whole val_unseen and val_seen splits at the 500-step budget" in card
+    assert f"`{rows}`, `{control}`" in card
+    # Rows of another checkpoint than the one shipped are refused, naming both.
+    rows.write_text(json.dumps(runner_result("CM2", 3, seen=2, unseen=3)))
+    with pytest.raises(ValueError, match=r"evaluate ckpt\.3, not the shipped ckpt\.0"):
+        ship_model.ship(checkpoint, "cm2", [rows], world, "2 min", tmp_path / "models2")
