@@ -162,17 +162,7 @@ class Runner:
             logger.info(f"[force] {name}: moved {workdir} to {previous}")
         logger.info(f"[run] {name} ({v.kind})")
         t0 = time.perf_counter()
-        record: dict[str, Any] = {
-            "name": name,
-            "kind": v.kind,
-            "label": v.label,
-            "config": v.config,
-            "depends": list(v.depends),
-            "config_hash": self.full_hash(name),
-            "data_sha256": self.data_sha256(),
-            "budget": self.budget.name,
-            "splits_planned": list(v.splits),
-        }
+        record = self._record(name)
         try:
             payload = self.handlers[v.kind](v)
         except Exception as err:
@@ -188,6 +178,26 @@ class Runner:
         atomic_write_json(self.result_path(name), record)
         logger.info(f"[done] {name} in {record['wall_s']:.1f} s")
         return record
+
+    def _record(self, name: str) -> dict[str, Any]:
+        """What a result records of its variant besides its payload."""
+        v = self.variants[name]
+        return {
+            "name": name,
+            "kind": v.kind,
+            "label": v.label,
+            "config": v.config,
+            "depends": list(v.depends),
+            "config_hash": self.full_hash(name),
+            "data_sha256": self.data_sha256(),
+            "budget": self.budget.name,
+            "splits_planned": list(v.splits),
+        }
+
+    def _save_partial(self, name: str, payload: dict[str, Any]) -> None:
+        """The splits a navigation row has finished, as a result of status ``partial``: not finished for the
+        runner and the report, but readable (``experiments.ship_model``) before the row's last split ends."""
+        atomic_write_json(self.result_path(name), {**self._record(name), "status": "partial", **payload})
 
     def dep(self, name: str) -> dict[str, Any]:
         """A finished dependency's result, its output paths resolved in this runner's work folder."""
@@ -429,6 +439,8 @@ class Runner:
                 "wall_s": wall,
             }
             logger.info(f"  {v.name} {split}: {bl.format_row(agg)}")
+            if len(splits) < len(v.splits):
+                self._save_partial(v.name, {"splits": splits})
         return {"splits": splits}
 
     def _val_store(self, split: str) -> Path:

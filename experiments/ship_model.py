@@ -88,9 +88,9 @@ def metric_rows(metrics: dict[str, Any]) -> list[dict[str, Any]]:
 def split_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
     """One row per split of the experiment runner's result of a navigation row (val_unseen first), from its
     per-episode records: SR with its 95 % Wilson interval and the VLN-CE means."""
-    if result.get("status") != "ok":
+    if result.get("status") not in ("ok", "partial"):  # partial: the row's finished splits
         raise ValueError(
-            f"the runner's result {result.get('name')!r} is not finished (status {result.get('status')!r})"
+            f"the runner's result {result.get('name')!r} holds no finished split (status {result.get('status')!r})"
         )
     rows = []
     for split in sorted(result["splits"], key=lambda s: s != "val_unseen"):

@@ -515,7 +515,8 @@ def test_the_large_cm2_gt_run_keeps_its_work_folder() -> None:
 
 
 def test_a_navigation_row_evaluates_val_unseen_first(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A run cut off between the splits of a row has val_unseen, the split the checks and the model cards read."""
+    """A run cut off between the splits of a row has val_unseen, the split the checks and the model cards read,
+    in a partial result."""
     from experiments.run import Runner
 
     runner = Runner(BUDGETS["large"], tmp_path / "out", tmp_path / "work", data_root=tmp_path / "data")
@@ -528,14 +529,20 @@ def test_a_navigation_row_evaluates_val_unseen_first(tmp_path: Path, monkeypatch
     }
     monkeypatch.setattr(runner, "dep", lambda name: deps[name])
     order: list[str] = []
+    episode = {"episode_id": "7", "metrics": {"success": 1.0}}
 
     def stage(config_name: str, overrides: dict, log: Path) -> float:
         order.append(overrides["habitat_baselines.eval.split"])
+        if len(order) == 2:  # the first split is recorded before the second starts
+            partial = json.loads(runner.result_path("cm2_gt").read_text())
+            assert partial["status"] == "partial" and list(partial["splits"]) == ["val_unseen"]
+            assert partial["splits"]["val_unseen"]["episodes"] == [episode]
+            assert runner.cached("cm2_gt") is None
         return 1.0
 
     monkeypatch.setattr(cm2_runs, "run_stage", stage)
     monkeypatch.setattr(
-        cm2_runs, "read_eval_output", lambda out, split: {"episodes": [], "stats": {"PCW": 0.5}}
+        cm2_runs, "read_eval_output", lambda out, split: {"episodes": [episode], "stats": {"PCW": 0.5}}
     )
     result = runner._nav_eval(runner.variants["cm2_gt"])
     assert order == ["val_unseen", "val_seen"]

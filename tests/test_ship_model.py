@@ -129,21 +129,26 @@ def test_a_model_card_takes_the_runners_whole_split_rows(checkpoint: Path, tmp_p
     rows = tmp_path / "cm2.json"
     rows.write_text(json.dumps(runner_result("CM2", 0, seen=2, unseen=3)))
     control = tmp_path / "cm2_no_language.json"
-    control.write_text(json.dumps(runner_result("CM2, shuffled instructions", 0, seen=2, unseen=1)))
+    partial = runner_result("CM2, shuffled instructions", 0, seen=2, unseen=1)
+    partial["status"] = "partial"  # a row cut off after its first split: val_unseen's rows only
+    del partial["splits"]["val_seen"]
+    control.write_text(json.dumps(partial))
     folder = ship_model.ship(checkpoint, "cm2", [rows, control], world, "2 min", tmp_path / "models")
     record = json.loads((folder / "model.json").read_text())
     assert [(r["row"], r["episodes"], r["SR"]) for r in record["metrics"]["rows"]] == [
         ("CM2, val_unseen", 4, 0.75),
         ("CM2, val_seen", 2, 0.0),
         ("CM2, shuffled instructions, val_unseen", 4, 0.25),
-        ("CM2, shuffled instructions, val_seen", 2, 0.0),
     ]
     card = (folder / "MODEL_CARD.md").read_text()
     # SR 3 / 4 with its Wilson interval; SPL 0.8 x 0.75, NE (3 x 1 + 6) / 4.
     assert "| CM2, val_unseen | 4 | 75.0 (30.1-95.4) | 100.0 | 60.0 | 70.0 | 2.25 | 10.00 |" in card
     assert "on the whole val_unseen and val_seen splits at the 500-step budget" in card
     assert f"`{rows}`, `{control}`" in card
-    # Rows of another checkpoint than the one shipped are refused, naming both.
+    # A failed row, or rows of another checkpoint than the one shipped, are refused.
+    control.write_text(json.dumps({**partial, "status": "failed"}))
+    with pytest.raises(ValueError, match="holds no finished split"):
+        ship_model.ship(checkpoint, "cm2", [control], world, "2 min", tmp_path / "models2")
     rows.write_text(json.dumps(runner_result("CM2", 3, seen=2, unseen=3)))
     with pytest.raises(ValueError, match=r"evaluate ckpt\.3, not the shipped ckpt\.0"):
         ship_model.ship(checkpoint, "cm2", [rows], world, "2 min", tmp_path / "models2")
