@@ -15,6 +15,10 @@ the weights exactly, Adam's second moments in bf16 (a 0.4 % error on a running a
 and not its first moments, which the restored run starts from zero: with beta1 = 0.9 they are made again from
 the next ~20 gradients. So a carried run goes on close to, not bit for bit like, one that never moved.
 
+An evaluation is carried the same way (:func:`save_evaluation` / :func:`restore_evaluation`): the per-episode
+records of a navigation row's split (``<row>-<hash>/<split>/episodes_ckpt*.jsonl``, every local rank's, a few KB
+gzipped), restored before the split is evaluated, so it resumes at the next episode on a new machine too.
+
     python -m experiments.carry --work ~/.cache/cm2-habitat/large/work --data-root ~/.cache/cm2-habitat/large/data \\
         --carry results/large/carry            # save every training folder's state (before a session ends)
 """
@@ -27,7 +31,7 @@ import json
 import logging
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Optional
 
@@ -42,6 +46,7 @@ from habitat_extensions.utils import file_sha256
 RECORD = "carry.json"
 LOSS_LOG = "losses.jsonl.gz"
 STATE = "state.pt"
+EPISODE_RECORDS = "episodes_ckpt*.jsonl"  # an evaluation's per-episode records (cm2_habitat.evaluation)
 DROPPED = "exp_avg"  # Adam's first moment: rebuilt within ~20 updates, so not worth its 29 MB
 KEEP_EVERY_S = 1800.0  # how often a running training's state is carried (a save takes a few seconds)
 
@@ -143,6 +148,75 @@ def restore(carry_root: Path, work_dir: Path, data_sha256: Optional[str]) -> Opt
     return record
 
 
+def _complete_lines(path: Path) -> bytes:
+    """``path``'s bytes up to its last newline: a record being appended is not carried half-written."""
+    data = path.read_bytes()
+    return data[: data.rfind(b"\n") + 1]
+
+
+def evaluation_entry(carry_root: Path, out_dir: Path) -> Path:
+    """Where the evaluation in ``out_dir`` (``<row>-<hash>/<split>``) is carried: the same two names."""
+    return carry_root / out_dir.parent.name / out_dir.name
+
+
+def save_evaluation(out_dir: Path, carry_root: Path, data_sha256: Optional[str]) -> Optional[dict[str, Any]]:
+    """Carry the per-episode records of the evaluation in ``out_dir`` (complete lines, gzipped); returns the
+    record (file -> records carried), or None when it has none yet. Unchanged records are not written again."""
+    files = {path.name: _complete_lines(path) for path in sorted(out_dir.glob(EPISODE_RECORDS))}
+    files = {name: data for name, data in files.items() if data}
+    if not files:
+        return None
+    entry = evaluation_entry(carry_root, out_dir)
+    record = {
+        "data_sha256": data_sha256,
+        "evaluation": f"{out_dir.parent.name}/{out_dir.name}",
+        "records": {name: data.count(b"\n") for name, data in files.items()},
+    }
+    record_path = entry / RECORD
+    if record_path.is_file() and json.loads(record_path.read_text()) == record:
+        return record
+    for name, data in files.items():
+        atomic_write_bytes(entry / f"{name}.gz", gzip.compress(data, mtime=0))
+    atomic_write_json(record_path, record)  # last: a record names only files that are complete
+    return record
+
+
+def restore_evaluation(
+    carry_root: Path, out_dir: Path, data_sha256: Optional[str]
+) -> Optional[dict[str, Any]]:
+    """Put the carried per-episode records of ``out_dir``'s evaluation back where the folder has fewer (a new
+    machine); returns the record when it restored any. Raises :class:`CarryError` for another dataset's."""
+    entry = evaluation_entry(carry_root, out_dir)
+    if not (entry / RECORD).is_file():
+        return None
+    record = json.loads((entry / RECORD).read_text())
+    if record.get("data_sha256") != data_sha256:
+        raise CarryError(
+            f"the evaluation carried in {entry} ran on dataset {str(record.get('data_sha256'))[:16]}..., not on "
+            f"{str(data_sha256)[:16]}...: remove {entry} to evaluate it again"
+        )
+    restored = False
+    for name, count in record["records"].items():
+        target = out_dir / name
+        have = _complete_lines(target).count(b"\n") if target.is_file() else 0
+        if have < int(count):
+            atomic_write_bytes(target, gzip.decompress((entry / f"{name}.gz").read_bytes()))
+            restored = True
+    return record if restored else None
+
+
+def evaluation_folders(work: Path) -> list[Path]:
+    """The runner's evaluation output folders (``<row>-<hash>/<split>/``) under ``work`` with per-episode
+    records; not those of the ``.previous`` folders that ``--force`` leaves."""
+    return sorted(
+        {
+            p.parent
+            for p in work.glob(f"*-*/*/{EPISODE_RECORDS}")
+            if not p.parent.parent.name.endswith(".previous")
+        }
+    )
+
+
 class Keeper:
     """Carries ``work_dir``'s state every ``every_s`` seconds while a training runs, and once when it ends, so
     a session cut off in the middle of a training leaves its latest resume point in the work tree::
@@ -150,18 +224,24 @@ class Keeper:
         with Keeper(work_dir, carry_root, data_sha256):
             run_the_training()
 
-    A failed save is logged with its reason and does not stop the training; the last save's record or error
-    is in :attr:`record` / :attr:`error`."""
+    ``save_state=save_evaluation`` keeps an evaluation's records the same way (``work_dir`` its output folder).
+    A failed save is logged with its reason and does not stop the run; the last save's record or error is in
+    :attr:`record` / :attr:`error`."""
 
     def __init__(
-        self, work_dir: Path, carry_root: Path, data_sha256: Optional[str], every_s: float = KEEP_EVERY_S
+        self,
+        work_dir: Path,
+        carry_root: Path,
+        data_sha256: Optional[str],
+        every_s: float = KEEP_EVERY_S,
+        save_state: Callable[[Path, Path, Optional[str]], Optional[dict[str, Any]]] = save,
     ) -> None:
         if not every_s > 0:
             raise ValueError(
                 f"the carry's save interval must be positive, got {every_s} s (--carry-every-min)"
             )
         self.work_dir, self.carry_root = work_dir, carry_root
-        self.data_sha256, self.every_s = data_sha256, every_s
+        self.data_sha256, self.every_s, self.save_state = data_sha256, every_s, save_state
         self.record: Optional[dict[str, Any]] = None
         self.error: Optional[Exception] = None
         self._stop = threading.Event()
@@ -169,7 +249,7 @@ class Keeper:
 
     def save(self) -> None:
         try:
-            self.record, self.error = save(self.work_dir, self.carry_root, self.data_sha256), None
+            self.record, self.error = self.save_state(self.work_dir, self.carry_root, self.data_sha256), None
         except (CarryError, OSError, RuntimeError) as err:  # a damaged or half-seen file: try again later
             self.error = err
             logger.warning(f"[carry] {self.work_dir.name}: not carried this time: {err}")
@@ -202,7 +282,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument(
         "--data-root", type=Path, required=True, help="the runner's --data-root (the dataset's hash)"
     )
-    p.add_argument("--carry", type=Path, required=True, help="where the states are kept (in the repository)")
+    p.add_argument(
+        "--carry",
+        type=Path,
+        required=True,
+        help="where the states and evaluations are kept (in the repository)",
+    )
     args = p.parse_args(argv)
     data = dataset_sha256(DataPaths(args.data_root.expanduser()).dataset_dir)
     for folder in training_folders(args.work.expanduser()):
@@ -211,6 +296,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             "nothing to carry yet" if record is None else f"update {record['update']:,} ({record['file']})"
         )
         print(f"{folder.name}: {state}")
+    for folder in evaluation_folders(args.work.expanduser()):
+        record = save_evaluation(folder, args.carry, data)
+        if record is not None:
+            print(f"{folder.parent.name}/{folder.name}: {sum(record['records'].values())} episode records")
     return 0
 
 

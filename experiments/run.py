@@ -64,8 +64,8 @@ class Runner:
         carry_every_s: float = carry.KEEP_EVERY_S,
     ) -> None:
         self.budget, self.out, self.work, self.seed = budget, out, work, seed
-        # Training states carried in the repository (experiments.carry): restored before a training, saved
-        # every carry_every_s while it runs and when it ends.
+        # Training states and evaluations' episode records carried in the repository (experiments.carry):
+        # restored before a training or an evaluated split, saved every carry_every_s while it runs and at its end.
         self.carry_root, self.carry_every_s = carry_root, carry_every_s
         self.paths = bl.DataPaths(data_root or (bl.REPO / budget.data_root))
         self.dataset_params = self._existing_params() or budget.dataset.to_dict()
@@ -426,9 +426,16 @@ class Runner:
         for split in sorted(v.splits, key=lambda s: s != "val_unseen"):
             out_dir = self.workdir(v.name) / split
             o = self._eval_overrides(model, split, out_dir, kind, v.config["tau"], v.config.get("gamma"))
-            wall = cm2_runs.run_stage(
-                MODEL_SPECS[model]["config_name"], o, self.work / "logs" / f"{v.name}_{split}.log"
-            )
+            config_name, log = MODEL_SPECS[model]["config_name"], self.work / "logs" / f"{v.name}_{split}.log"
+            if self.carry_root is None or v.name in self.force:
+                wall = cm2_runs.run_stage(config_name, o, log)
+            else:  # the split's episode records carried like a training's state: resumed on a new machine
+                if carry.restore_evaluation(self.carry_root, out_dir, self.data_sha256()) is not None:
+                    logger.info(f"[carry] {v.name} {split}: episode records restored from {self.carry_root}")
+                with carry.Keeper(
+                    out_dir, self.carry_root, self.data_sha256(), self.carry_every_s, carry.save_evaluation
+                ):
+                    wall = cm2_runs.run_stage(config_name, o, log)
             ev = cm2_runs.read_eval_output(out_dir, split)
             agg = bl.aggregate(ev["episodes"]) if ev["episodes"] else {}
             agg["PCW"] = ev["stats"].get("PCW", float("nan"))
@@ -520,14 +527,14 @@ def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     p.add_argument(
         "--carry",
         default=None,
-        help="training states carried in the repository (python -m experiments.carry): restored before a "
-        "training, saved while it runs (--carry-every-min) and when it ends",
+        help="training states and evaluation records carried in the repository (python -m experiments.carry): "
+        "restored before a training or an evaluated split, saved while it runs (--carry-every-min) and at its end",
     )
     p.add_argument(
         "--carry-every-min",
         type=float,
         default=carry.KEEP_EVERY_S / 60,
-        help="with --carry: minutes between two saves of a running training's state",
+        help="with --carry: minutes between two saves of a running training's state or evaluation's records",
     )
     p.add_argument(
         "--force",

@@ -193,10 +193,12 @@ def test_a_running_training_is_carried_while_it_runs_and_when_it_ends(tmp_path: 
         _wait_for(lambda: carried_update() == 500, "the resume point at 500 was not carried while running")
         # A state that cannot be carried is logged and kept as the error; the training goes on, and the carry
         # keeps the last good state.
-        path = write_state(run, RESUME_POINT, 750, checkpoint_id=0)
-        broken = load_checkpoint_file(str(path))
+        # (made aside and then written in one go, so the keeper never sees the good state at 750)
+        broken = load_checkpoint_file(
+            str(write_state(tmp_path / "aside", RESUME_POINT, 750, checkpoint_id=0))
+        )
         del broken["optimizer"]
-        save_checkpoint(path, broken)
+        save_checkpoint(run / "checkpoints" / RESUME_POINT, broken)
         _wait_for(lambda: isinstance(keeper.error, carry.CarryError), "the failed save was not reported")
         assert carried_update() == 500
         write_state(run, RESUME_POINT, 1000, checkpoint_id=0)
@@ -225,3 +227,85 @@ def test_the_runner_carries_what_its_training_stage_reached(
     runner._train(variant)  # the default interval (30 min) never elapses: this is the save at the end
     record = json.loads((carried / runner.workdir(variant.name).name / carry.RECORD).read_text())
     assert record["update"] == 7 and record["data_sha256"] == runner.data_sha256()
+
+
+def write_records(out_dir: Path, name: str, episodes: range, tail: str = "") -> None:
+    """Per-episode records as an evaluation appends them (``tail``: a line still being written)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    lines = "".join(
+        json.dumps({"episode_id": str(e), "metrics": {"success": float(e % 2)}, "settings_key": "k"}) + "\n"
+        for e in episodes
+    )
+    (out_dir / name).write_text(lines + tail)
+
+
+def test_an_evaluations_episode_records_restore_on_a_new_machine(tmp_path: Path) -> None:
+    from cm2_habitat.evaluation import read_rank_files
+
+    row = "cm2_gt-0123456789abcdef"
+    out_dir, carried = tmp_path / "work" / row / "val_unseen", tmp_path / "carry"
+    write_records(
+        out_dir, "episodes_ckpt5_val_unseen.rank0.jsonl", range(0, 3), tail='{"episode_id": "9", "me'
+    )
+    write_records(out_dir, "episodes_ckpt5_val_unseen.rank1.jsonl", range(3, 5))
+    record = carry.save_evaluation(out_dir, carried, "data-a")
+    # The line being written is not carried; the files are small and gzipped beside their record.
+    assert record["records"] == {
+        "episodes_ckpt5_val_unseen.rank0.jsonl": 3,
+        "episodes_ckpt5_val_unseen.rank1.jsonl": 2,
+    }
+    assert carry.evaluation_entry(carried, out_dir) == carried / row / "val_unseen"
+    new = tmp_path / "new" / row / "val_unseen"
+    assert carry.restore_evaluation(carried, new, "data-a") == record
+    done = read_rank_files(new / "episodes_ckpt5_val_unseen.jsonl", "metrics", "k")
+    assert sorted(done) == ["0", "1", "2", "3", "4"] and done["3"] == {"success": 1.0}
+    # A folder already as far or further on is left as it is; another world's records are refused.
+    write_records(new, "episodes_ckpt5_val_unseen.rank1.jsonl", range(3, 8))
+    assert carry.restore_evaluation(carried, new, "data-a") is None
+    assert len(read_rank_files(new / "episodes_ckpt5_val_unseen.jsonl", "metrics", "k")) == 8
+    with pytest.raises(carry.CarryError, match="ran on dataset data-a"):
+        carry.restore_evaluation(carried, tmp_path / "other" / row / "val_unseen", "data-b")
+    assert (
+        carry.restore_evaluation(carried, tmp_path / "x" / "other-0000000000000000" / "val_unseen", "data-a")
+        is None
+    )
+    # The CLI carries the evaluations under --work too, not a forced rerun's leftovers.
+    write_records(
+        tmp_path / "work" / f"{row}.previous" / "val_seen", "episodes_ckpt5_val_seen.jsonl", range(2)
+    )
+    assert carry.evaluation_folders(tmp_path / "work") == [out_dir]
+
+
+def test_the_runner_restores_and_carries_an_evaluated_splits_records(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from cm2_habitat.evaluation import read_rank_files
+
+    carried = tmp_path / "carry"
+    runner = Runner(
+        BUDGETS["large"], tmp_path / "out", tmp_path / "work", data_root=tmp_path / "data", carry_root=carried
+    )
+    variant = runner.variants["cm2_gt_tau1.5"]  # val_seen only
+    out_dir = runner.workdir(variant.name) / "val_seen"
+    name = "episodes_ckpt5_val_seen.jsonl"
+    write_records(tmp_path / "old" / out_dir.parent.name / "val_seen", name, range(4))
+    carry.save_evaluation(tmp_path / "old" / out_dir.parent.name / "val_seen", carried, runner.data_sha256())
+    deps = {
+        "eval_subset": {"data_path": {"subset": "d/{split}"}, "gt_path": {"subset": "g/{split}"}},
+        "model_cm2_gt": {"checkpoint": str(tmp_path / "ckpt.5.pth")},
+    }
+    monkeypatch.setattr(runner, "dep", lambda dep: deps[dep])
+    seen = {}
+
+    def stage(config_name: str, overrides: dict, log: Path) -> float:  # evaluates 2 more episodes
+        folder = Path(overrides["cm2.eval.output_dir"])
+        seen["before"] = len(read_rank_files(folder / name, "metrics", "k"))
+        write_records(folder, name, range(6))
+        return 1.0
+
+    monkeypatch.setattr(cm2_runs, "run_stage", stage)
+    monkeypatch.setattr(cm2_runs, "read_eval_output", lambda out, split: {"episodes": [], "stats": {}})
+    runner._nav_eval(variant)
+    assert seen == {"before": 4}
+    record = json.loads((carried / out_dir.parent.name / "val_seen" / carry.RECORD).read_text())
+    assert record["records"] == {name: 6} and record["data_sha256"] == runner.data_sha256()
