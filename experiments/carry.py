@@ -121,19 +121,28 @@ def save(work_dir: Path, carry_root: Path, data_sha256: Optional[str]) -> Option
     return record
 
 
-def restore(carry_root: Path, work_dir: Path, data_sha256: Optional[str]) -> Optional[dict[str, Any]]:
-    """Put the state carried for ``work_dir`` back when the folder is behind it (a new machine); returns the
-    record when it restored one. Raises :class:`CarryError` when it was trained on another dataset."""
-    entry = carry_root / work_dir.name
+def _carried(entry: Path, data_sha256: Optional[str]) -> Optional[dict[str, Any]]:
+    """The record carried in ``entry`` (None when there is none); :class:`CarryError` when it was made on
+    another dataset than ``data_sha256``."""
     if not (entry / RECORD).is_file():
         return None
     record = json.loads((entry / RECORD).read_text())
     if record.get("data_sha256") != data_sha256:
         raise CarryError(
-            f"the state carried in {entry} was trained on dataset {str(record.get('data_sha256'))[:16]}..., "
-            f"but {work_dir.name} now trains on {str(data_sha256)[:16]}... (a world from another generator): "
-            f"remove {entry} to start this training again"
+            f"what is carried in {entry} was made on dataset {str(record.get('data_sha256'))[:16]}..., but the "
+            f"run now uses {str(data_sha256)[:16]}... (a world from another generator): remove {entry} to start "
+            "it again"
         )
+    return record
+
+
+def restore(carry_root: Path, work_dir: Path, data_sha256: Optional[str]) -> Optional[dict[str, Any]]:
+    """Put the state carried for ``work_dir`` back when the folder is behind it (a new machine); returns the
+    record when it restored one. Raises :class:`CarryError` when it was trained on another dataset."""
+    entry = carry_root / work_dir.name
+    record = _carried(entry, data_sha256)
+    if record is None:
+        return None
     checkpoints = work_dir / "checkpoints"
     if _update(resume_source(str(checkpoints))) >= int(record["update"]):
         return None
@@ -186,15 +195,10 @@ def restore_evaluation(
 ) -> Optional[dict[str, Any]]:
     """Put the carried per-episode records of ``out_dir``'s evaluation back where the folder has fewer (a new
     machine); returns the record when it restored any. Raises :class:`CarryError` for another dataset's."""
-    entry = evaluation_entry(carry_root, out_dir)
-    if not (entry / RECORD).is_file():
+    record = _carried(evaluation_entry(carry_root, out_dir), data_sha256)
+    if record is None:
         return None
-    record = json.loads((entry / RECORD).read_text())
-    if record.get("data_sha256") != data_sha256:
-        raise CarryError(
-            f"the evaluation carried in {entry} ran on dataset {str(record.get('data_sha256'))[:16]}..., not on "
-            f"{str(data_sha256)[:16]}...: remove {entry} to evaluate it again"
-        )
+    entry = evaluation_entry(carry_root, out_dir)
     restored = False
     for name, count in record["records"].items():
         target = out_dir / name

@@ -157,11 +157,20 @@ def test_the_cli_carries_every_training_folder_but_forced_reruns_leftovers(tmp_p
     write_state(work / "model_cm2-fedcba9876543210", "ckpt.1.pth", 700, checkpoint_id=1)
     write_state(work / f"{FOLDER}.previous", RESUME_POINT, 100, checkpoint_id=0)  # what --force moved aside
     (work / "model_cm2_scaled-0000000000000000" / "checkpoints").mkdir(parents=True)  # nothing trained yet
+    write_records(
+        work / "cm2_gt-0123456789abcdef" / "val_unseen", "episodes_ckpt1_val_unseen.jsonl", range(3)
+    )
     assert (
         carry.main(["--work", str(work), "--data-root", str(tmp_path / "data"), "--carry", str(carried)]) == 0
     )
-    assert sorted(p.name for p in carried.iterdir()) == ["model_cm2-fedcba9876543210", FOLDER]
+    assert sorted(p.name for p in carried.iterdir()) == [
+        "cm2_gt-0123456789abcdef",
+        "model_cm2-fedcba9876543210",
+        FOLDER,
+    ]
     assert json.loads((carried / "model_cm2-fedcba9876543210" / "carry.json").read_text())["update"] == 700
+    record = json.loads((carried / "cm2_gt-0123456789abcdef" / "val_unseen" / "carry.json").read_text())
+    assert record["records"] == {"episodes_ckpt1_val_unseen.jsonl": 3}
 
 
 def test_a_state_without_optimizer_is_refused_by_name(tmp_path: Path) -> None:
@@ -263,7 +272,7 @@ def test_an_evaluations_episode_records_restore_on_a_new_machine(tmp_path: Path)
     write_records(new, "episodes_ckpt5_val_unseen.rank1.jsonl", range(3, 8))
     assert carry.restore_evaluation(carried, new, "data-a") is None
     assert len(read_rank_files(new / "episodes_ckpt5_val_unseen.jsonl", "metrics", "k")) == 8
-    with pytest.raises(carry.CarryError, match="ran on dataset data-a"):
+    with pytest.raises(carry.CarryError, match=r"made on dataset data-a\.\.\., but the run now uses data-b"):
         carry.restore_evaluation(carried, tmp_path / "other" / row / "val_unseen", "data-b")
     assert (
         carry.restore_evaluation(carried, tmp_path / "x" / "other-0000000000000000" / "val_unseen", "data-a")
