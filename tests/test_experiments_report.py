@@ -179,6 +179,17 @@ def test_table1_cells_subset_and_full() -> None:
     assert _row(t, "oracle_reference")[2:] == ["–"] * 14  # not run
 
 
+def test_a_partial_row_shows_its_finished_split_and_a_failed_one_none() -> None:
+    res = fake_results()
+    partial = _nav("cm2_gt_no_language", "nav_eval", 0.2, 0.1, splits=("val_unseen",))
+    res.runs["cm2_gt_no_language"] = {**partial, "status": "partial"}
+    row = _row(tables.table1(res, on_subset=True, paper=False), "cm2_gt_no_language")
+    assert row[2:9] == ["–"] * 7  # val_seen: not evaluated yet
+    assert row[9:14] == ["9.88", "3.21", "30.0", "20.0", "10.0"]  # val_unseen: TL, NE, OS, SR, SPL
+    res.runs["cm2_gt_no_language"]["status"] = "failed"
+    assert _row(tables.table1(res, on_subset=True, paper=False), "cm2_gt_no_language")[9:14] == ["failed"] * 5
+
+
 def test_table3_and_table4_cells() -> None:
     res = fake_results()
     t3 = tables.table3(res)
