@@ -55,6 +55,19 @@ KINDS: tuple[str, ...] = (
     "stop_on_other_route",
     "same_house_wrong",
 )
+# What each row's instructions are, in the reports' words (the true and shuffled rows, the controls, the
+# object-search agent's rows).
+ROW_LABELS: dict[str, str] = {
+    "subset": "instructions as given",
+    "subset_shuffled": "shuffled: another path's instruction (no-language control)",
+    "stop_only": "the stop clause alone",
+    "route_only": "the route without its stop clause",
+    "route_swapped_object": "the route, its object swapped for another class in the house",
+    "stop_on_other_route": "the true stop clause after another route of the house",
+    "same_house_wrong": "another path's instruction of the same house, closest in length",
+    "object_search_nearest": "no model: a scripted walk to the nearest copy of the named object",
+    "object_search_random": "no model: a scripted walk to a random copy of the named object",
+}
 SUCCESS_DISTANCE_M = 3.0  # R2R-CE's success radius (geodesic distance to the goal)
 
 _CONNECTORS = ("and then", "then", "after that", "next")  # how the generator joins two clauses in a sentence

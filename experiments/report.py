@@ -17,10 +17,12 @@ from typing import Any, Optional
 
 from experiments.common import atomic_write_json, atomic_write_text
 from experiments.reporting.cells import SPLIT_TITLES, md_table
+from experiments.reporting.controls import controls_section, controls_summary, plans_controls
 from experiments.reporting.paper import PAPER_APPENDIX_AUX, PAPER_TABLE4, PAPER_TABLE4_SCALED
 from experiments.reporting.results import Results
 from experiments.reporting.tables import SCALING_PCW_ROWS, pcw_table, split_table, stop_table, table1, table3
 from experiments.reporting.verdicts import check_expectations
+from experiments.variants import CONTROL_MODELS
 
 COMPARABILITY = """\
 **What is comparable and what is not.** The numbers below come from the *embedded* benchmark, not from
@@ -304,6 +306,7 @@ def render(
         *table4_section(results),
         *appendix_section(results),
         *scaling_section(results, budget),
+        *controls_section(results, planned=plans_controls(getattr(budget, "default_variants", None))),
         *expectations_section(results),
         *notes_section,
         *figures_section(figures or {}, out),
@@ -324,9 +327,11 @@ def summary(results: Results) -> dict[str, Any]:
         for n, r in results.runs.items()
         if r.get("kind") == "map_eval" and results.ok(n)
     }
+    controls = {model: controls_summary(results, model) for model in CONTROL_MODELS}
     return {
         "navigation": nav,
         "map": maps,
+        "instruction_controls": {model: c for model, c in controls.items() if c is not None},
         "expectations": check_expectations(results),
         "status": {n: r.get("status") for n, r in results.runs.items()},
     }

@@ -32,10 +32,11 @@ from pathlib import Path
 from typing import Any, Optional
 
 from experiments import baselines as bl
-from experiments import carry, cm2_runs
+from experiments import carry, cm2_runs, instruction_controls
 from experiments.common import atomic_write_json, config_hash, dataset_sha256
 from experiments.variants import (
     BUDGETS,
+    CONTROL_KINDS,
     MODEL_SPECS,
     STORE_SPECS,
     Budget,
@@ -79,6 +80,7 @@ class Runner:
             "store": self._store,
             "train": self._train,
             "subset": self._subset,
+            "controls_data": self._controls_data,
             "nav_eval": self._nav_eval,
             "map_eval": self._map_eval,
             "qualitative": self._qualitative,
@@ -129,6 +131,8 @@ class Runner:
         found = self._in_workdir(name, result)
         if kind == "subset":
             files = [t.format(split=split) for t in found["data_path"].values() for split in found["splits"]]
+        elif kind == "controls_data":
+            files = [t.format(split=found["split"]) for t in found["data_path"].values()]
         elif kind == "segmenter":
             files = [found["checkpoint"]]
         else:
@@ -389,6 +393,26 @@ class Runner:
             self.seed,
         )
 
+    def _controls_data(self, v: Variant) -> dict[str, Any]:
+        """The controls' episodes (:mod:`experiments.instruction_controls`) of the subset's ``split``; the other
+        paths' instructions come from the whole split. Keeps each episode's facts and the object-search
+        agent's successes in the result, which the report pairs with the model rows."""
+        sub, split, out = self.dep("eval_subset"), v.config["split"], self.workdir(v.name)
+        summary = instruction_controls.write_controls(
+            sub["data_path"]["subset"],
+            sub["gt_path"]["subset"],
+            self.paths.scenes_dir,
+            split,
+            out,
+            seed=int(v.config["seed"]),
+            pool_path=self.paths.data_path(),
+        )
+        return {
+            **summary,
+            "facts": _read_jsonl(out / f"facts_{split}.jsonl"),
+            "object_search": _read_jsonl(out / f"object_search_{split}.jsonl"),
+        }
+
     def _eval_overrides(
         self,
         model: str,
@@ -398,7 +422,8 @@ class Runner:
         tau: float,
         gamma: Optional[float] = None,
     ) -> dict[str, Any]:
-        sub = self.dep("eval_subset")
+        # A control's episodes come from the instruction_controls variant, the others from the subset.
+        sub = self.dep("instruction_controls" if subset_kind in CONTROL_KINDS else "eval_subset")
         o = {
             **self._common(model),
             **cm2_runs.data_overrides(self.paths, sub["data_path"][subset_kind], sub["gt_path"][subset_kind]),
@@ -419,7 +444,7 @@ class Runner:
 
     def _nav_eval(self, v: Variant) -> dict[str, Any]:
         model = v.config["model"]
-        kind = "subset_shuffled" if v.config["shuffle"] else "subset"
+        kind = v.config.get("instructions") or ("subset_shuffled" if v.config["shuffle"] else "subset")
         splits: dict[str, Any] = {}
         # val_unseen first: the split the expectations and a shipped model's card read, so a run cut off
         # between the splits has it (each split resumes per episode).
@@ -512,6 +537,10 @@ class Runner:
         )
         figs = figures.episode_strips(out_dir / "videos", self.out / "figures")
         return {"figures": figs, "stage_wall_s": wall}
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:

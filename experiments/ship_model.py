@@ -31,7 +31,7 @@ from typing import Any
 import torch
 
 from cm2_habitat.checkpoints import load_checkpoint_file, save_checkpoint, shippable_checkpoint
-from experiments import large_interim_summary
+from experiments import instruction_controls, large_interim_summary
 from experiments.common import atomic_write_json
 from habitat_extensions.utils import atomic_write_text, file_sha256
 
@@ -39,17 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TITLES = {"cm2_gt": "CM2-GT", "cm2": "CM2", "cm2_no_map_attention": "CM2-w/o-MapAttn"}
 SPLIT_FILES = ("val_unseen/val_unseen.json.gz", "val_unseen/val_unseen_gt.json.gz", "test/test.json.gz")
 DATASET = "datasets/R2R_VLNCE_v1-3_embedded"
-ROW_NAMES = {
-    "subset": "instructions as given",
-    "subset_shuffled": "shuffled: another path's instruction (no-language control)",
-    "stop_only": "the stop clause alone",
-    "route_only": "the route without its stop clause",
-    "route_swapped_object": "the route, its object swapped for another class in the house",
-    "stop_on_other_route": "the true stop clause after another route of the house",
-    "same_house_wrong": "another path's instruction of the same house, closest in length",
-    "object_search_nearest": "no model: a scripted walk to the nearest copy of the named object",
-    "object_search_random": "no model: a scripted walk to a random copy of the named object",
-}
+ROW_NAMES = instruction_controls.ROW_LABELS
 
 
 def split_hashes(world: Path) -> dict[str, str]:

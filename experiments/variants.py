@@ -13,6 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
+from experiments.instruction_controls import KINDS as CONTROL_KINDS
+from experiments.instruction_controls import ROW_LABELS as CONTROL_LABELS
 from habitat_extensions.conventions import MAX_EPISODE_STEPS
 from habitat_extensions.embedded.datasets.generate import GenerationParams
 
@@ -160,6 +162,10 @@ LARGE_DEFAULT: tuple[str, ...] = (
     "map_cm2",
     "map_cm2_no_map_attn",
     "qualitative",
+    # The instruction controls on the whole val_unseen (experiments.instruction_controls): CM2-GT's first, CM2's
+    # last, as they cost ~2.5 h each.
+    *(f"cm2_gt_{kind}" for kind in CONTROL_KINDS),
+    *(f"cm2_{kind}" for kind in CONTROL_KINDS),
 )
 
 BUDGETS: dict[str, Budget] = {
@@ -311,8 +317,8 @@ BUDGETS: dict[str, Budget] = {
 
 @dataclass(frozen=True)
 class Variant:
-    """One unit of work with a cached result: ``kind`` in baseline | segmenter | train | nav_eval | map_eval |
-    qualitative."""
+    """One unit of work with a cached result: ``kind`` in baseline | subset | controls_data | segmenter | store |
+    train | nav_eval | map_eval | qualitative."""
 
     name: str
     kind: str
@@ -544,6 +550,22 @@ NAV_EVALS: dict[str, dict[str, Any]] = {
         groups=("appendix",),
     ),
 }
+# The instruction controls: each model on val_unseen with one kind of changed instructions (the episodes the
+# ``instruction_controls`` variant writes), compared with its row of the instructions as given.
+CONTROL_MODELS: dict[str, str] = {"cm2_gt": "CM2-GT", "cm2": "CM2"}
+for _model, _title in CONTROL_MODELS.items():
+    for _kind in CONTROL_KINDS:
+        NAV_EVALS[f"{_model}_{_kind}"] = dict(
+            model=_model,
+            tau=0.5,
+            shuffle=False,
+            instructions=_kind,
+            splits=("val_unseen",),
+            label=f"{_title}, {CONTROL_LABELS[_kind]}",
+            groups=("controls",),
+        )
+CONTROLS_SPLIT = "val_unseen"
+
 MAP_EVALS: dict[str, dict[str, Any]] = {
     "map_cm2": dict(model="cm2", label="CM2", split="val_unseen"),
     "map_cm2_no_map_attn": dict(model="cm2_no_map_attn", label="CM2-w/o-MapAttn", split="val_unseen"),
@@ -579,6 +601,12 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
         out[name] = Variant(name, "baseline", cfg, label=label, groups=("table1",))
     cfg = {"episodes_per_split": budget.eval_episodes_per_split, "dataset": data, "seed": seed}
     out["eval_subset"] = Variant("eval_subset", "subset", cfg)
+    # The controls' episodes (the subset's, with changed instructions), the facts of each and the object-search
+    # agent's successes: no training, no simulator.
+    cfg = {"split": CONTROLS_SPLIT, "kinds": list(CONTROL_KINDS), "seed": seed}
+    out["instruction_controls"] = Variant(
+        "instruction_controls", "controls_data", cfg, depends=("eval_subset",), splits=(CONTROLS_SPLIT,)
+    )
     cfg = {
         "frames": budget.seg_frames,
         "updates": budget.seg_updates,
@@ -635,11 +663,15 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
         }
         if "gamma" in spec:  # only where it differs from the paper's 0.6 (keeps the other hashes unchanged)
             cfg["gamma"] = spec["gamma"]
+        data = ("eval_subset",)
+        if "instructions" in spec:  # a control's episodes: named only there, so the other hashes stay
+            cfg["instructions"] = spec["instructions"]
+            data = ("eval_subset", "instruction_controls")
         out[name] = Variant(
             name,
             "nav_eval",
             cfg,
-            depends=(f"model_{spec['model']}", "eval_subset"),
+            depends=(f"model_{spec['model']}", *data),
             label=spec["label"],
             splits=tuple(spec["splits"]),
             groups=tuple(spec["groups"]),
