@@ -27,8 +27,10 @@ from __future__ import annotations
 
 import argparse
 import gzip
+import hashlib
 import json
 import logging
+import shutil
 import sys
 import threading
 from collections.abc import Callable, Sequence
@@ -170,7 +172,8 @@ def evaluation_entry(carry_root: Path, out_dir: Path) -> Path:
 
 def save_evaluation(out_dir: Path, carry_root: Path, data_sha256: Optional[str]) -> Optional[dict[str, Any]]:
     """Carry the per-episode records of the evaluation in ``out_dir`` (complete lines, gzipped); returns the
-    record (file -> records carried), or None when it has none yet. Unchanged records are not written again."""
+    record (file -> records carried and their sha256), or None when it has none yet. Unchanged records are not
+    written again."""
     files = {path.name: _complete_lines(path) for path in sorted(out_dir.glob(EPISODE_RECORDS))}
     files = {name: data for name, data in files.items() if data}
     if not files:
@@ -179,7 +182,10 @@ def save_evaluation(out_dir: Path, carry_root: Path, data_sha256: Optional[str])
     record = {
         "data_sha256": data_sha256,
         "evaluation": f"{out_dir.parent.name}/{out_dir.name}",
-        "records": {name: data.count(b"\n") for name, data in files.items()},
+        "records": {
+            name: {"records": data.count(b"\n"), "sha256": hashlib.sha256(data).hexdigest()}
+            for name, data in files.items()
+        },
     }
     record_path = entry / RECORD
     if record_path.is_file() and json.loads(record_path.read_text()) == record:
@@ -193,20 +199,42 @@ def save_evaluation(out_dir: Path, carry_root: Path, data_sha256: Optional[str])
 def restore_evaluation(
     carry_root: Path, out_dir: Path, data_sha256: Optional[str]
 ) -> Optional[dict[str, Any]]:
-    """Put the carried per-episode records of ``out_dir``'s evaluation back where the folder has fewer (a new
-    machine); returns the record when it restored any. Raises :class:`CarryError` for another dataset's."""
-    record = _carried(evaluation_entry(carry_root, out_dir), data_sha256)
+    """Replace each per-episode record file of ``out_dir``'s evaluation that has fewer records than the carried
+    one by the carried file (a new machine); returns the record when it restored any. Raises
+    :class:`CarryError` for another dataset's records or a damaged file."""
+    entry = evaluation_entry(carry_root, out_dir)
+    record = _carried(entry, data_sha256)
     if record is None:
         return None
-    entry = evaluation_entry(carry_root, out_dir)
     restored = False
-    for name, count in record["records"].items():
+    for name, carried in record["records"].items():
         target = out_dir / name
         have = _complete_lines(target).count(b"\n") if target.is_file() else 0
-        if have < int(count):
-            atomic_write_bytes(target, gzip.decompress((entry / f"{name}.gz").read_bytes()))
-            restored = True
+        if have >= int(carried["records"]):
+            continue
+        try:
+            data = gzip.decompress((entry / f"{name}.gz").read_bytes())
+        except (OSError, EOFError) as err:
+            raise CarryError(
+                f"{entry / name}.gz cannot be read ({err}): remove {entry} to evaluate again"
+            ) from err
+        if hashlib.sha256(data).hexdigest() != carried["sha256"]:
+            raise CarryError(
+                f"{entry / name}.gz is damaged: its sha256 is not the one {entry / RECORD} records"
+            )
+        atomic_write_bytes(target, data)
+        restored = True
     return record if restored else None
+
+
+def discard(carry_root: Path, work_folder: str) -> bool:
+    """Remove what is carried for ``work_folder`` (its training state or its evaluations' records), as a forced
+    rerun starts from nothing and must not get them back later; returns whether there was anything."""
+    entry = carry_root / work_folder
+    if not entry.exists():
+        return False
+    shutil.rmtree(entry)
+    return True
 
 
 def evaluation_folders(work: Path) -> list[Path]:
@@ -303,7 +331,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for folder in evaluation_folders(args.work.expanduser()):
         record = save_evaluation(folder, args.carry, data)
         if record is not None:
-            print(f"{folder.parent.name}/{folder.name}: {sum(record['records'].values())} episode records")
+            count = sum(int(f["records"]) for f in record["records"].values())
+            print(f"{folder.parent.name}/{folder.name}: {count} episode records")
     return 0
 
 

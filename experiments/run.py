@@ -74,6 +74,7 @@ class Runner:
         self.force = set(force)
         self._hashes: dict[str, str] = {}
         self._data_sha256: Optional[str] = None
+        self._finished_splits: dict[str, dict[str, Any]] = {}  # a navigation row's splits done so far
         self.handlers: dict[str, Callable[[Variant], dict[str, Any]]] = {
             "baseline": self._baseline,
             "segmenter": self._segmenter,
@@ -164,6 +165,12 @@ class Runner:
             shutil.rmtree(previous, ignore_errors=True)
             workdir.rename(previous)
             logger.info(f"[force] {name}: moved {workdir} to {previous}")
+        if (
+            name in self.force
+            and self.carry_root is not None
+            and carry.discard(self.carry_root, workdir.name)
+        ):
+            logger.info(f"[force] {name}: removed what {self.carry_root} carried for {workdir.name}")
         logger.info(f"[run] {name} ({v.kind})")
         t0 = time.perf_counter()
         record = self._record(name)
@@ -176,6 +183,8 @@ class Runner:
                 wall_s=time.perf_counter() - t0,
                 traceback=traceback.format_exc()[-4000:],
             )
+            if name in self._finished_splits:  # a row's splits done before the failure keep their numbers
+                record["splits"] = self._finished_splits.pop(name)
             atomic_write_json(self.result_path(name), record)
             raise
         record.update(status="ok", wall_s=time.perf_counter() - t0, finished_at=time.time(), **payload)
@@ -452,7 +461,7 @@ class Runner:
             out_dir = self.workdir(v.name) / split
             o = self._eval_overrides(model, split, out_dir, kind, v.config["tau"], v.config.get("gamma"))
             config_name, log = MODEL_SPECS[model]["config_name"], self.work / "logs" / f"{v.name}_{split}.log"
-            if self.carry_root is None or v.name in self.force:
+            if self.carry_root is None:
                 wall = cm2_runs.run_stage(config_name, o, log)
             else:  # the split's episode records carried like a training's state: resumed on a new machine
                 if carry.restore_evaluation(self.carry_root, out_dir, self.data_sha256()) is not None:
@@ -471,8 +480,10 @@ class Runner:
                 "wall_s": wall,
             }
             logger.info(f"  {v.name} {split}: {bl.format_row(agg)}")
+            self._finished_splits[v.name] = splits
             if len(splits) < len(v.splits):
                 self._save_partial(v.name, {"splits": splits})
+        self._finished_splits.pop(v.name, None)
         return {"splits": splits}
 
     def _val_store(self, split: str) -> Path:

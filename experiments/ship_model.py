@@ -30,7 +30,12 @@ from typing import Any
 
 import torch
 
-from cm2_habitat.checkpoints import load_checkpoint_file, save_checkpoint, shippable_checkpoint
+from cm2_habitat.checkpoints import (
+    load_checkpoint_file,
+    save_checkpoint,
+    shippable_checkpoint,
+    weights_sha256,
+)
 from experiments import instruction_controls, large_interim_summary
 from experiments.common import atomic_write_json
 from habitat_extensions.utils import atomic_write_text, file_sha256
@@ -109,16 +114,24 @@ def metrics_what(metrics: dict[str, Any]) -> str:
     if "splits" not in metrics:
         return metrics["what"]
     splits = " and ".join(sorted(metrics["splits"], key=lambda s: s != "val_unseen"))
-    return f"the large run's rows on the whole {splits} splits at the 500-step budget"
+    steps = metrics.get("config", {}).get("max_steps", "?")
+    return f"the `{metrics.get('budget', '?')}` run's rows on the whole {splits} splits at the {steps}-step budget"
 
 
-def check_checkpoint_id(metrics: dict[str, Any], checkpoint_id: int, source: Path) -> None:
-    """A runner's result evaluates one checkpoint id (its stats files say which): it must be the shipped one."""
-    for split, entry in metrics.get("splits", {}).items():
-        evaluated = entry.get("stats", {}).get("checkpoint_id")
-        if evaluated is not None and int(evaluated) != checkpoint_id:
+def check_evaluated_weights(metrics: dict[str, Any], name: str, weights: str, source: Path) -> None:
+    """A runner's result must evaluate the shipped model: its row's model is ``name`` and its stats name the
+    weights' sha256 (:func:`cm2_habitat.checkpoints.weights_sha256`) of the shipped checkpoint."""
+    if "splits" not in metrics:
+        return
+    model = metrics.get("config", {}).get("model")
+    if model != name:
+        raise ValueError(f"{source}: its rows evaluate {model!r}, not the shipped {name!r}")
+    for split, entry in metrics["splits"].items():
+        evaluated = entry.get("stats", {}).get("settings", {}).get("checkpoint", {})
+        if evaluated.get("weights_sha256") != weights:
             raise ValueError(
-                f"{source}: its {split} rows evaluate ckpt.{evaluated}, not the shipped ckpt.{checkpoint_id}"
+                f"{source}: its {split} rows evaluate {evaluated.get('file', '?')} (weights "
+                f"{str(evaluated.get('weights_sha256'))[:12]}...), not the shipped checkpoint ({weights[:12]}...)"
             )
 
 
@@ -270,15 +283,17 @@ def ship(
 ) -> Path:
     """Write ``<out_root>/<name>/`` (see the module docstring); returns the folder."""
     checkpoint = load_checkpoint_file(str(checkpoint_path))
+    # Everything is checked before anything is written: the numbers must be the checkpoint's.
+    metrics = [json.loads(path.read_text()) for path in metrics_paths]
+    for path, m in zip(metrics_paths, metrics):
+        check_evaluated_weights(m, name, weights_sha256(checkpoint), path)
+    rows, hashes = [row for m in metrics for row in metric_rows(m)], split_hashes(world)
     shipped = shippable_checkpoint(checkpoint, torch.bfloat16)
     folder = out_root / name
     folder.mkdir(parents=True, exist_ok=True)
     weights = folder / f"{name}.pth"
     save_checkpoint(weights, shipped)
     extra, config = checkpoint["extra_state"], checkpoint["config"]
-    metrics = [json.loads(path.read_text()) for path in metrics_paths]
-    for path, m in zip(metrics_paths, metrics):
-        check_checkpoint_id(m, int(checkpoint["extra_state"].get("checkpoint_id", 0)), path)
     record = {
         "name": name,
         "title": TITLES.get(name, name),
@@ -295,7 +310,7 @@ def ship(
             "description": "the embedded world of `python -m experiments.run --budget large`: the default "
             "dataset's 30 houses (seed 0) plus 130 train-only houses; val_unseen (360 episodes, 4 houses) and "
             "test are the default dataset's, which `bash scripts/main_job.sh` generates",
-            "split_sha256": split_hashes(world),
+            "split_sha256": hashes,
         },
         "training": {
             "data": "ground-truth maps and waypoints at the replayed reference poses of every train episode "
@@ -311,7 +326,7 @@ def ship(
         "metrics": {
             "what": "; ".join(dict.fromkeys(metrics_what(m) for m in metrics)),
             "files": [_relative(path) for path in metrics_paths],
-            "rows": [row for m in metrics for row in metric_rows(m)],
+            "rows": rows,
         },
         "shipped_by": f"python -m experiments.ship_model <checkpoint> --name {name} --metrics "
         + " ".join(path.name for path in metrics_paths),

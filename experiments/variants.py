@@ -551,7 +551,8 @@ NAV_EVALS: dict[str, dict[str, Any]] = {
     ),
 }
 # The instruction controls: each model on val_unseen with one kind of changed instructions (the episodes the
-# ``instruction_controls`` variant writes), compared with its row of the instructions as given.
+# ``instruction_controls`` variant writes), compared with its row of the instructions as given. Every budget plans
+# them; the small and medium default runs leave them out.
 CONTROL_MODELS: dict[str, str] = {"cm2_gt": "CM2-GT", "cm2": "CM2"}
 for _model, _title in CONTROL_MODELS.items():
     for _kind in CONTROL_KINDS:
@@ -653,29 +654,10 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
             cfg["warm_start_from"] = "model_cm2_gt"
             deps += ("model_cm2_gt",)
         out[f"model_{model}"] = Variant(f"model_{model}", "train", cfg, depends=deps)
+    controls = {name: spec for name, spec in NAV_EVALS.items() if "instructions" in spec}
     for name, spec in NAV_EVALS.items():
-        cfg = {
-            "model": spec["model"],
-            "tau": spec["tau"],
-            "shuffle": spec["shuffle"],
-            "max_steps": budget.max_episode_steps,
-            "seed": seed,
-        }
-        if "gamma" in spec:  # only where it differs from the paper's 0.6 (keeps the other hashes unchanged)
-            cfg["gamma"] = spec["gamma"]
-        data = ("eval_subset",)
-        if "instructions" in spec:  # a control's episodes: named only there, so the other hashes stay
-            cfg["instructions"] = spec["instructions"]
-            data = ("eval_subset", "instruction_controls")
-        out[name] = Variant(
-            name,
-            "nav_eval",
-            cfg,
-            depends=(f"model_{spec['model']}", *data),
-            label=spec["label"],
-            splits=tuple(spec["splits"]),
-            groups=tuple(spec["groups"]),
-        )
+        if name not in controls:
+            out[name] = _nav_variant(name, spec, budget, seed)
     for name, spec in MAP_EVALS.items():
         cfg = {
             "model": spec["model"],
@@ -702,7 +684,36 @@ def plan(budget: Budget, seed: int = 0, dataset: Optional[dict[str, Any]] = None
     out["qualitative"] = Variant(
         "qualitative", "qualitative", cfg, depends=("model_cm2", "eval_subset"), splits=("val_unseen",)
     )
+    # Last in the plan (its order is the runner's): the controls cost the most and come after the tables' rows.
+    for name, spec in controls.items():
+        out[name] = _nav_variant(name, spec, budget, seed)
     return out
+
+
+def _nav_variant(name: str, spec: dict[str, Any], budget: Budget, seed: int) -> Variant:
+    """The navigation row ``name`` of :data:`NAV_EVALS` under ``budget``."""
+    cfg = {
+        "model": spec["model"],
+        "tau": spec["tau"],
+        "shuffle": spec["shuffle"],
+        "max_steps": budget.max_episode_steps,
+        "seed": seed,
+    }
+    if "gamma" in spec:  # only where it differs from the paper's 0.6 (keeps the other hashes unchanged)
+        cfg["gamma"] = spec["gamma"]
+    data: tuple[str, ...] = ("eval_subset",)
+    if "instructions" in spec:  # a control's episodes: named only there, so the other hashes stay
+        cfg["instructions"] = spec["instructions"]
+        data = ("eval_subset", "instruction_controls")
+    return Variant(
+        name,
+        "nav_eval",
+        cfg,
+        depends=(f"model_{spec['model']}", *data),
+        label=spec["label"],
+        splits=tuple(spec["splits"]),
+        groups=tuple(spec["groups"]),
+    )
 
 
 def _store_episodes(budget: Budget, spec: dict[str, Any]) -> int:

@@ -13,6 +13,7 @@ import torch
 from cm2_habitat.checkpoints import load_checkpoint_file, save_checkpoint
 from cm2_habitat.training import RESUME_POINT, resume_source
 from experiments import carry, cm2_runs
+from experiments.common import atomic_write_json
 from experiments.run import Runner
 from experiments.variants import BUDGETS
 from habitat_extensions.utils import file_sha256
@@ -170,7 +171,7 @@ def test_the_cli_carries_every_training_folder_but_forced_reruns_leftovers(tmp_p
     ]
     assert json.loads((carried / "model_cm2-fedcba9876543210" / "carry.json").read_text())["update"] == 700
     record = json.loads((carried / "cm2_gt-0123456789abcdef" / "val_unseen" / "carry.json").read_text())
-    assert record["records"] == {"episodes_ckpt1_val_unseen.jsonl": 3}
+    assert record["records"]["episodes_ckpt1_val_unseen.jsonl"]["records"] == 3
 
 
 def test_a_state_without_optimizer_is_refused_by_name(tmp_path: Path) -> None:
@@ -259,15 +260,28 @@ def test_an_evaluations_episode_records_restore_on_a_new_machine(tmp_path: Path)
     write_records(out_dir, "episodes_ckpt5_val_unseen.rank1.jsonl", range(3, 5))
     record = carry.save_evaluation(out_dir, carried, "data-a")
     # The line being written is not carried; the files are small and gzipped beside their record.
-    assert record["records"] == {
+    assert {name: f["records"] for name, f in record["records"].items()} == {
         "episodes_ckpt5_val_unseen.rank0.jsonl": 3,
         "episodes_ckpt5_val_unseen.rank1.jsonl": 2,
     }
+    assert carry.save_evaluation(out_dir, carried, "data-a") == record  # unchanged: not written again
     assert carry.evaluation_entry(carried, out_dir) == carried / row / "val_unseen"
     new = tmp_path / "new" / row / "val_unseen"
     assert carry.restore_evaluation(carried, new, "data-a") == record
     done = read_rank_files(new / "episodes_ckpt5_val_unseen.jsonl", "metrics", "k")
     assert sorted(done) == ["0", "1", "2", "3", "4"] and done["3"] == {"success": 1.0}
+    # Records of the same count but other content (a forced rerun's) replace the carried ones.
+    write_records(out_dir, "episodes_ckpt5_val_unseen.rank1.jsonl", range(5, 7))
+    changed = carry.save_evaluation(out_dir, carried, "data-a")
+    assert changed != record and changed["records"]["episodes_ckpt5_val_unseen.rank1.jsonl"]["records"] == 2
+    # A damaged carried file is refused by name.
+    gz = carried / row / "val_unseen" / "episodes_ckpt5_val_unseen.rank0.jsonl.gz"
+    gz.write_bytes(gzip.compress(b'{"episode_id": "0"}\n'))
+    with pytest.raises(carry.CarryError, match=r"rank0\.jsonl\.gz is damaged"):
+        carry.restore_evaluation(carried, tmp_path / "third" / row / "val_unseen", "data-a")
+    gz.write_bytes(b"not gzip")
+    with pytest.raises(carry.CarryError, match=r"rank0\.jsonl\.gz cannot be read"):
+        carry.restore_evaluation(carried, tmp_path / "third" / row / "val_unseen", "data-a")
     # A folder already as far or further on is left as it is; another world's records are refused.
     write_records(new, "episodes_ckpt5_val_unseen.rank1.jsonl", range(3, 8))
     assert carry.restore_evaluation(carried, new, "data-a") is None
@@ -317,4 +331,30 @@ def test_the_runner_restores_and_carries_an_evaluated_splits_records(
     runner._nav_eval(variant)
     assert seen == {"before": 4}
     record = json.loads((carried / out_dir.parent.name / "val_seen" / carry.RECORD).read_text())
-    assert record["records"] == {name: 6} and record["data_sha256"] == runner.data_sha256()
+    assert record["records"][name]["records"] == 6 and record["data_sha256"] == runner.data_sha256()
+
+
+def test_a_forced_rerun_drops_what_was_carried_for_its_folder(tmp_path: Path) -> None:
+    carried = tmp_path / "carry"
+    runner = Runner(
+        BUDGETS["large"],
+        tmp_path / "out",
+        tmp_path / "work",
+        data_root=tmp_path / "data",
+        carry_root=carried,
+        force=["cm2_gt_tau1.5"],
+    )
+    folder = runner.workdir("cm2_gt_tau1.5")
+    write_records(folder / "val_seen", "episodes_ckpt5_val_seen.jsonl", range(4))
+    carry.save_evaluation(folder / "val_seen", carried, runner.data_sha256())
+    other = runner.workdir("cm2_gt_tau1.0")
+    write_records(other / "val_seen", "episodes_ckpt5_val_seen.jsonl", range(4))
+    carry.save_evaluation(other / "val_seen", carried, runner.data_sha256())
+    runner.handlers["nav_eval"] = lambda v: {"splits": {}}
+    for dep in ("model_cm2_gt", "eval_subset"):  # the row's dependencies, finished
+        atomic_write_json(runner.result_path(dep), {"status": "ok", "config_hash": runner.full_hash(dep)})
+    runner.run("cm2_gt_tau1.5")
+    # The forced row's old records are gone from the carry (a later run cannot restore them); the others stay.
+    assert (
+        not (carried / folder.name).exists() and (carried / other.name / "val_seen" / carry.RECORD).is_file()
+    )

@@ -15,7 +15,7 @@ from experiments.instruction_controls import KINDS
 from experiments.reporting.controls import controls_section, controls_summary, plans_controls
 from experiments.reporting.results import Results
 from experiments.run import Runner
-from experiments.variants import BUDGETS, plan
+from experiments.variants import BUDGETS, closure, plan
 from habitat_extensions.embedded.worlds.scene_files import write_scene
 
 
@@ -30,9 +30,18 @@ def test_the_large_plan_evaluates_every_control_for_both_models() -> None:
     assert large["instruction_controls"].depends == ("eval_subset",)
     assert plans_controls(BUDGETS["large"].default_variants)
     assert not plans_controls(BUDGETS["small"].default_variants)
-    # The controls come after the tables' rows, CM2-GT's before CM2's, which come last (they cost the most).
-    order = list(BUDGETS["large"].default_variants)
+    # The runner's order: the controls after the tables' rows, CM2-GT's before CM2's, which come last.
+    order = closure(large, list(BUDGETS["large"].default_variants))
     assert order[-2 * len(KINDS) :] == [f"{m}_{kind}" for m in ("cm2_gt", "cm2") for kind in KINDS]
+    assert order.index("qualitative") < order.index("cm2_gt_stop_only")
+
+
+def test_the_large_rows_as_given_keep_their_work_folders() -> None:
+    """Their evaluations resume (and are carried) by folder name: the controls must not rename them."""
+    runner = Runner(BUDGETS["large"], Path("/nonexistent/r"), Path("/nonexistent/w"))
+    assert runner.workdir("cm2_gt").name == "cm2_gt-c523670f0369b4e1"
+    assert runner.workdir("cm2_gt_no_language").name == "cm2_gt_no_language-655a2531a515ddb1"
+    assert runner.workdir("cm2").name == "cm2-1e998b3bbadac5f0"
 
 
 def write_world(root: Path) -> tuple[str, str]:

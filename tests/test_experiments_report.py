@@ -179,15 +179,16 @@ def test_table1_cells_subset_and_full() -> None:
     assert _row(t, "oracle_reference")[2:] == ["–"] * 14  # not run
 
 
-def test_a_partial_row_shows_its_finished_split_and_a_failed_one_none() -> None:
+def test_a_partial_or_failed_row_shows_its_finished_split() -> None:
     res = fake_results()
     partial = _nav("cm2_gt_no_language", "nav_eval", 0.2, 0.1, splits=("val_unseen",))
     res.runs["cm2_gt_no_language"] = {**partial, "status": "partial"}
     row = _row(tables.table1(res, on_subset=True, paper=False), "cm2_gt_no_language")
     assert row[2:9] == ["–"] * 7  # val_seen: not evaluated yet
     assert row[9:14] == ["9.88", "3.21", "30.0", "20.0", "10.0"]  # val_unseen: TL, NE, OS, SR, SPL
-    res.runs["cm2_gt_no_language"]["status"] = "failed"
-    assert _row(tables.table1(res, on_subset=True, paper=False), "cm2_gt_no_language")[9:14] == ["failed"] * 5
+    res.runs["cm2_gt_no_language"]["status"] = "failed"  # in val_seen, after val_unseen was done
+    failed = _row(tables.table1(res, on_subset=True, paper=False), "cm2_gt_no_language")
+    assert failed[2:9] == ["failed"] * 7 and failed[9:14] == ["9.88", "3.21", "30.0", "20.0", "10.0"]
 
 
 def test_table3_and_table4_cells() -> None:
@@ -559,6 +560,39 @@ def test_a_navigation_row_evaluates_val_unseen_first(tmp_path: Path, monkeypatch
     assert order == ["val_unseen", "val_seen"]
     assert list(result["splits"]) == ["val_unseen", "val_seen"]
     assert runner._nav_eval(runner.variants["cm2_gt_tau1.5"])["splits"].keys() == {"val_seen"}
+
+
+def test_a_row_failing_in_its_second_split_keeps_the_first(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from experiments.run import Runner
+
+    runner = Runner(BUDGETS["large"], tmp_path / "out", tmp_path / "work", data_root=tmp_path / "data")
+    for dep in ("model_cm2_gt", "eval_subset"):
+        atomic_write_json(runner.result_path(dep), {"status": "ok", "config_hash": runner.full_hash(dep)})
+    deps = {
+        "eval_subset": {"data_path": {"subset": "d"}, "gt_path": {"subset": "g"}},
+        "model_cm2_gt": {"checkpoint": "ckpt.5.pth"},
+    }
+    monkeypatch.setattr(runner, "dep", lambda name: deps[name])
+
+    def stage(config_name: str, overrides: dict, log: Path) -> float:
+        if overrides["habitat_baselines.eval.split"] == "val_seen":
+            raise cm2_runs.StageError("val_seen broke")
+        return 1.0
+
+    episodes = [{"episode_id": "1", "metrics": {"success": 1.0}}]
+    monkeypatch.setattr(cm2_runs, "run_stage", stage)
+    monkeypatch.setattr(cm2_runs, "read_eval_output", lambda out, split: {"episodes": episodes, "stats": {}})
+    with pytest.raises(cm2_runs.StageError):
+        runner.run("cm2_gt")
+    failed = json.loads(runner.result_path("cm2_gt").read_text())
+    assert failed["status"] == "failed" and list(failed["splits"]) == ["val_unseen"]
+    assert runner.cached("cm2_gt") is None  # not finished: the next run evaluates it again
+    results = Results({"cm2_gt": failed})
+    assert (
+        results.nav("cm2_gt", "val_unseen")["num_episodes"] == 1 and results.nav("cm2_gt", "val_seen") is None
+    )
 
 
 def test_eval_output_reads_every_local_rank_and_only_the_stats_settings(tmp_path: Path) -> None:

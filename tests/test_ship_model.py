@@ -9,7 +9,7 @@ import pytest
 import torch
 from tiny_config import tiny_training_config
 
-from cm2_habitat.checkpoints import load_checkpoint_file, model_from_checkpoint
+from cm2_habitat.checkpoints import load_checkpoint_file, model_from_checkpoint, weights_sha256
 from cm2_habitat.data.synthetic import write_synthetic_store
 from cm2_habitat.registration import register_all
 from cm2_habitat.trainer import CM2Trainer
@@ -51,20 +51,15 @@ def episode(i: int, success: float, ndtw: float) -> dict:
     return {"episode_id": str(i), "metrics": metrics}
 
 
-def runner_result(label: str, checkpoint_id: int, seen: int, unseen: int) -> dict:
-    """The experiment runner's result of a navigation row: val_seen's episodes all fail, val_unseen's succeed
-    ``unseen`` of 4 times."""
+def runner_result(label: str, weights: str, seen: int, unseen: int, model: str = "cm2") -> dict:
+    """The experiment runner's result of a navigation row of ``model`` evaluating the weights of sha256
+    ``weights``: val_seen's episodes all fail, val_unseen's succeed ``unseen`` of 4 times."""
+    stats = {"settings": {"checkpoint": {"file": "ckpt.0.pth", "weights_sha256": weights}}}
     return {
-        "name": "cm2", "label": label, "status": "ok",
+        "name": "cm2", "label": label, "status": "ok", "budget": "large", "config": {"model": model, "max_steps": 500},
         "splits": {
-            "val_seen": {
-                "episodes": [episode(i, 0.0, 0.5) for i in range(seen)],
-                "stats": {"checkpoint_id": checkpoint_id},
-            },
-            "val_unseen": {
-                "episodes": [episode(i, float(i < unseen), 0.7) for i in range(4)],
-                "stats": {"checkpoint_id": checkpoint_id},
-            },
+            "val_seen": {"episodes": [episode(i, 0.0, 0.5) for i in range(seen)], "stats": stats},
+            "val_unseen": {"episodes": [episode(i, float(i < unseen), 0.7) for i in range(4)], "stats": stats},
         },
     }  # fmt: skip
 
@@ -126,10 +121,11 @@ def test_a_model_card_takes_the_runners_whole_split_rows(checkpoint: Path, tmp_p
     world = tmp_path / "world"
     for rel in ship_model.SPLIT_FILES:
         write_json_gz(world / ship_model.DATASET / rel, {"file": rel})
+    weights = weights_sha256(load_checkpoint_file(str(checkpoint)))
     rows = tmp_path / "cm2.json"
-    rows.write_text(json.dumps(runner_result("CM2", 0, seen=2, unseen=3)))
+    rows.write_text(json.dumps(runner_result("CM2", weights, seen=2, unseen=3)))
     control = tmp_path / "cm2_no_language.json"
-    partial = runner_result("CM2, shuffled instructions", 0, seen=2, unseen=1)
+    partial = runner_result("CM2, shuffled instructions", weights, seen=2, unseen=1)
     partial["status"] = "partial"  # a row cut off after its first split: val_unseen's rows only
     del partial["splits"]["val_seen"]
     control.write_text(json.dumps(partial))
@@ -143,12 +139,19 @@ def test_a_model_card_takes_the_runners_whole_split_rows(checkpoint: Path, tmp_p
     card = (folder / "MODEL_CARD.md").read_text()
     # SR 3 / 4 with its Wilson interval; SPL 0.8 x 0.75, NE (3 x 1 + 6) / 4.
     assert "| CM2, val_unseen | 4 | 75.0 (30.1-95.4) | 100.0 | 60.0 | 70.0 | 2.25 | 10.00 |" in card
-    assert "on the whole val_unseen and val_seen splits at the 500-step budget" in card
+    assert "the `large` run's rows on the whole val_unseen and val_seen splits at the 500-step budget" in card
     assert f"`{rows}`, `{control}`" in card
-    # A failed row, or rows of another checkpoint than the one shipped, are refused.
+    # A failed row, rows of other weights or of another model than the one shipped are refused, and nothing
+    # is written.
     control.write_text(json.dumps({**partial, "status": "failed"}))
     with pytest.raises(ValueError, match="holds no finished split"):
         ship_model.ship(checkpoint, "cm2", [control], world, "2 min", tmp_path / "models2")
-    rows.write_text(json.dumps(runner_result("CM2", 3, seen=2, unseen=3)))
-    with pytest.raises(ValueError, match=r"evaluate ckpt\.3, not the shipped ckpt\.0"):
+    rows.write_text(json.dumps(runner_result("CM2", "0" * 64, seen=2, unseen=3)))
+    with pytest.raises(
+        ValueError, match=r"evaluate ckpt\.0\.pth \(weights 000000000000\.\.\.\), not the shipped"
+    ):
         ship_model.ship(checkpoint, "cm2", [rows], world, "2 min", tmp_path / "models2")
+    rows.write_text(json.dumps(runner_result("CM2-GT", weights, seen=2, unseen=3, model="cm2_gt")))
+    with pytest.raises(ValueError, match="evaluate 'cm2_gt', not the shipped 'cm2'"):
+        ship_model.ship(checkpoint, "cm2", [rows], world, "2 min", tmp_path / "models2")
+    assert not (tmp_path / "models2").exists()

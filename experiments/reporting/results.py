@@ -63,12 +63,16 @@ class Results:
 
     def nav(self, name: str, split: str, on_subset: bool = True) -> Optional[dict[str, Any]]:
         """Aggregate metrics of a baseline or a CM2 evaluation on ``split`` (baselines: on the evaluation
-        subset's episodes when ``on_subset`` and the subset exists); a row cut off after some of its splits
-        (status ``partial``) has those."""
+        subset's episodes when ``on_subset`` and the subset exists); a row cut off or failed after some of its
+        splits (status ``partial`` or ``failed``) has those."""
         from experiments.baselines import aggregate
 
         r = self.runs.get(name)
-        if r is None or r.get("status") not in ("ok", "partial") or split not in r.get("splits", {}):
+        if (
+            r is None
+            or r.get("status") not in ("ok", "partial", "failed")
+            or split not in r.get("splits", {})
+        ):
             return None
         s = r["splits"][split]
         if r.get("kind") == "baseline" and s.get("episodes"):
