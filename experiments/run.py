@@ -126,14 +126,17 @@ class Runner:
 
     def _gone(self, name: str, result: dict[str, Any]) -> Optional[str]:
         """The first missing file of a cached result whose files later stages read from the work folder and are
-        cheap to make again (the evaluation subset's episodes, the segmenter), else None: on a new machine the
-        result stays but its work folder is gone, so ``run`` makes them again."""
+        cheap to make again (the evaluation subset's episodes, the controls' episodes, the segmenter, a
+        training's checkpoint where its state is carried), else None: on a new machine the result stays but its
+        work folder is gone, so ``run`` makes them again (a carried training is restored, not trained again)."""
         kind = self.variants[name].kind
         found = self._in_workdir(name, result)
         if kind == "subset":
             files = [t.format(split=split) for t in found["data_path"].values() for split in found["splits"]]
         elif kind == "controls_data":
             files = [t.format(split=found["split"]) for t in found["data_path"].values()]
+        elif kind == "train" and self.carry_root is not None:  # its carried state brings the checkpoint back
+            files = [found["checkpoint"]]
         elif kind == "segmenter":
             files = [found["checkpoint"]]
         else:

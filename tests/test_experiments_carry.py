@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -358,3 +359,31 @@ def test_a_forced_rerun_drops_what_was_carried_for_its_folder(tmp_path: Path) ->
     assert (
         not (carried / folder.name).exists() and (carried / other.name / "val_seen" / carry.RECORD).is_file()
     )
+
+
+def test_a_finished_training_on_a_new_machine_comes_back_from_its_carried_state(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Its result is in the repository but the checkpoint its evaluations read is not: the runner restores the
+    carried state into the empty work folder and runs the stage, which has nothing left to train."""
+    carried = tmp_path / "carry"
+    runner = Runner(
+        BUDGETS["large"], tmp_path / "out", tmp_path / "work", data_root=tmp_path / "data", carry_root=carried
+    )
+    name = "model_cm2_gt"
+    old = tmp_path / "old" / runner.workdir(name).name
+    final = write_state(old, "ckpt.5.pth", 37_500, checkpoint_id=5)
+    carry.save(old, carried, runner.data_sha256())
+    atomic_write_json(
+        runner.result_path(name),
+        {"status": "ok", "config_hash": runner.full_hash(name), "checkpoint": str(final)},
+    )
+    trained = []
+    monkeypatch.setattr(cm2_runs, "run_stage", lambda *a: trained.append(1) or 0.0)
+    monkeypatch.setattr(cm2_runs, "learning_curves", lambda folder, batch: {})
+    assert runner.run(name)["checkpoint"] == str(final)  # the file is there: cached
+    shutil.rmtree(tmp_path / "old")
+    result = runner.run(name)
+    restored = runner.workdir(name) / "checkpoints" / "ckpt.5.pth"
+    assert result["checkpoint"] == str(restored) and trained == [1]
+    assert load_checkpoint_file(str(restored))["extra_state"]["update"] == 37_500
