@@ -377,7 +377,9 @@ class Runner:
         if v.config.get("warm_start_from"):
             o["cm2.train.init_from"] = self.dep(v.config["warm_start_from"])["checkpoint"]
         log = self.work / "logs" / f"{v.name}.log"
-        if self.carry_root is None:
+        if restored is not None and int(restored["update"]) >= updates:
+            wall = 0.0  # a carried final state: nothing left to train (the stage would only build its data)
+        elif self.carry_root is None:
             wall = cm2_runs.run_stage(spec["config_name"], o, log)
         else:
             with carry.Keeper(wd, self.carry_root, self.data_sha256(), self.carry_every_s) as keeper:

@@ -365,7 +365,7 @@ def test_a_finished_training_on_a_new_machine_comes_back_from_its_carried_state(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Its result is in the repository but the checkpoint its evaluations read is not: the runner restores the
-    carried state into the empty work folder and runs the stage, which has nothing left to train."""
+    carried state into the empty work folder, and with nothing left to train runs no stage."""
     carried = tmp_path / "carry"
     runner = Runner(
         BUDGETS["large"], tmp_path / "out", tmp_path / "work", data_root=tmp_path / "data", carry_root=carried
@@ -385,5 +385,5 @@ def test_a_finished_training_on_a_new_machine_comes_back_from_its_carried_state(
     shutil.rmtree(tmp_path / "old")
     result = runner.run(name)
     restored = runner.workdir(name) / "checkpoints" / "ckpt.5.pth"
-    assert result["checkpoint"] == str(restored) and trained == [1]
+    assert result["checkpoint"] == str(restored) and trained == []  # nothing was left to train
     assert load_checkpoint_file(str(restored))["extra_state"]["update"] == 37_500
