@@ -8,7 +8,7 @@ observations (collection replaying the reference actions) gives them first, and 
 the observations in.
 
 Past one machine (torchrun or SLURM's variables, a torch.distributed group): :func:`episode_share` gives each rank
-its block of a split's sorted episode ids and :func:`gather_episode_results` merges what every rank finished, so
+its share of a split's sorted episode ids and :func:`gather_episode_results` merges what every rank finished, so
 that rank 0 writes the same files a single process does.
 """
 
@@ -103,11 +103,14 @@ def distributed_ranks() -> tuple[int, int]:
 
 
 def episode_share(episode_ids: list[str], rank: int, world_size: int) -> list[str]:
-    """Rank ``rank``'s contiguous block of ``episode_ids`` (sizes differ by at most one; contiguous so that a
-    rank loads few scenes). The share depends only on the list, never on what is already done: a resumed run
-    hands every rank the same episodes again and each skips those it finished."""
-    n = len(episode_ids)
-    return episode_ids[rank * n // world_size : (rank + 1) * n // world_size]
+    """Rank ``rank``'s share of ``episode_ids``: every ``world_size``-th id from its rank on (sizes differ by at
+    most one). Dealt out rather than cut in blocks, so that each rank gets a share of every house: houses differ
+    in how long their episodes run (a house whose episodes time out at 500 steps), and blocks of whole houses can
+    leave one rank working alone for much of an evaluation. Each rank's environments still take their episodes
+    grouped by scene (:func:`split_config`).
+    The share depends only on the list, never on what is already done: a resumed run hands every rank the same
+    episodes again and each skips those it (or any rank) finished."""
+    return episode_ids[rank::world_size]
 
 
 def gather_episode_results(local: dict[str, Any]) -> dict[str, Any]:

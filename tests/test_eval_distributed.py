@@ -93,7 +93,7 @@ def _run(work: Path, out: str, nproc: int, *overrides: str) -> subprocess.Comple
 def test_episode_shares_cover_the_split_once() -> None:
     ids = [str(i) for i in range(7)]
     shares = [episode_share(ids, r, 3) for r in range(3)]
-    assert shares == [["0", "1"], ["2", "3"], ["4", "5", "6"]]
+    assert shares == [["0", "3", "6"], ["1", "4"], ["2", "5"]]  # dealt out: each rank a share of every house
     assert episode_share(ids, 0, 1) == ids
 
 
@@ -210,9 +210,9 @@ def test_two_gloo_ranks_write_the_single_process_files(workdir: Path) -> None:
     single, two = (workdir / "single" / stats).read_bytes(), (workdir / "two" / stats).read_bytes()
     assert b'"num_episodes": 3' in single
     assert two == single
-    # Each rank appended its own share (1 + 2 of the 3 episodes) to its own file.
+    # Each rank appended its own share (episodes 1 and 3, then 2, of the 3) to its own file.
     parts = sorted((workdir / "two").glob("episodes_ckpt0_val_seen.rank*.jsonl"))
-    assert [len(p.read_text().splitlines()) for p in parts] == [1, 2]
+    assert [len(p.read_text().splitlines()) for p in parts] == [2, 1]
 
     # Resume: without the stats file, a single process finds every episode done in the ranks' files.
     (workdir / "two" / stats).unlink()
@@ -233,6 +233,6 @@ def test_two_gloo_ranks_write_the_single_process_files(workdir: Path) -> None:
     assert "(rank 1/2)" in local.stderr  # the second rank ran its share
     assert (workdir / "local" / stats).read_bytes() == single
     parts = sorted((workdir / "local").glob("episodes_ckpt0_val_seen.rank*.jsonl"))
-    assert [len(p.read_text().splitlines()) for p in parts] == [1, 2]
+    assert [len(p.read_text().splitlines()) for p in parts] == [2, 1]
     _run(workdir, "local", 1, "cm2.eval.processes=2", *inference)
     assert (workdir / "local" / name).read_bytes() == (workdir / "single" / name).read_bytes()
