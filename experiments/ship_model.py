@@ -115,7 +115,8 @@ def metrics_what(metrics: dict[str, Any]) -> str:
         return metrics["what"]
     splits = " and ".join(sorted(metrics["splits"], key=lambda s: s != "val_unseen"))
     steps = metrics.get("config", {}).get("max_steps", "?")
-    return f"the `{metrics.get('budget', '?')}` run's rows on the whole {splits} splits at the {steps}-step budget"
+    noun = "splits" if len(metrics["splits"]) > 1 else "split"
+    return f"the `{metrics.get('budget', '?')}` run's rows on the whole {splits} {noun} at the {steps}-step budget"
 
 
 def check_evaluated_weights(metrics: dict[str, Any], name: str, weights: str, source: Path) -> None:
