@@ -2,7 +2,7 @@
 same measurement of a baseline commit in the same run, and a profile of one evaluation step split into its parts.
 
     python benchmarks/bench_eval_profile.py [--baseline a3ac889] [--episodes 4] [--steps 50] [--repeats 1]
-        [--processes 1 2]
+        [--processes 1 2] [--set cm2.segmenter.input_downsample=2 ...]
 
 Steps/s: ``evaluate_checkpoint`` on ``--episodes`` train episodes capped at ``--steps`` steps with the config's
 2 environments, run in a fresh process per measurement, today's tree and the baseline (``git archive`` of
@@ -77,6 +77,9 @@ def write_checkpoints(work: Path) -> None:
     )
 
 
+EXTRA_OVERRIDES: list[str] = []  # --set: e.g. the large budget's cm2.segmenter.input_downsample=2
+
+
 def overrides(variant: str, ckpts: Path, out: Path, episodes: int, steps: int) -> list[str]:
     # CM2-GT: GT projected semantics, as the experiments ran it before (the baseline's CM2-GT policy fails
     # without a chi_hat source; today's ignores it).
@@ -89,6 +92,7 @@ def overrides(variant: str, ckpts: Path, out: Path, episodes: int, steps: int) -
         f"habitat_baselines.test_episode_count={episodes}",
         f"cm2.segmenter.checkpoint={ckpts / 'segmenter.pth'}",
         "habitat_baselines.eval.split=train",
+        *EXTRA_OVERRIDES,
     ]
 
 
@@ -168,6 +172,7 @@ def measure(
     ckpts = work / ("ckpt-today" if tree is None else "ckpt-baseline")
     out = work / "eval" / tag
     args = ["--child", variant, "--ckpts", str(ckpts), "--out", str(out), "--processes", str(processes)]
+    args += [f"--set={value}" for value in EXTRA_OVERRIDES]
     proc = child(tree, work, *args, "--episodes", str(episodes), "--steps", str(steps), threads=threads)
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -298,6 +303,13 @@ def main(argv: list[str] | None = None) -> int:
         help="today's tree with these numbers of local ranks (cm2.eval.processes; the baseline runs 1)",
     )
     parser.add_argument("--data", type=Path, default=None, help="folder with datasets/ and scene_datasets/")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a config override for every measurement (repeatable), e.g. cm2.segmenter.input_downsample=2",
+    )
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "eval_profile.json")
     parser.add_argument("--child", choices=VARIANTS, help=argparse.SUPPRESS)
     parser.add_argument("--work", type=Path, help=argparse.SUPPRESS)
@@ -305,6 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ckpts", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--write-checkpoints", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    EXTRA_OVERRIDES.extend(args.set)
     if args.write_checkpoints:
         write_checkpoints(args.write_checkpoints)
         return 0
@@ -316,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     result: dict[str, Any] = {
+        "overrides": list(EXTRA_OVERRIDES),
         "cpu_count": os.cpu_count(),
         "load_before": load_average(),
         "baseline": args.baseline,

@@ -10,10 +10,12 @@ behind it, and while the training runs it saves it every 30 minutes and when it 
 session cut off mid-training still leaves its latest resume point in the work tree. A world generated again
 by the same generator has the same dataset hash; another one is an error.
 
-What is carried is compact, ~44 MB for the large run's CM2-GT (7.3M weights) instead of the 88 MB resume file:
-the weights exactly, Adam's second moments in bf16 (a 0.4 % error on a running average over ~1,000 updates),
-and not its first moments, which the restored run starts from zero: with beta1 = 0.9 they are made again from
-the next ~20 gradients. So a carried run goes on close to, not bit for bit like, one that never moved.
+What is carried is compact, ~31 MB for the large run's CM2-GT (7.3M weights) and ~48 MB for CM2 (11.4M) instead of
+resume files of 88 and 137 MB: the weights exactly (their bytes split into planes and deflated, ~15 % smaller),
+Adam's second moments as 8-bit codes of their logarithm (~1 % error, a few % at most, on a running average over
+~1,000 updates), and not its first moments, which the restored run starts from zero: with beta1 = 0.9 they are
+made again from the next ~20 gradients. So a carried run goes on close to, not bit for bit like, one that never
+moved. States carried in the earlier form (plain weights, bf16 second moments) restore as well.
 
 An evaluation is carried the same way (:func:`save_evaluation` / :func:`restore_evaluation`): the per-episode
 records of a navigation row's split (``<row>-<hash>/<split>/episodes_ckpt*.jsonl``, every local rank's, a few KB
@@ -33,10 +35,12 @@ import logging
 import shutil
 import sys
 import threading
+import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Optional
 
+import numpy as np
 import torch
 
 from cm2_habitat.checkpoints import atomic_torch_save, save_checkpoint
@@ -55,27 +59,101 @@ KEEP_EVERY_S = 1800.0  # how often a running training's state is carried (a save
 logger = logging.getLogger("experiments")
 
 
-def compact_optimizer(optimizer: dict[str, Any]) -> dict[str, Any]:
-    """An optimizer state dict without :data:`DROPPED` and its other float tensors (second moments) in bf16."""
-    state = {
-        key: {
-            name: value.to(torch.bfloat16) if value.is_floating_point() and value.dim() > 0 else value
-            for name, value in entry.items()
-            if name != DROPPED
-        }
-        for key, entry in optimizer["state"].items()
+PACKED = "packed"  # the key of a tensor stored as bytes by pack_exact / pack_log_codes
+SECOND_MOMENTS = ("exp_avg_sq", "max_exp_avg_sq")  # non-negative: their logarithm is coded in 8 bits
+
+
+def pack_exact(tensor: torch.Tensor) -> dict[str, Any]:
+    """A float32 / float64 / float16 tensor kept exactly, in fewer bytes: its bytes split into planes (every
+    value's first byte, then every second byte, ...: the sign-and-exponent plane of trained weights repeats a
+    lot) and deflated."""
+    array = tensor.detach().cpu().contiguous().numpy()
+    planes = array.view(np.uint8).reshape(-1, array.itemsize).T.tobytes()
+    data = _byte_tensor(zlib.compress(planes, 6))
+    return {PACKED: "planes", "dtype": str(array.dtype), "shape": list(array.shape), "data": data}
+
+
+def pack_log_codes(tensor: torch.Tensor) -> dict[str, Any]:
+    """A non-negative tensor (Adam's second moments) as 8-bit codes: 0 for 0, else 1-255 spread evenly over the
+    log2 range of its positive values (deflated), so each value comes back within half a code step in log2."""
+    values = tensor.detach().float().cpu()
+    positive = values > 0
+    codes = torch.zeros(values.shape, dtype=torch.uint8)
+    low = step = 0.0
+    if positive.any():
+        logs = torch.log2(values[positive])
+        low, high = float(logs.min()), float(logs.max())
+        step = max((high - low) / 254.0, 1e-12)
+        codes[positive] = (torch.round((logs - low) / step) + 1).clamp(1, 255).to(torch.uint8)
+    data = _byte_tensor(zlib.compress(codes.numpy().tobytes(), 6))
+    return {PACKED: "log_codes", "shape": list(values.shape), "low": low, "step": step, "data": data}
+
+
+def _byte_tensor(data: bytes) -> torch.Tensor:
+    """Bytes as a uint8 tensor: torch.save stores a tensor's bytes as they are, a ``bytes`` object ~1.5x larger."""
+    return torch.frombuffer(bytearray(data), dtype=torch.uint8)
+
+
+def unpack(packed: dict[str, Any]) -> torch.Tensor:
+    """The tensor that :func:`pack_exact` (bit for bit) or :func:`pack_log_codes` (float32) stored."""
+    if packed[PACKED] == "planes":
+        dtype = np.dtype(packed["dtype"])
+        planes = np.frombuffer(zlib.decompress(packed["data"].numpy()), np.uint8).reshape(dtype.itemsize, -1)
+        return torch.from_numpy(planes.T.copy().view(dtype).reshape(packed["shape"]))
+    if packed[PACKED] == "log_codes":
+        codes = torch.from_numpy(np.frombuffer(zlib.decompress(packed["data"].numpy()), np.uint8).copy())
+        values = torch.exp2(packed["low"] + (codes.float() - 1.0) * packed["step"])
+        return torch.where(codes > 0, values, torch.zeros(())).reshape(packed["shape"])
+    raise CarryError(f"a carried tensor is packed as {packed[PACKED]!r}, which this version cannot read")
+
+
+def _is_packed(value: Any) -> bool:
+    return isinstance(value, dict) and PACKED in value
+
+
+def compact_weights(state_dict: dict[str, Any]) -> dict[str, Any]:
+    """A model state dict with its float tensors packed exactly (:func:`pack_exact`)."""
+    return {
+        name: pack_exact(value)
+        if torch.is_tensor(value) and value.dtype in (torch.float32, torch.float64, torch.float16)
+        else value
+        for name, value in state_dict.items()
     }
+
+
+def expand_weights(state_dict: dict[str, Any]) -> dict[str, Any]:
+    """:func:`compact_weights` undone, bit for bit (a state dict of plain tensors passes through)."""
+    return {name: unpack(value) if _is_packed(value) else value for name, value in state_dict.items()}
+
+
+def compact_optimizer(optimizer: dict[str, Any]) -> dict[str, Any]:
+    """An optimizer state dict without :data:`DROPPED`, its second moments as 8-bit log codes
+    (:func:`pack_log_codes`) and any other float tensor in bf16."""
+    state = {}
+    for key, entry in optimizer["state"].items():
+        compact = {}
+        for name, value in entry.items():
+            if name == DROPPED:
+                continue
+            if torch.is_tensor(value) and value.is_floating_point() and value.dim() > 0:
+                value = pack_log_codes(value) if name in SECOND_MOMENTS else value.to(torch.bfloat16)
+            compact[name] = value
+        state[key] = compact
     return {**optimizer, "state": state}
 
 
 def expand_optimizer(optimizer: dict[str, Any]) -> dict[str, Any]:
-    """:func:`compact_optimizer` undone: fp32 tensors, and zero first moments shaped like the second ones."""
+    """:func:`compact_optimizer` undone: fp32 tensors, and zero first moments shaped like the second ones (also
+    for states carried with bf16 second moments)."""
     state = {}
     for key, entry in optimizer["state"].items():
-        full = {
-            name: value.float() if value.is_floating_point() and value.dim() > 0 else value
-            for name, value in entry.items()
-        }
+        full = {}
+        for name, value in entry.items():
+            if _is_packed(value):
+                value = unpack(value)
+            elif torch.is_tensor(value) and value.is_floating_point() and value.dim() > 0:
+                value = value.float()
+            full[name] = value
         if "exp_avg_sq" in full:
             full[DROPPED] = torch.zeros_like(full["exp_avg_sq"])
         state[key] = full
@@ -90,14 +168,23 @@ def _update(source: Optional[tuple[str, dict]]) -> int:
     return -1 if source is None else int(source[1]["extra_state"]["update"])
 
 
+def finished_training(checkpoint: dict[str, Any]) -> bool:
+    """Whether ``checkpoint`` is its run's last: its update has reached the configured
+    ``habitat_baselines.num_updates``."""
+    total = (checkpoint.get("config") or {}).get("habitat_baselines", {}).get("num_updates")
+    return total is not None and int(checkpoint["extra_state"]["update"]) >= int(total)
+
+
 def save(work_dir: Path, carry_root: Path, data_sha256: Optional[str]) -> Optional[dict[str, Any]]:
     """Carry ``work_dir``'s newest resume state (and loss log) into ``carry_root/<work_dir.name>/``; returns the
-    record, or None when the folder has no state yet. A carry already at that update is left as it is."""
+    record, or None when the folder has no state yet. A carry already at that update is left as it is. A finished
+    training's last checkpoint is carried without its optimizer state."""
     source = resume_source(str(work_dir / "checkpoints"))
     if source is None:
         return None
     path, checkpoint = source
-    if "optimizer" not in checkpoint:
+    finished = finished_training(checkpoint)
+    if "optimizer" not in checkpoint and not finished:
         raise CarryError(
             f"{path} has no optimizer state: it is not a run's latest state, nothing to resume from"
         )
@@ -113,7 +200,11 @@ def save(work_dir: Path, carry_root: Path, data_sha256: Optional[str]) -> Option
     }
     if old is not None and {k: old.get(k) for k in record} == record and (entry / STATE).is_file():
         return old
-    compact = {**checkpoint, "optimizer": compact_optimizer(checkpoint["optimizer"])}
+    compact = {**checkpoint, "state_dict": compact_weights(checkpoint["state_dict"])}
+    if finished:  # only evaluations read it now: its optimizer state would be carried for nothing
+        compact.pop("optimizer", None)
+    else:
+        compact["optimizer"] = compact_optimizer(checkpoint["optimizer"])
     atomic_torch_save(compact, entry / STATE)
     log = work_dir / "tb" / "losses.jsonl"
     if log.is_file():
@@ -151,9 +242,10 @@ def restore(carry_root: Path, work_dir: Path, data_sha256: Optional[str]) -> Opt
     if file_sha256(entry / STATE) != record["state_sha256"]:
         raise CarryError(f"{entry / STATE} is damaged: its sha256 is not the one {entry / RECORD} records")
     compact = torch.load(entry / STATE, map_location="cpu", weights_only=False)
-    save_checkpoint(
-        checkpoints / record["file"], {**compact, "optimizer": expand_optimizer(compact["optimizer"])}
-    )
+    full = {**compact, "state_dict": expand_weights(compact["state_dict"])}
+    if "optimizer" in compact:
+        full["optimizer"] = expand_optimizer(compact["optimizer"])
+    save_checkpoint(checkpoints / record["file"], full)
     if (entry / LOSS_LOG).is_file():  # the trainer drops the lines past the resume point itself
         atomic_write_bytes(work_dir / "tb" / "losses.jsonl", gzip.decompress((entry / LOSS_LOG).read_bytes()))
     return record

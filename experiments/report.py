@@ -18,6 +18,7 @@ from typing import Any, Optional
 from experiments.common import atomic_write_json, atomic_write_text
 from experiments.reporting.cells import SPLIT_TITLES, md_table
 from experiments.reporting.controls import controls_section, controls_summary, plans_controls
+from experiments.reporting.endings import endings_section
 from experiments.reporting.paper import PAPER_APPENDIX_AUX, PAPER_TABLE4, PAPER_TABLE4_SCALED
 from experiments.reporting.results import Results
 from experiments.reporting.tables import SCALING_PCW_ROWS, pcw_table, split_table, stop_table, table1, table3
@@ -307,6 +308,7 @@ def render(
         *appendix_section(results),
         *scaling_section(results, budget),
         *controls_section(results, planned=plans_controls(getattr(budget, "default_variants", None))),
+        *endings_section(results, int(getattr(budget, "max_episode_steps", 500))),
         *expectations_section(results),
         *notes_section,
         *figures_section(figures or {}, out),

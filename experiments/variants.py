@@ -144,9 +144,9 @@ MEDIUM_DEFAULT: tuple[str, ...] = (
     "map_cm2_gt_scaled_unseen",
 )
 
-# The large budget's default run: CM2-GT (300K samples) and CM2 / CM2-w/o-MapAttn (48K each, warm-started) with their
-# no-language controls and tau rows, Table 3, against the baselines, every row on the whole val_seen (198) and
-# val_unseen (360) splits at the protocol's 500 steps.
+# The large budget's default run: CM2-GT (300K samples) and CM2 / CM2-w/o-MapAttn (32K each, warm-started), CM2's and
+# CM2-GT's no-language controls and tau rows, Table 3, against the baselines, every row on the whole val_seen (198)
+# and val_unseen (360) splits at the protocol's 500 steps.
 LARGE_DEFAULT: tuple[str, ...] = (
     *BASELINES_AND_SUBSET,
     "cm2_gt",
@@ -157,6 +157,7 @@ LARGE_DEFAULT: tuple[str, ...] = (
     "map_cm2_gt_unseen",
     "cm2",
     "cm2_no_language",
+    "cm2_no_map_attn",
     "cm2_tau1.0",
     "cm2_tau1.5",
     "map_cm2",
@@ -238,11 +239,11 @@ BUDGETS: dict[str, Budget] = {
         seg_frames=2000,
         seg_updates=1500,
         train_episodes=-1,
-        cm2_train_episodes=2000,  # ~110K camera samples collected; each 48K-sample training reads ~44 % of them
+        cm2_train_episodes=2000,  # ~110K camera samples collected; each 32K-sample training reads ~29 % of them
         spread_store_episodes=True,  # ~13 from each of the 152 train houses
-        # x 8 = 48K samples: ~6 h of CM2 training at 2.2 samples/s (fp32, 2 cores), after the warm start from
-        # CM2-GT (docs/fidelity.md, "CM2's schedule on the large budget")
-        cm2_updates=6_000,
+        # x 8 = 32K samples: ~4 h of CM2 training at 2.2 samples/s (fp32, 2 cores), after the warm start from
+        # CM2-GT; two carried pieces each (docs/fidelity.md, "CM2's schedule on the large budget")
+        cm2_updates=4_000,
         cm2_gt_updates=37_500,  # x 8 = 300K samples
         scaled_train_episodes=-1,  # already at scale: the scaled rows are not part of this budget
         cm2_gt_scaled_updates=37_500,
@@ -258,11 +259,12 @@ BUDGETS: dict[str, Budget] = {
         cm2_warm_start=True,
         default_variants=LARGE_DEFAULT,
         notes=(
-            "CPU, 2 cores, bf16 autocast training, cpu_small preset: 152 train houses / 13,680 train episodes "
+            "CPU, 2 cores, cpu_small preset, training in bf16 autocast where the CPU has it (fp32 on the AMD EPYC "
+            "Zen 3 that ran it): 152 train houses / 13,680 train episodes "
             "(the default dataset's 30 houses plus 130 train-only houses; val_seen / val_unseen / test are the "
             "default dataset's files). CM2-GT trained on 300,000 samples (37,500 updates x 8; paper: ~500K) made "
             "from the ground truth at the replayed reference poses of every train episode; CM2 and "
-            "CM2-w/o-MapAttn start from that CM2-GT's weights and train on 48,000 samples each (paper: ~700K "
+            "CM2-w/o-MapAttn start from that CM2-GT's weights and train on 32,000 samples each (paper: ~700K "
             "from scratch) from a store of 2,000 collected train episodes. "
             "Every row on the whole val_seen (198) and val_unseen (360) splits with the 500-step budget."
         ),
@@ -435,6 +437,15 @@ NAV_EVALS: dict[str, dict[str, Any]] = {
         label="CM2-GT",
         groups=("table1", "table4", "appendix"),
     ),
+    # Table 3's second CM2 training navigating (the paper reports only its maps): what map attention does to SR.
+    "cm2_no_map_attn": dict(
+        model="cm2_no_map_attn",
+        tau=0.5,
+        shuffle=False,
+        splits=SPLITS,
+        label="CM2-w/o-MapAttn",
+        groups=("table1",),
+    ),
     "cm2_no_language": dict(
         model="cm2",
         tau=0.5,
@@ -462,11 +473,13 @@ NAV_EVALS: dict[str, dict[str, Any]] = {
         label="CM2-GT, γ=0 (diagnostic: no confidence gate on STOP)",
         groups=("table1",),
     ),
+    # The stop rule's tau rows on val_seen, as CM2-GT's (the paper's appendix has both splits; val_unseen would
+    # cost CM2 ~2 h a row on 2 CPU cores).
     "cm2_tau1.0": dict(
-        model="cm2", tau=1.0, shuffle=False, splits=SPLITS, label="CM2, τ=1.0", groups=("stop_cm2",)
+        model="cm2", tau=1.0, shuffle=False, splits=("val_seen",), label="CM2, τ=1.0", groups=("stop_cm2",)
     ),
     "cm2_tau1.5": dict(
-        model="cm2", tau=1.5, shuffle=False, splits=SPLITS, label="CM2, τ=1.5", groups=("stop_cm2",)
+        model="cm2", tau=1.5, shuffle=False, splits=("val_seen",), label="CM2, τ=1.5", groups=("stop_cm2",)
     ),
     "cm2_gt_tau1.0": dict(
         model="cm2_gt",

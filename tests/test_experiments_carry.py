@@ -22,7 +22,7 @@ from habitat_extensions.utils import file_sha256
 FOLDER = "model_cm2_gt-0123456789abcdef"
 
 
-def write_state(folder: Path, name: str, update: int, checkpoint_id: int) -> Path:
+def write_state(folder: Path, name: str, update: int, checkpoint_id: int, num_updates: int = 10**6) -> Path:
     """A checkpoint file with what resuming reads (weights, optimizer, progress) and a loss log to ``update``."""
     checkpoint = {
         "state_dict": {"w": torch.full((1000,), float(update) + 1e-3)},
@@ -36,7 +36,7 @@ def write_state(folder: Path, name: str, update: int, checkpoint_id: int) -> Pat
             },
             "param_groups": [{"lr": 1e-4, "params": [0]}],
         },
-        "config": {},
+        "config": {"habitat_baselines": {"num_updates": num_updates}},
         "extra_state": {"update": update, "samples_seen": 8 * update, "checkpoint_id": checkpoint_id},
     }
     path = folder / "checkpoints" / name
@@ -65,8 +65,8 @@ def test_a_carried_state_restores_into_a_new_machines_empty_folder(tmp_path: Pat
         "work_folder": FOLDER,
         "state_sha256": file_sha256(carried / FOLDER / carry.STATE),
     }
-    # Weights 4 bytes each, second moments 2, first moments none: 6 of the resume file's 12 bytes per weight.
-    assert (carried / FOLDER / carry.STATE).stat().st_size < 0.6 * point.stat().st_size
+    # Weights packed exactly, second moments in 1 byte, first moments none: under a third of the resume file.
+    assert (carried / FOLDER / carry.STATE).stat().st_size < 0.3 * point.stat().st_size
 
     assert carry.restore(carried, new_machine, "data-a")["update"] == 500
     path, checkpoint = resume_source(str(new_machine / "checkpoints"))
@@ -75,11 +75,54 @@ def test_a_carried_state_restores_into_a_new_machines_empty_folder(tmp_path: Pat
     adam = checkpoint["optimizer"]["state"][0]
     assert float(adam["step"]) == 500.0 and torch.equal(adam["exp_avg"], torch.zeros(1000))
     assert adam["exp_avg_sq"].dtype == torch.float32
-    torch.testing.assert_close(adam["exp_avg_sq"], torch.linspace(1e-8, 1e-2, 1000), rtol=4e-3, atol=0)
+    # 8-bit codes over log2 1e-8 .. 1e-2 (19.9 octaves): steps of 0.078 octaves, within 2.8 % of each value.
+    torch.testing.assert_close(adam["exp_avg_sq"], torch.linspace(1e-8, 1e-2, 1000), rtol=0.028, atol=0)
     log = (new_machine / "tb" / "losses.jsonl").read_text()
     assert log == (old_machine / "tb" / "losses.jsonl").read_text() and len(log.splitlines()) == 500
     # Once the folder holds that state, or a later one, nothing is restored over it.
     assert carry.restore(carried, new_machine, "data-a") is None
+
+
+def test_weights_pack_bit_for_bit_and_smaller_and_second_moments_within_half_a_code() -> None:
+    generator = torch.Generator().manual_seed(0)
+    weights = torch.randn(256, 1024, generator=generator) * 0.02
+    packed = carry.pack_exact(weights)
+    assert torch.equal(carry.unpack(packed), weights) and carry.unpack(packed).dtype == torch.float32
+    assert packed["data"].numel() < 0.9 * weights.numel() * 4  # the sign-and-exponent plane deflates
+    halves = torch.randn(7, 3, generator=generator).half()
+    assert torch.equal(carry.unpack(carry.pack_exact(halves)), halves)
+
+    moments = torch.cat([torch.zeros(10), torch.rand(5000, generator=generator).pow(8) * 1e-3 + 1e-12])
+    back = carry.unpack(carry.pack_log_codes(moments))
+    assert torch.equal(back[:10], torch.zeros(10))  # zeros stay zeros (parameters that never had a gradient)
+    octaves = float(torch.log2(moments[10:].max() / moments[10:].min()))
+    worst = 2 ** (octaves / 254 / 2) - 1  # half a code step
+    ratio = back[10:] / moments[10:]
+    assert float((ratio - 1).abs().max()) <= worst * 1.0001 and worst < 0.07
+    assert torch.equal(carry.unpack(carry.pack_log_codes(torch.zeros(4))), torch.zeros(4))
+
+
+def test_a_state_carried_in_the_earlier_form_still_restores(tmp_path: Path) -> None:
+    """Plain weights and bf16 second moments, as the large run's CM2-GT state is carried."""
+    run, carried = tmp_path / "work" / FOLDER, tmp_path / "carry"
+    write_state(run, RESUME_POINT, 500, checkpoint_id=0)
+    record = carry.save(run, carried, "data-a")
+    state = torch.load(carried / FOLDER / carry.STATE, weights_only=False)
+    state["state_dict"] = carry.expand_weights(state["state_dict"])
+    state["optimizer"]["state"][0]["exp_avg_sq"] = torch.linspace(1e-8, 1e-2, 1000).to(torch.bfloat16)
+    torch.save(state, carried / FOLDER / carry.STATE)
+    atomic_write_json(
+        carried / FOLDER / carry.RECORD,
+        {**record, "state_sha256": file_sha256(carried / FOLDER / carry.STATE)},
+    )
+
+    new_machine = tmp_path / "new" / FOLDER
+    assert carry.restore(carried, new_machine, "data-a")["update"] == 500
+    checkpoint = load_checkpoint_file(str(new_machine / "checkpoints" / RESUME_POINT))
+    assert torch.equal(checkpoint["state_dict"]["w"], torch.full((1000,), 500.001))
+    adam = checkpoint["optimizer"]["state"][0]
+    assert adam["exp_avg_sq"].dtype == torch.float32 and torch.equal(adam["exp_avg"], torch.zeros(1000))
+    torch.testing.assert_close(adam["exp_avg_sq"], torch.linspace(1e-8, 1e-2, 1000), rtol=4e-3, atol=0)
 
 
 def test_the_carry_follows_the_run_from_its_resume_point_to_a_numbered_checkpoint(tmp_path: Path) -> None:
@@ -372,8 +415,10 @@ def test_a_finished_training_on_a_new_machine_comes_back_from_its_carried_state(
     )
     name = "model_cm2_gt"
     old = tmp_path / "old" / runner.workdir(name).name
-    final = write_state(old, "ckpt.5.pth", 37_500, checkpoint_id=5)
+    final = write_state(old, "ckpt.5.pth", 37_500, checkpoint_id=5, num_updates=37_500)
     carry.save(old, carried, runner.data_sha256())
+    # Only evaluations read a finished training's checkpoint: its optimizer state is not carried.
+    assert "optimizer" not in torch.load(carried / old.name / carry.STATE, weights_only=False)
     atomic_write_json(
         runner.result_path(name),
         {"status": "ok", "config_hash": runner.full_hash(name), "checkpoint": str(final)},
@@ -386,4 +431,9 @@ def test_a_finished_training_on_a_new_machine_comes_back_from_its_carried_state(
     result = runner.run(name)
     restored = runner.workdir(name) / "checkpoints" / "ckpt.5.pth"
     assert result["checkpoint"] == str(restored) and trained == []  # nothing was left to train
-    assert load_checkpoint_file(str(restored))["extra_state"]["update"] == 37_500
+    back = load_checkpoint_file(str(restored))
+    assert back["extra_state"]["update"] == 37_500 and "optimizer" not in back
+    assert torch.equal(back["state_dict"]["w"], torch.full((1000,), 37_500.001))
+    assert (
+        carry.save(runner.workdir(name), carried, runner.data_sha256())["update"] == 37_500
+    )  # kept as it is

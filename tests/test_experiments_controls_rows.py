@@ -41,7 +41,9 @@ def test_the_large_rows_as_given_keep_their_work_folders() -> None:
     runner = Runner(BUDGETS["large"], Path("/nonexistent/r"), Path("/nonexistent/w"))
     assert runner.workdir("cm2_gt").name == "cm2_gt-c523670f0369b4e1"
     assert runner.workdir("cm2_gt_no_language").name == "cm2_gt_no_language-655a2531a515ddb1"
-    assert runner.workdir("cm2").name == "cm2-1e998b3bbadac5f0"
+    assert runner.workdir("cm2").name == "cm2-f0c780a7607c8514"
+    # CM2's store is collected once, for both CM2 trainings: a change of their schedule must not rename it.
+    assert runner.workdir("store_cm2").name == "store_cm2-84a5b3cfe0782d03"
 
 
 def write_world(root: Path) -> tuple[str, str]:

@@ -191,6 +191,44 @@ def test_a_partial_or_failed_row_shows_its_finished_split() -> None:
     assert failed[2:9] == ["failed"] * 7 and failed[9:14] == ["9.88", "3.21", "30.0", "20.0", "10.0"]
 
 
+def test_the_endings_table_sorts_each_episode_by_how_it_ended() -> None:
+    from experiments.reporting.endings import count_endings, endings_section
+
+    def episode(success: float, oracle: float, steps: float) -> dict:
+        return {"metrics": {"success": success, "oracle_success": oracle, "steps_taken": steps}}
+
+    # 2 successes (one at the budget: success comes first), 1 stop after passing the goal, 3 stops never near
+    # it, 2 at the 500-step budget (one of which had passed the goal).
+    episodes = [episode(1, 1, 80), episode(1, 1, 500), episode(0, 1, 120), *[episode(0, 0, 60)] * 3]
+    episodes += [episode(0, 1, 500), episode(0, 0, 500)]
+    counts = count_endings(episodes, max_steps=500)
+    assert counts == {"success": 2, "passed_goal": 1, "never_near": 3, "out_of_steps": 2}
+    assert count_endings(episodes, max_steps=1000)["out_of_steps"] == 0  # a larger budget: they stopped
+    res = Results(
+        {
+            "cm2_gt": {
+                "kind": "nav_eval",
+                "status": "partial",
+                "label": "CM2-GT",
+                "splits": {"val_unseen": {"episodes": episodes}},
+            },
+            "random": {"kind": "baseline", "status": "ok", "splits": {"val_unseen": {"episodes": episodes}}},
+        }
+    )
+    text = "\n".join(endings_section(res, max_steps=500))
+    assert _row(text, "CM2-GT") == [
+        "CM2-GT",
+        "Val-Unseen",
+        "8",
+        "2 (25.0 %)",
+        "1 (12.5 %)",
+        "3 (37.5 %)",
+        "2 (25.0 %)",
+    ]
+    assert "random" not in text  # baselines are not CM2 rows
+    assert endings_section(Results({}), max_steps=500) == []
+
+
 def test_table3_and_table4_cells() -> None:
     res = fake_results()
     t3 = tables.table3(res)
@@ -492,8 +530,8 @@ def test_large_budget_plan() -> None:
     assert large.dataset.total_scenes - round(0.12 * 30) * 2 >= 150  # train houses: 22 base + 130 extra
     assert large.dataset.extra_train_scenes == 130 and large.dataset.scenes == 30
     assert large.cm2_gt_updates * large.batch_size >= 300_000
-    # After the warm start from CM2-GT: ~6 h of CM2 training here (docs/fidelity.md).
-    assert large.cm2_updates * large.batch_size == 48_000
+    # After the warm start from CM2-GT: ~4 h of CM2 training here, two carried pieces each (docs/fidelity.md).
+    assert large.cm2_updates * large.batch_size == 32_000
     assert (large.eval_episodes_per_split, large.max_episode_steps) == (-1, 500)
     v = plan(large)
     assert v["model_cm2_gt"].depends == () and v["model_cm2_gt"].config["data_source"] == "ground_truth"
@@ -507,6 +545,11 @@ def test_large_budget_plan() -> None:
     assert v["store_cm2"].config["spread_over_scenes"] is True  # from every house, not the first 26
     for name in large.default_variants or ():
         assert name in v, name
+    # Both CM2 trainings navigate the whole splits (the paper shows only CM2-w/o-MapAttn's maps).
+    for name, model in (("cm2", "model_cm2"), ("cm2_no_map_attn", "model_cm2_no_map_attn")):
+        assert name in large.default_variants and v[name].depends == (model, "eval_subset"), name
+        assert v[name].splits == ("val_seen", "val_unseen")
+    assert "cm2_no_map_attn" in tables.TABLE1_ROWS
     # The older budgets keep their stores and their hashes (cached results stay valid).
     medium = plan(BUDGETS["medium"])
     assert medium["model_cm2_gt"].depends == ("store_cm2_gt",)

@@ -15,6 +15,7 @@ TABLE1_ROWS = (
     "handcrafted",
     "cm2",
     "cm2_gt",
+    "cm2_no_map_attn",
     "cm2_no_language",
     "cm2_gt_no_language",
     "cm2_gt_gamma0",
