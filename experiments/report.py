@@ -23,6 +23,7 @@ from experiments.reporting.paper import PAPER_APPENDIX_AUX, PAPER_TABLE4, PAPER_
 from experiments.reporting.results import Results
 from experiments.reporting.tables import SCALING_PCW_ROWS, pcw_table, split_table, stop_table, table1, table3
 from experiments.reporting.verdicts import check_expectations
+from experiments.reporting.whole_split_checks import whole_split_checks, whole_split_section
 from experiments.variants import CONTROL_MODELS
 
 COMPARABILITY = """\
@@ -290,6 +291,11 @@ def runs_section(results: Results) -> list[str]:
     return L
 
 
+def _whole_splits(budget: Any) -> bool:
+    """Whether the budget evaluates CM2 on every episode of the splits (the large one)."""
+    return getattr(budget, "eval_episodes_per_split", None) == -1
+
+
 def render(
     results: Results,
     budget: Any,
@@ -309,6 +315,7 @@ def render(
         *scaling_section(results, budget),
         *controls_section(results, planned=plans_controls(getattr(budget, "default_variants", None))),
         *endings_section(results, int(getattr(budget, "max_episode_steps", 500))),
+        *(whole_split_section(results) if _whole_splits(budget) else []),
         *expectations_section(results),
         *notes_section,
         *figures_section(figures or {}, out),
@@ -335,6 +342,7 @@ def summary(results: Results) -> dict[str, Any]:
         "map": maps,
         "instruction_controls": {model: c for model, c in controls.items() if c is not None},
         "expectations": check_expectations(results),
+        "whole_split_expectations": whole_split_checks(results),
         "status": {n: r.get("status") for n, r in results.runs.items()},
     }
 

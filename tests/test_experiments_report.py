@@ -696,3 +696,57 @@ def test_a_cached_subset_whose_files_are_gone_is_made_again(tmp_path: Path) -> N
     again.run("random")
     assert calls == ["eval_subset", "random", "eval_subset"]
     assert (again.workdir("eval_subset") / "subset" / "val_unseen" / "val_unseen.json.gz").is_file()
+
+
+def test_the_whole_split_checks_read_intervals_paired_on_the_same_episodes() -> None:
+    from experiments.reporting.whole_split_checks import interval_verdict, whole_split_checks
+
+    assert interval_verdict(0.35, 0.31, 0.40, 0.30) == "held"
+    assert interval_verdict(0.25, 0.20, 0.29, 0.30) == "not held"
+    assert interval_verdict(0.283, 0.239, 0.332, 0.30) == "not held (within the interval)"
+    assert interval_verdict(0.103, 0.047, 0.158, 0.10) == "held (within the interval)"
+
+    # CM2-GT's whole val_unseen as it ran: 102 / 360 as given, 65 / 360 with shuffled instructions; 71 episodes
+    # solved only as given, 34 only shuffled. Episodes come in paths of three wordings.
+    ids = [str(2000 + i) for i in range(360)]
+    given = [i < 102 for i in range(360)]
+    shuffled = [71 <= i < 136 for i in range(360)]  # 31 shared successes, 34 of its own
+    assert sum(shuffled) == 65 and sum(g and not s for g, s in zip(given, shuffled)) == 71
+    assert sum(s and not g for g, s in zip(given, shuffled)) == 34
+
+    def row(name: str, label: str, successes: list[bool]) -> dict:
+        episodes = [{"episode_id": e, "metrics": {"success": float(s)}} for e, s in zip(ids, successes)]
+        return {
+            "name": name,
+            "kind": "nav_eval",
+            "status": "ok",
+            "label": label,
+            "splits": {"val_unseen": {"episodes": episodes}},
+        }
+
+    res = Results(
+        {
+            "cm2_gt": row("cm2_gt", "CM2-GT", given),
+            "cm2_gt_no_language": row("cm2_gt_no_language", "shuffled", shuffled),
+        }
+    )
+    checks = {c["name"]: c for c in whole_split_checks(res)}
+    floor = checks["CM2-GT reaches SR >= 30 % on the whole val_unseen"]
+    assert floor["verdict"] == "not held (within the interval)"
+    assert floor["evidence"] == ["SR 28.3 % (102 / 360, 95 % CI 23.9-33.2)"]
+    margin = checks["CM2-GT is >= 10 SR points above its no-language control (val_unseen, paired)"]
+    assert margin["verdict"] == "held (within the interval)"
+    assert margin["evidence"][0].startswith("SR 28.3 % against 18.1 %: +10.3 pts (95 % CI +")
+    assert "360 episodes resampled" in margin["evidence"][0]
+    assert (
+        margin["evidence"][1]
+        == "solved only as given / only with the shuffled words: 71 / 34, McNemar p < 0.001"
+    )
+    assert checks["cm2 reaches SR >= 20 % on the whole val_unseen"]["verdict"] == "not run"
+    # With the controls' facts the interval resamples the 120 paths instead.
+    facts = [{"episode_id": e, "trajectory_id": i // 3} for i, e in enumerate(ids)]
+    res.runs["instruction_controls"] = {"status": "ok", "kind": "controls_data", "facts": facts}
+    margin = {c["name"]: c for c in whole_split_checks(res)}[
+        "CM2-GT is >= 10 SR points above its no-language control (val_unseen, paired)"
+    ]
+    assert "120 paths resampled" in margin["evidence"][0]
