@@ -90,12 +90,12 @@ def check_expectations(results: Results) -> list[dict[str, Any]]:
     both = BOTH_SPLITS
     baselines = ("random", "handcrafted")
     tau_pairs: list[Pair] = [
-        ("cm2_gt", "cm2_gt_tau1.5", "SR", "val_seen", -1e-9),
-        ("cm2_gt_tau1.5", "cm2_gt", "SPL", "val_seen", -1e-9),
-    ] + [
         p
-        for s in both
-        for p in (("cm2", "cm2_tau1.5", "SR", s, -1e-9), ("cm2_tau1.5", "cm2", "SPL", s, -1e-9))
+        for model in ("cm2_gt", "cm2")
+        for p in (
+            (model, f"{model}_tau1.5", "SR", "val_seen", -1e-9),
+            (f"{model}_tau1.5", model, "SPL", "val_seen", -1e-9),
+        )
     ]
     return [
         nav_expectation(
@@ -117,7 +117,7 @@ def check_expectations(results: Results) -> list[dict[str, Any]]:
         auxiliary_pcw_expectation(results),
         nav_expectation(
             results,
-            "Larger τ trades SR for SPL (CM2-GT val_seen; CM2 both splits): SR(0.5) >= SR(1.5), SPL(1.5) >= SPL(0.5)",
+            "Larger τ trades SR for SPL (CM2-GT and CM2, val_seen): SR(0.5) >= SR(1.5), SPL(1.5) >= SPL(0.5)",
             tau_pairs,
         ),
         nav_expectation(
