@@ -12,9 +12,9 @@ by the same generator has the same dataset hash; another one is an error.
 
 What is carried is compact, ~31 MB for the large run's CM2-GT (7.3M weights) and ~48 MB for CM2 (11.4M) instead of
 resume files of 88 and 137 MB: the weights exactly (their bytes split into planes and deflated, ~15 % smaller),
-Adam's second moments as 8-bit codes of their logarithm (~1 % error, a few % at most, on a running average over
-~1,000 updates), and not its first moments, which the restored run starts from zero: with beta1 = 0.9 they are
-made again from the next ~20 gradients. So a carried run goes on close to, not bit for bit like, one that never
+Adam's second moments (running averages over ~1,000 updates) as 8-bit codes of their logarithm, each within half
+a code step (~1 %; ~11 % in a tensor whose values span ~40 octaves), and not its first moments, which the
+restored run starts from zero: with beta1 = 0.9 they are made again from the next ~20 gradients. So a carried run goes on close to, not bit for bit like, one that never
 moved. States carried in the earlier form (plain weights, bf16 second moments) restore as well.
 
 An evaluation is carried the same way (:func:`save_evaluation` / :func:`restore_evaluation`): the per-episode
