@@ -209,14 +209,17 @@ def map_metrics(
     store_path: Path, checkpoint_path: Path, batch_size: int = 4, max_samples: int = -1
 ) -> dict[str, Any]:
     """Table 3: semantic IoU / F1 (27 classes, means over present classes) and PCW of a trained CM2 model on
-    the samples of a collected validation store. A CM2-GT model reads the store's GT maps and has PCW only
-    (its map metrics are None)."""
+    the samples of a collected validation store, and each episode's counts (``per_episode``: per-class true /
+    false positives and false negatives, correct and counted waypoints) for intervals that resample episodes.
+    A CM2-GT model reads the store's GT maps and has PCW only (its map metrics are None)."""
     import torch
 
     from cm2_habitat.checkpoints import model_from_checkpoint
     from cm2_habitat.configs import ControllerConfig
     from cm2_habitat.data.dataset import CM2SampleDataset, collate
     from cm2_habitat.models import ConfusionMatrix, GoalConfidenceMeter, PCWMeter, decode_waypoints
+    from cm2_habitat.models.metrics import waypoints_correct
+    from experiments.map_intervals import EpisodeMapCounts
     from habitat_extensions.conventions import NUM_OCCUPANCY_CLASSES
     from habitat_extensions.semantics import NUM_CM2_CLASSES
 
@@ -231,9 +234,13 @@ def map_metrics(
     order = list(range(len(dataset)))
     if 0 < max_samples < len(order):
         order = sorted({round(float(x)) for x in np.linspace(0, len(order) - 1, max_samples)})
+    episodes: dict[
+        str, EpisodeMapCounts
+    ] = {}  # for intervals that resample episodes (experiments.map_intervals)
     with torch.no_grad():
         for start in range(0, len(order), batch_size):
-            batch = collate([dataset[i] for i in order[start : start + batch_size]])
+            indices = order[start : start + batch_size]
+            batch = collate([dataset[i] for i in indices])
             out = model(batch)
             if has_map:
                 sem.update(out["semantic_logits"], batch["semantic_target"])
@@ -241,6 +248,16 @@ def map_metrics(
             decoded = decode_waypoints(out["waypoint_heatmaps"], geometry)
             pcw.update(decoded.heatmap_rc, batch["waypoint_rc"], batch["waypoint_visible"])
             goal.update(decoded.confidence, batch["waypoint_rc"], batch["waypoint_visible"])
+            for b, i in enumerate(indices):
+                counts = episodes.setdefault(str(dataset.index[i][0]), EpisodeMapCounts(NUM_CM2_CLASSES))
+                if has_map:
+                    counts.add_map(out["semantic_logits"][b], batch["semantic_target"][b])
+                counts.add_waypoints(
+                    waypoints_correct(
+                        decoded.heatmap_rc[b : b + 1], batch["waypoint_rc"][b : b + 1], geometry
+                    ),
+                    batch["waypoint_visible"][b : b + 1],
+                )
     p = pcw.compute()
     per_wp = p.get("pcw_per_waypoint")
     s, o = (sem.compute(), occ.compute()) if has_map else ({}, {})
@@ -255,6 +272,7 @@ def map_metrics(
         "num_samples": len(order),
         # The stop rule's input where stopping is due: goal confidence within 1 m of the goal (vs gamma).
         "goal_confidence_near_goal": goal.compute(),
+        "per_episode": {key: counts.to_dict(has_map) for key, counts in sorted(episodes.items())},
     }
 
 

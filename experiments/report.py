@@ -331,8 +331,8 @@ def summary(results: Results) -> dict[str, Any]:
         for n, r in results.runs.items()
         if r.get("kind") in ("baseline", "nav_eval")
     }
-    maps = {
-        n: results.ok(n)["metrics"]
+    maps = {  # without the per-episode counts behind the intervals (they stay in the row's result)
+        n: {k: v for k, v in results.ok(n)["metrics"].items() if k != "per_episode"}
         for n, r in results.runs.items()
         if r.get("kind") == "map_eval" and results.ok(n)
     }

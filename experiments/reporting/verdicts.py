@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from experiments.map_intervals import paired_map_difference
 from experiments.reporting.cells import SPLIT_TITLES
 from experiments.reporting.results import Results
 from experiments.reporting.statistics import compare
@@ -45,15 +46,25 @@ def beats_by(a: str, baselines: tuple[str, ...], margin: float) -> list[Pair]:
 
 
 def map_attention_expectation(results: Results) -> dict[str, Any]:
-    # No sampling noise model for IoU over pixels; compare directly.
+    """CM2 against CM2-w/o-MapAttn on the same samples: paired 95 % intervals resampling episodes where both
+    rows hold their episodes' counts (``per_episode``), the pooled differences alone otherwise."""
+    name = "Map attention raises IoU, F1 and PCW"
     a, b = results.ok("map_cm2"), results.ok("map_cm2_no_map_attn")
-    if a and b:
-        diffs = {k: a["metrics"][k] - b["metrics"][k] for k in ("IoU", "F1", "PCW")}
-        held = "held" if all(v > 0 for v in diffs.values()) else "not held"
-        ev = [f"{k}: CM2 − w/o-MapAttn = {100 * v:+.1f} pts" for k, v in diffs.items()]
-    else:
-        held, ev = "not run", []
-    return {"name": "Map attention raises IoU, F1 and PCW", "verdict": held, "evidence": ev}
+    if not (a and b):
+        return {"name": name, "verdict": "not run", "evidence": []}
+    if a["metrics"].get("per_episode") and b["metrics"].get("per_episode"):
+        paired = paired_map_difference(a["metrics"]["per_episode"], b["metrics"]["per_episode"])
+        parts = [(d["difference"] > 0, d["ci95"][0] > 0 or d["ci95"][1] < 0) for d in paired.values()]
+        ev = [
+            f"{k}: CM2 − w/o-MapAttn = {100 * d['difference']:+.1f} pts (95 % CI {100 * d['ci95'][0]:+.1f} to "
+            f"{100 * d['ci95'][1]:+.1f}, {d['episodes']} episodes resampled)"
+            for k, d in paired.items()
+        ]
+        return {"name": name, "verdict": verdict(parts), "evidence": ev}
+    diffs = {k: a["metrics"][k] - b["metrics"][k] for k in ("IoU", "F1", "PCW")}
+    held = "held" if all(v > 0 for v in diffs.values()) else "not held"
+    ev = [f"{k}: CM2 − w/o-MapAttn = {100 * v:+.1f} pts" for k, v in diffs.items()]
+    return {"name": name, "verdict": held, "evidence": ev}
 
 
 def auxiliary_pcw_expectation(results: Results) -> dict[str, Any]:
