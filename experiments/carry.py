@@ -13,8 +13,9 @@ by the same generator has the same dataset hash; another one is an error.
 What is carried is compact, ~31 MB for the large run's CM2-GT (7.3M weights) and ~48 MB for CM2 (11.4M) instead of
 resume files of 88 and 137 MB: the weights exactly (their bytes split into planes and deflated, ~15 % smaller),
 Adam's second moments (running averages over ~1,000 updates) as 8-bit codes of their logarithm, each within half
-a code step (~1 %; ~11 % in a tensor whose values span ~40 octaves), and not its first moments, which the
-restored run starts from zero: with beta1 = 0.9 they are made again from the next ~20 gradients. So a carried run goes on close to, not bit for bit like, one that never
+a code step (1.2 % in the median tensor of CM2-GT's state, 11 % in its widest, whose values span ~75 octaves),
+and not its first moments, which the restored run starts from zero: with beta1 = 0.9 they are made again from
+the next ~20 gradients. So a carried run goes on close to, not bit for bit like, one that never
 moved. States carried in the earlier form (plain weights, bf16 second moments) restore as well.
 
 An evaluation is carried the same way (:func:`save_evaluation` / :func:`restore_evaluation`): the per-episode
@@ -59,6 +60,10 @@ KEEP_EVERY_S = 1800.0  # how often a running training's state is carried (a save
 logger = logging.getLogger("experiments")
 
 
+class CarryError(ValueError):
+    """A carried state that does not belong to the run it would be restored into."""
+
+
 PACKED = "packed"  # the key of a tensor stored as bytes by pack_exact / pack_log_codes
 SECOND_MOMENTS = ("exp_avg_sq", "max_exp_avg_sq")  # non-negative: their logarithm is coded in 8 bits
 
@@ -68,7 +73,7 @@ def pack_exact(tensor: torch.Tensor) -> dict[str, Any]:
     value's first byte, then every second byte, ...: the sign-and-exponent plane of trained weights repeats a
     lot) and deflated."""
     array = tensor.detach().cpu().contiguous().numpy()
-    planes = array.view(np.uint8).reshape(-1, array.itemsize).T.tobytes()
+    planes = array.reshape(-1).view(np.uint8).reshape(-1, array.itemsize).T.tobytes()
     data = _byte_tensor(zlib.compress(planes, 6))
     return {PACKED: "planes", "dtype": str(array.dtype), "shape": list(array.shape), "data": data}
 
@@ -77,6 +82,10 @@ def pack_log_codes(tensor: torch.Tensor) -> dict[str, Any]:
     """A non-negative tensor (Adam's second moments) as 8-bit codes: 0 for 0, else 1-255 spread evenly over the
     log2 range of its positive values (deflated), so each value comes back within half a code step in log2."""
     values = tensor.detach().float().cpu()
+    if not bool(torch.isfinite(values).all()):
+        raise CarryError(
+            "second moments with NaN or inf: the training diverged, its state is not worth carrying"
+        )
     positive = values > 0
     codes = torch.zeros(values.shape, dtype=torch.uint8)
     low = step = 0.0
@@ -160,19 +169,26 @@ def expand_optimizer(optimizer: dict[str, Any]) -> dict[str, Any]:
     return {**optimizer, "state": state}
 
 
-class CarryError(ValueError):
-    """A carried state that does not belong to the run it would be restored into."""
-
-
 def _update(source: Optional[tuple[str, dict]]) -> int:
     return -1 if source is None else int(source[1]["extra_state"]["update"])
 
 
+def trained_update(work_dir: Path) -> int:
+    """The update a training folder's newest state has reached (-1: none yet)."""
+    return _update(resume_source(str(work_dir / "checkpoints")))
+
+
 def finished_training(checkpoint: dict[str, Any]) -> bool:
     """Whether ``checkpoint`` is its run's last: its update has reached the configured
-    ``habitat_baselines.num_updates``."""
-    total = (checkpoint.get("config") or {}).get("habitat_baselines", {}).get("num_updates")
-    return total is not None and int(checkpoint["extra_state"]["update"]) >= int(total)
+    ``habitat_baselines.num_updates``, or, for a length given as ``cm2.train.num_samples`` (``num_updates``
+    -1), its samples have reached that. A length it does not record: not finished."""
+    config = checkpoint.get("config") or {}
+    extra = checkpoint["extra_state"]
+    updates = int((config.get("habitat_baselines") or {}).get("num_updates", -1))
+    if updates > 0:
+        return int(extra["update"]) >= updates
+    samples = int(((config.get("cm2") or {}).get("train") or {}).get("num_samples", -1))
+    return samples > 0 and int(extra.get("samples_seen", 0)) >= samples
 
 
 def save(work_dir: Path, carry_root: Path, data_sha256: Optional[str]) -> Optional[dict[str, Any]]:
@@ -237,7 +253,7 @@ def restore(carry_root: Path, work_dir: Path, data_sha256: Optional[str]) -> Opt
     if record is None:
         return None
     checkpoints = work_dir / "checkpoints"
-    if _update(resume_source(str(checkpoints))) >= int(record["update"]):
+    if trained_update(work_dir) >= int(record["update"]):
         return None
     if file_sha256(entry / STATE) != record["state_sha256"]:
         raise CarryError(f"{entry / STATE} is damaged: its sha256 is not the one {entry / RECORD} records")

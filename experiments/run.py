@@ -377,8 +377,10 @@ class Runner:
         if v.config.get("warm_start_from"):
             o["cm2.train.init_from"] = self.dep(v.config["warm_start_from"])["checkpoint"]
         log = self.work / "logs" / f"{v.name}.log"
-        if restored is not None and int(restored["update"]) >= updates:
-            wall = 0.0  # a carried final state: nothing left to train (the stage would only build its data)
+        if carry.trained_update(wd) >= updates:
+            # Nothing left to train (a carried final state has no optimizer state to resume from, and the stage
+            # would only build its data).
+            wall = 0.0
         elif self.carry_root is None:
             wall = cm2_runs.run_stage(spec["config_name"], o, log)
         else:

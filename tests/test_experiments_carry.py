@@ -100,6 +100,29 @@ def test_weights_pack_bit_for_bit_and_smaller_and_second_moments_within_half_a_c
     ratio = back[10:] / moments[10:]
     assert float((ratio - 1).abs().max()) <= worst * 1.0001 and worst < 0.07
     assert torch.equal(carry.unpack(carry.pack_log_codes(torch.zeros(4))), torch.zeros(4))
+    for odd in (torch.tensor(1.5), torch.zeros(0, 3), torch.randn(4, 6, generator=generator).t()):
+        back = carry.unpack(carry.pack_exact(odd))  # 0-d, empty, strided
+        assert back.shape == odd.shape and back.dtype == odd.dtype and torch.equal(back, odd)
+    same = torch.full((3,), 2e-5)  # one value: every code is 1, which is that value (to float rounding)
+    torch.testing.assert_close(carry.unpack(carry.pack_log_codes(same)), same, rtol=1e-6, atol=0)
+    with pytest.raises(carry.CarryError, match="NaN or inf"):
+        carry.pack_log_codes(torch.tensor([1e-4, float("inf")]))
+
+
+def test_a_finished_training_is_told_by_its_updates_or_by_its_samples() -> None:
+    def checkpoint(update: int, samples: int, num_updates: int, num_samples: int) -> dict:
+        config = {
+            "habitat_baselines": {"num_updates": num_updates},
+            "cm2": {"train": {"num_samples": num_samples}},
+        }
+        return {"config": config, "extra_state": {"update": update, "samples_seen": samples}}
+
+    assert carry.finished_training(checkpoint(4_000, 32_000, 4_000, -1))
+    assert not carry.finished_training(checkpoint(3_999, 31_992, 4_000, -1))
+    # A length in samples (config/mp3d/): num_updates is -1, which every update would otherwise reach.
+    assert not carry.finished_training(checkpoint(500, 4_000, -1, 500_000))
+    assert carry.finished_training(checkpoint(62_500, 500_000, -1, 500_000))
+    assert not carry.finished_training({"config": {}, "extra_state": {"update": 10}})
 
 
 def test_a_state_carried_in_the_earlier_form_still_restores(tmp_path: Path) -> None:
@@ -434,6 +457,8 @@ def test_a_finished_training_on_a_new_machine_comes_back_from_its_carried_state(
     back = load_checkpoint_file(str(restored))
     assert back["extra_state"]["update"] == 37_500 and "optimizer" not in back
     assert torch.equal(back["state_dict"]["w"], torch.full((1000,), 37_500.001))
-    assert (
-        carry.save(runner.workdir(name), carried, runner.data_sha256())["update"] == 37_500
-    )  # kept as it is
+    assert carry.save(runner.workdir(name), carried, runner.data_sha256())["update"] == 37_500  # kept
+    # Its result lost later on that machine: the folder, already finished, is not handed to the trainer again
+    # (whose resume needs the optimizer state the carry left out).
+    runner.result_path(name).unlink()
+    assert runner.run(name)["checkpoint"] == str(restored) and trained == []

@@ -736,7 +736,9 @@ def test_the_whole_split_checks_read_intervals_paired_on_the_same_episodes() -> 
     assert floor["evidence"] == ["SR 28.3 % (102 / 360, 95 % CI 23.9-33.2)"]
     margin = checks["CM2-GT is >= 10 SR points above its no-language control (val_unseen, paired)"]
     assert margin["verdict"] == "held (within the interval)"
-    assert margin["evidence"][0].startswith("SR 28.3 % against 18.1 %: +10.3 pts (95 % CI +")
+    assert margin["evidence"][0].startswith(
+        "SR 28.3 % against 18.1 % on the 360 episodes both ran: +10.3 pts (95 % CI +"
+    )
     assert "360 episodes resampled" in margin["evidence"][0]
     assert (
         margin["evidence"][1]

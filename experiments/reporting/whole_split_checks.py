@@ -55,14 +55,22 @@ def control_margin_check(results: Results, model: str, margin: float) -> dict[st
     given, control = row_successes(results, model), row_successes(results, f"{model}_no_language")
     if given is None or control is None:
         return {"name": name, "verdict": "not run", "evidence": []}
+    shared = sorted(set(given) & set(control))
+    if not shared:
+        return {"name": name, "verdict": "not run", "evidence": ["the rows share no episode"]}
+    given, control = {e: given[e] for e in shared}, {e: control[e] for e in shared}
     paths = _paths(results)
-    clusters, unit = (paths, "paths") if paths is not None else ({e: e for e in given}, "episodes")
+    if paths is not None and all(e in paths for e in shared):
+        clusters, unit = paths, "paths"
+    else:
+        clusters, unit = {e: e for e in shared}, "episodes"
     difference = paired_stats.cluster_bootstrap_difference(given, control, clusters)
     test = paired_stats.mcnemar_exact(given, control)
     low, high = difference["ci95"]
     p = "< 0.001" if test["p"] < 0.001 else f"{test['p']:.3f}"
     evidence = [
-        f"SR {100 * sum(given.values()) / len(given):.1f} % against {100 * sum(control.values()) / len(control):.1f} %: "
+        f"SR {100 * sum(given.values()) / len(shared):.1f} % against {100 * sum(control.values()) / len(shared):.1f} %"
+        f" on the {len(shared)} episodes both ran: "
         f"{100 * difference['difference']:+.1f} pts (95 % CI {100 * low:+.1f} to {100 * high:+.1f}, "
         f"{difference['clusters']} {unit} resampled)",
         f"solved only as given / only with the shuffled words: {test['a_only']} / {test['b_only']}, "
