@@ -18,6 +18,9 @@ and not its first moments, which the restored run starts from zero: with beta1 =
 the next ~20 gradients. So a carried run goes on close to, not bit for bit like, one that never
 moved. States carried in the earlier form (plain weights, bf16 second moments) restore as well.
 
+The pre-trained segmenter is carried too (:func:`save_segmenter`, ~5 MB), so that a new machine makes CM2's
+store and evaluations with the segmenter the earlier ones used.
+
 An evaluation is carried the same way (:func:`save_evaluation` / :func:`restore_evaluation`): the per-episode
 records of a navigation row's split (``<row>-<hash>/<split>/episodes_ckpt*.jsonl``, every local rank's, a few KB
 gzipped), restored before the split is evaluated, so it resumes at the next episode on a new machine too.
@@ -335,6 +338,55 @@ def restore_evaluation(
     return record if restored else None
 
 
+SEGMENTER = "segmenter.pth"  # the segmenter stage's checkpoint, in its work folder
+
+
+def save_segmenter(work_dir: Path, carry_root: Path, data_sha256: Optional[str]) -> Optional[dict[str, Any]]:
+    """Carry the pre-trained segmenter of ``work_dir`` (the ``segmenter`` stage's folder; ~5 MB gzipped): a new
+    machine then reads the same chi_hat as the store and the CM2 trainings made so far, instead of a segmenter
+    trained again. Returns the record (None before the stage wrote it); an unchanged one is not written again."""
+    source = work_dir / SEGMENTER
+    if not source.is_file():
+        return None
+    data = source.read_bytes()
+    entry = carry_root / work_dir.name
+    record = {
+        "data_sha256": data_sha256,
+        "file": SEGMENTER,
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "work_folder": work_dir.name,
+    }
+    record_path = entry / RECORD
+    if record_path.is_file() and json.loads(record_path.read_text()) == record:
+        return record
+    atomic_write_bytes(entry / f"{SEGMENTER}.gz", gzip.compress(data, mtime=0))
+    atomic_write_json(record_path, record)  # last: a record names only files that are complete
+    return record
+
+
+def restore_segmenter(
+    carry_root: Path, work_dir: Path, data_sha256: Optional[str]
+) -> Optional[dict[str, Any]]:
+    """Put the carried segmenter back into ``work_dir`` when it has none; returns the record when it did.
+    :class:`CarryError` for another dataset's segmenter or a damaged file."""
+    entry = carry_root / work_dir.name
+    record = _carried(entry, data_sha256)
+    if record is None or (work_dir / SEGMENTER).is_file():
+        return None
+    try:
+        data = gzip.decompress((entry / f"{SEGMENTER}.gz").read_bytes())
+    except (OSError, EOFError) as err:
+        raise CarryError(
+            f"{entry / SEGMENTER}.gz cannot be read ({err}): remove {entry} to train it again"
+        ) from err
+    if hashlib.sha256(data).hexdigest() != record["sha256"]:
+        raise CarryError(
+            f"{entry / SEGMENTER}.gz is damaged: its sha256 is not the one {entry / RECORD} records"
+        )
+    atomic_write_bytes(work_dir / SEGMENTER, data)
+    return record
+
+
 def discard(carry_root: Path, work_folder: str) -> bool:
     """Remove what is carried for ``work_folder`` (its training state or its evaluations' records), as a forced
     rerun starts from nothing and must not get them back later; returns whether there was anything."""
@@ -436,6 +488,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             "nothing to carry yet" if record is None else f"update {record['update']:,} ({record['file']})"
         )
         print(f"{folder.name}: {state}")
+    for folder in sorted(args.work.expanduser().glob("segmenter-*")):
+        if folder.suffix != ".previous" and save_segmenter(folder, args.carry, data) is not None:
+            print(f"{folder.name}: {SEGMENTER}")
     for folder in evaluation_folders(args.work.expanduser()):
         record = save_evaluation(folder, args.carry, data)
         if record is not None:

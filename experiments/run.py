@@ -304,11 +304,21 @@ class Runner:
             "cm2.segmenter.num_updates": self.budget.seg_updates,
             "habitat_baselines.tensorboard_dir": str(wd / "tb"),
         }
-        wall = cm2_runs.run_stage("rgb_segmentation", o, self.work / "logs" / f"{v.name}.log")
+        restored = None
+        if self.carry_root is not None and v.name not in self.force:
+            restored = carry.restore_segmenter(self.carry_root, wd, self.data_sha256())
+        if restored is not None:
+            logger.info(f"[carry] {v.name}: restored {ckpt.name} from {self.carry_root}")
+            wall = 0.0
+        else:
+            wall = cm2_runs.run_stage("rgb_segmentation", o, self.work / "logs" / f"{v.name}.log")
+        if self.carry_root is not None:
+            carry.save_segmenter(wd, self.carry_root, self.data_sha256())
+        earlier = (self.cached(v.name) or {}) if restored is not None else {}  # its curves stay in the result
         return {
             "checkpoint": str(ckpt),
-            "stage_wall_s": wall,
-            "curves": cm2_runs.learning_curves(wd / "tb", 1),
+            "stage_wall_s": earlier.get("stage_wall_s", wall),
+            "curves": earlier.get("curves") or cm2_runs.learning_curves(wd / "tb", 1),
         }
 
     def _store(self, v: Variant) -> dict[str, Any]:

@@ -462,3 +462,40 @@ def test_a_finished_training_on_a_new_machine_comes_back_from_its_carried_state(
     # (whose resume needs the optimizer state the carry left out).
     runner.result_path(name).unlink()
     assert runner.run(name)["checkpoint"] == str(restored) and trained == []
+
+
+def test_the_segmenter_comes_back_on_a_new_machine_instead_of_being_trained_again(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """CM2's store and evaluations must read the chi_hat of one segmenter, whichever machine runs them."""
+    carried = tmp_path / "carry"
+    runner = Runner(
+        BUDGETS["large"], tmp_path / "out", tmp_path / "work", data_root=tmp_path / "data", carry_root=carried
+    )
+    trained = []
+
+    def train_segmenter(config: str, overrides: dict, log: Path) -> float:
+        trained.append(config)
+        Path(overrides["cm2.segmenter.checkpoint"]).write_bytes(b"weights " * 1000)
+        return 12.0
+
+    monkeypatch.setattr(cm2_runs, "run_stage", train_segmenter)
+    monkeypatch.setattr(cm2_runs, "learning_curves", lambda folder, batch: {"loss": [[1.0, 2.0]]})
+    wd = runner.workdir("segmenter")
+    wd.mkdir(parents=True)
+    first = runner.run("segmenter")
+    assert trained == ["rgb_segmentation"] and first["curves"] == {"loss": [[1.0, 2.0]]}
+    record = json.loads((carried / wd.name / carry.RECORD).read_text())
+    assert record["sha256"] == file_sha256(wd / carry.SEGMENTER) and record["work_folder"] == wd.name
+
+    shutil.rmtree(tmp_path / "work")  # a new machine: the result is in the repository, the file is not
+    monkeypatch.setattr(cm2_runs, "learning_curves", lambda folder, batch: {})
+    again = runner.run("segmenter")
+    assert trained == ["rgb_segmentation"]  # not trained again
+    assert (wd / carry.SEGMENTER).read_bytes() == b"weights " * 1000
+    assert again["curves"] == {"loss": [[1.0, 2.0]]} and again["stage_wall_s"] == first["stage_wall_s"]
+    # A damaged carried file is refused by name.
+    (wd / carry.SEGMENTER).unlink()
+    (carried / wd.name / f"{carry.SEGMENTER}.gz").write_bytes(gzip.compress(b"other"))
+    with pytest.raises(carry.CarryError, match="segmenter.pth.gz is damaged"):
+        carry.restore_segmenter(carried, wd, runner.data_sha256())
