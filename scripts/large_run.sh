@@ -5,7 +5,7 @@
 # episode), so rerunning this after a kill carries on.
 #   bash scripts/large_run.sh                      # everything (days on 2 CPU cores; see results/large/README.md)
 #   bash scripts/large_run.sh --only cm2_gt        # one row and what it needs
-#   bash scripts/large_run.sh --save-carry         # save every training's state and evaluation's records now
+#   bash scripts/large_run.sh --save-carry         # carry the trainings, the segmenter, the eval records now
 # A training (or an evaluated split) whose work folder is behind results/large/carry starts from the state (the
 # episode records) kept there (experiments.carry, docs/robustness.md); a running one saves there every 30 min
 # (--carry-every-min) and when it ends.
