@@ -357,9 +357,12 @@ class Runner:
                 "cm2.data.ground_truth_cache": str(self.work / "ground_truth_replays"),
             }
         else:
+            # The trainer first completes its store (cm2.data.collect), so it must ask for the store's episodes.
+            store = self.variants[f"store_{spec['store']}"]
             data = {
                 "cm2.data.source": "store",
-                "cm2.data.store_path": self.dep(f"store_{spec['store']}")["store_path"],
+                "cm2.data.store_path": self.dep(store.name)["store_path"],
+                "cm2.data.spread_over_scenes": bool(store.config.get("spread_over_scenes", False)),
             }
         # A forced rerun starts from nothing, so it takes nothing carried either.
         restored = None

@@ -499,3 +499,28 @@ def test_the_segmenter_comes_back_on_a_new_machine_instead_of_being_trained_agai
     (carried / wd.name / f"{carry.SEGMENTER}.gz").write_bytes(gzip.compress(b"other"))
     with pytest.raises(carry.CarryError, match="segmenter.pth.gz is damaged"):
         carry.restore_segmenter(carried, wd, runner.data_sha256())
+
+
+def test_a_store_training_asks_for_the_episodes_its_store_holds(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The trainer first completes its store: with the large store's 2,000 episodes spread over every house, a
+    training that asked for the first 2,000 would be refused (or collect others)."""
+    runner = Runner(BUDGETS["large"], tmp_path / "out", tmp_path / "work", data_root=tmp_path / "data")
+    for dep in ("store_cm2", "segmenter", "model_cm2_gt"):
+        atomic_write_json(
+            runner.result_path(dep),
+            {"status": "ok", "config_hash": runner.full_hash(dep), "store_path": "/s", "checkpoint": "/c"},
+        )
+    seen: dict = {}
+
+    def stage(config: str, overrides: dict, log: Path) -> float:
+        seen.update(overrides)
+        write_state(runner.workdir("model_cm2"), "ckpt.5.pth", 4_000, checkpoint_id=5, num_updates=4_000)
+        return 1.0
+
+    monkeypatch.setattr(cm2_runs, "run_stage", stage)
+    monkeypatch.setattr(cm2_runs, "learning_curves", lambda folder, batch: {})
+    runner.run("model_cm2")
+    assert seen["cm2.data.spread_over_scenes"] is True and seen["cm2.data.num_episodes"] == 2000
+    assert seen["cm2.data.store_path"] == "/s" and seen["cm2.train.init_from"] == "/c"
