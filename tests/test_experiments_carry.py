@@ -497,7 +497,7 @@ def test_the_segmenter_comes_back_on_a_new_machine_instead_of_being_trained_agai
     # A damaged carried file is refused by name.
     (wd / carry.SEGMENTER).unlink()
     (carried / wd.name / f"{carry.SEGMENTER}.gz").write_bytes(gzip.compress(b"other"))
-    with pytest.raises(carry.CarryError, match="segmenter.pth.gz is damaged"):
+    with pytest.raises(carry.CarryError, match=r"segmenter\.pth\.gz is damaged"):
         carry.restore_segmenter(carried, wd, runner.data_sha256())
 
 
