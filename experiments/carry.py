@@ -307,6 +307,18 @@ def save_evaluation(out_dir: Path, carry_root: Path, data_sha256: Optional[str])
     return record
 
 
+def _read_carried(entry: Path, name: str, sha256: str, instead: str) -> bytes:
+    """The bytes of ``entry/<name>.gz``, checked against the ``sha256`` its record holds; :class:`CarryError`
+    naming the file (and what removing ``entry`` does: ``instead``) when it cannot be read or is damaged."""
+    try:
+        data = gzip.decompress((entry / f"{name}.gz").read_bytes())
+    except (OSError, EOFError) as err:
+        raise CarryError(f"{entry / name}.gz cannot be read ({err}): remove {entry} to {instead}") from err
+    if hashlib.sha256(data).hexdigest() != sha256:
+        raise CarryError(f"{entry / name}.gz is damaged: its sha256 is not the one {entry / RECORD} records")
+    return data
+
+
 def restore_evaluation(
     carry_root: Path, out_dir: Path, data_sha256: Optional[str]
 ) -> Optional[dict[str, Any]]:
@@ -323,17 +335,7 @@ def restore_evaluation(
         have = _complete_lines(target).count(b"\n") if target.is_file() else 0
         if have >= int(carried["records"]):
             continue
-        try:
-            data = gzip.decompress((entry / f"{name}.gz").read_bytes())
-        except (OSError, EOFError) as err:
-            raise CarryError(
-                f"{entry / name}.gz cannot be read ({err}): remove {entry} to evaluate again"
-            ) from err
-        if hashlib.sha256(data).hexdigest() != carried["sha256"]:
-            raise CarryError(
-                f"{entry / name}.gz is damaged: its sha256 is not the one {entry / RECORD} records"
-            )
-        atomic_write_bytes(target, data)
+        atomic_write_bytes(target, _read_carried(entry, name, carried["sha256"], "evaluate again"))
         restored = True
     return record if restored else None
 
@@ -373,17 +375,9 @@ def restore_segmenter(
     record = _carried(entry, data_sha256)
     if record is None or (work_dir / SEGMENTER).is_file():
         return None
-    try:
-        data = gzip.decompress((entry / f"{SEGMENTER}.gz").read_bytes())
-    except (OSError, EOFError) as err:
-        raise CarryError(
-            f"{entry / SEGMENTER}.gz cannot be read ({err}): remove {entry} to train it again"
-        ) from err
-    if hashlib.sha256(data).hexdigest() != record["sha256"]:
-        raise CarryError(
-            f"{entry / SEGMENTER}.gz is damaged: its sha256 is not the one {entry / RECORD} records"
-        )
-    atomic_write_bytes(work_dir / SEGMENTER, data)
+    atomic_write_bytes(
+        work_dir / SEGMENTER, _read_carried(entry, SEGMENTER, record["sha256"], "train it again")
+    )
     return record
 
 
